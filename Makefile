@@ -1,0 +1,26 @@
+VENV ?= .venv
+PY := $(VENV)/bin/python
+
+.PHONY: install test test-unit demo bench lint
+
+install: $(VENV)/.installed
+
+$(VENV)/.installed: pyproject.toml scripts/install.sh
+	bash scripts/install.sh
+
+test: install
+	bash scripts/services.sh
+	$(PY) -m pytest -q -ra
+
+test-unit: install
+	$(PY) -m pytest -q -ra tests/unit
+
+demo: install
+	$(VENV)/bin/pirqa demo --out-dir demo-out
+
+bench: install
+	bash scripts/services.sh
+	$(PY) bench/run_all.py --out BENCHMARKS.md
+
+lint: install
+	$(VENV)/bin/ruff check shared services tests bench
