@@ -1,0 +1,139 @@
+"""The one settings object of a Pirqa process.
+
+Every service builds :class:`Settings` once at start-up (:func:`get_settings`, from the
+``PIRQA_*`` environment variables) and passes plain values on to the library; library
+functions never read settings themselves (STYLE.md rule 5).
+
+With no environment at all the *embedded default* applies: SQLite under ``data_dir``, a local
+folder as object store and a local broker, so ``pirqa serve`` needs no servers.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import os
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from pirqa.errors import PirqaInputError
+
+ENV_PREFIX = "PIRQA_"
+
+GiB = 1024**3
+MiB = 1024**2
+
+
+@dataclass(frozen=True)
+class Settings:
+    """Typed settings; each field ``name`` is read from the variable ``PIRQA_<NAME>``."""
+
+    # where the embedded default keeps its database, objects and broker files
+    data_dir: Path = field(default_factory=lambda: Path("var").resolve())
+    # empty: sqlite:///<data_dir>/pirqa.db
+    database_url: str = ""
+    # object store; an empty endpoint selects the local-folder store under data_dir/objects
+    s3_endpoint: str = ""
+    s3_access_key: str = ""
+    s3_secret_key: str = ""
+    s3_bucket: str = "pirqa"
+    s3_secure: bool = False
+    s3_region: str = ""
+    # Celery broker; empty selects the embedded local broker (pirqa.queue decides its form)
+    broker_url: str = ""
+    # uploads
+    max_upload_bytes: int = 50 * 10**9
+    part_size: int = 64 * MiB
+    presign_ttl_s: int = 300
+    # HMAC key for the local store's signed URLs; empty: made once and kept in data_dir
+    secret_key: str = ""
+    # jobs
+    job_max_attempts: int = 3
+    # a queued job not picked up, or a running job without heartbeat, for this long is lost
+    job_lost_after_s: int = 120
+    heartbeat_interval_s: int = 15
+    reconcile_interval_s: int = 30
+    # longer than the longest job (Redis redelivers unacknowledged messages after it)
+    visibility_timeout_s: int = 12 * 3600
+    task_soft_time_limit_s: int = 6 * 3600
+    task_time_limit_s: int = 6 * 3600 + 600
+    # API
+    host: str = "127.0.0.1"
+    port: int = 8000
+    log_level: str = "info"
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "data_dir", Path(self.data_dir).expanduser().resolve())
+        if not self.database_url:
+            object.__setattr__(self, "database_url", f"sqlite:///{self.data_dir / 'pirqa.db'}")
+        for name in ("max_upload_bytes", "part_size", "presign_ttl_s", "job_max_attempts",
+                     "visibility_timeout_s", "task_soft_time_limit_s", "task_time_limit_s"):
+            if getattr(self, name) <= 0:
+                raise PirqaInputError(f"must be positive, got {getattr(self, name)}",
+                                      source=ENV_PREFIX + name.upper())
+        if self.task_soft_time_limit_s > self.task_time_limit_s:
+            raise PirqaInputError("the soft time limit must not exceed the hard one",
+                                  source=ENV_PREFIX + "TASK_SOFT_TIME_LIMIT_S")
+
+    @property
+    def embedded_store(self) -> bool:
+        """True when objects live in a local folder instead of an S3 server."""
+        return not self.s3_endpoint
+
+    @property
+    def embedded_broker(self) -> bool:
+        """True when no broker URL is set and the local broker is used."""
+        return not self.broker_url
+
+    @property
+    def objects_dir(self) -> Path:
+        """Root folder of the local object store."""
+        return self.data_dir / "objects"
+
+    @classmethod
+    def from_env(cls, env: Mapping[str, str] | None = None, **overrides: Any) -> Settings:
+        """Build settings from ``PIRQA_*`` variables of ``env`` (default ``os.environ``)."""
+        env = os.environ if env is None else env
+        values: dict[str, Any] = {}
+        for f in dataclasses.fields(cls):
+            raw = env.get(ENV_PREFIX + f.name.upper())
+            if raw is not None and raw != "":
+                values[f.name] = _parse(f.name, f.type, raw)
+        values.update(overrides)
+        return cls(**values)
+
+    def replace(self, **changes: Any) -> Settings:
+        """Return a copy with some fields changed (tests use this)."""
+        if "data_dir" in changes and "database_url" not in changes and self.database_url == (
+            f"sqlite:///{self.data_dir / 'pirqa.db'}"
+        ):
+            changes["database_url"] = ""
+        return dataclasses.replace(self, **changes)
+
+
+def _parse(name: str, type_name: Any, raw: str) -> Any:
+    source = ENV_PREFIX + name.upper()
+    kind = str(type_name)
+    if kind == "bool":
+        low = raw.strip().lower()
+        if low in ("1", "true", "yes", "on"):
+            return True
+        if low in ("0", "false", "no", "off"):
+            return False
+        raise PirqaInputError(f"expected true or false, got {raw!r}", source=source)
+    if kind == "int":
+        try:
+            return int(raw.replace("_", ""))
+        except ValueError:
+            raise PirqaInputError(f"expected a whole number, got {raw!r}", source=source) from None
+    if kind == "Path":
+        return Path(raw)
+    return raw
+
+
+@functools.lru_cache(maxsize=1)
+def get_settings() -> Settings:
+    """Return the process's settings, built from the environment on first use."""
+    return Settings.from_env()
