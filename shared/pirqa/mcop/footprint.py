@@ -1,0 +1,373 @@
+"""Footprints: the archaeologist's rough outline of a structure, and the camera paths along it.
+
+A footprint is a GeoJSON FeatureCollection with exactly one Feature whose geometry is a
+``LineString`` (a free-standing wall, drawn along its centre line) or a ``Polygon`` (a closed
+building or tower, its ring drawn along the walls). Coordinates are (x, y) in the cloud's CRS.
+Feature properties may hold ``expected_height_m`` and ``ground_z`` (numbers).
+
+Every footprint yields two camera paths over one *base curve*: the footprint with its corners
+rounded (so that columns never fold over at a corner) and, for an open line, extended past
+both ends. Path ``a`` walks the base curve forwards looking at its left side, path ``b`` walks
+it backwards looking at the other side; for a Polygon the ring is oriented so that ``a`` is the
+outer path and ``b`` the inner one.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from pirqa.errors import FootprintError
+
+
+@dataclass(frozen=True)
+class Footprint:
+    """A parsed, validated footprint.
+
+    Attributes
+    ----------
+    coords : (K, 2) float64
+        Vertices in the cloud's CRS. For a Polygon the ring is not repeated at the end.
+    closed : bool
+        True for a Polygon (building, tower), False for a LineString (wall).
+    expected_height_m : float or None
+    ground_z : float or None
+    geojson : dict
+        The FeatureCollection as given, kept so an MCOP file can carry it.
+    """
+
+    coords: np.ndarray
+    closed: bool
+    expected_height_m: float | None = None
+    ground_z: float | None = None
+    geojson: dict = field(default_factory=dict, compare=False, repr=False)
+
+    @property
+    def kind(self) -> str:
+        return "polygon" if self.closed else "linestring"
+
+
+def _number(value, name: str, *, positive: bool = False) -> float | None:
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise FootprintError(f"property {name!r} must be a finite number, got {value!r}")
+    if positive and value <= 0:
+        raise FootprintError(f"property {name!r} must be positive, got {value!r}")
+    return float(value)
+
+
+def _coords(raw, what: str) -> np.ndarray:
+    try:
+        arr = np.asarray(raw, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise FootprintError(f"{what} coordinates must be a list of [x, y] numbers") from None
+    if arr.ndim != 2 or arr.shape[1] < 2:
+        raise FootprintError(f"{what} coordinates must be a list of [x, y] positions, "
+                             f"got an array of shape {arr.shape}")
+    arr = arr[:, :2]
+    if not np.all(np.isfinite(arr)):
+        raise FootprintError(f"{what} coordinates contain NaN or infinite values")
+    # drop consecutive duplicates
+    keep = np.ones(len(arr), dtype=bool)
+    keep[1:] = np.any(np.abs(np.diff(arr, axis=0)) > 1e-9, axis=1)
+    return arr[keep]
+
+
+def parse_footprint(obj, *, source: str | None = None) -> Footprint:
+    """Validate a GeoJSON object (dict) and return a :class:`Footprint`.
+
+    Raises
+    ------
+    FootprintError
+        Malformed GeoJSON, not exactly one Feature, an unsupported geometry, too few
+        vertices, a degenerate (zero length or area) or self-intersecting outline.
+    """
+    try:
+        return _parse(obj)
+    except FootprintError as exc:
+        if source and exc.source is None:
+            raise FootprintError(exc.message, source=source) from None
+        raise
+
+
+def _parse(obj) -> Footprint:
+    if not isinstance(obj, dict):
+        raise FootprintError("a footprint must be a GeoJSON FeatureCollection object")
+    if obj.get("type") == "Feature":
+        obj = {"type": "FeatureCollection", "features": [obj]}
+    if obj.get("type") != "FeatureCollection" or not isinstance(obj.get("features"), list):
+        raise FootprintError("a footprint must be a GeoJSON FeatureCollection with one Feature, "
+                             f"got type {obj.get('type')!r}")
+    features = obj["features"]
+    if len(features) != 1:
+        raise FootprintError(f"the FeatureCollection must hold exactly one Feature (one "
+                             f"structure), it holds {len(features)}")
+    feature = features[0]
+    if not isinstance(feature, dict) or not isinstance(feature.get("geometry"), dict):
+        raise FootprintError("the Feature has no geometry object")
+    geometry = feature["geometry"]
+    props = feature.get("properties") or {}
+    if not isinstance(props, dict):
+        raise FootprintError("the Feature's properties must be an object")
+    height = _number(props.get("expected_height_m"), "expected_height_m", positive=True)
+    ground = _number(props.get("ground_z"), "ground_z")
+    gtype = geometry.get("type")
+    raw = geometry.get("coordinates")
+    if gtype == "LineString":
+        coords = _coords(raw, "LineString")
+        if len(coords) < 2:
+            raise FootprintError("a LineString footprint needs at least two distinct points")
+        closed = False
+    elif gtype == "Polygon":
+        if not isinstance(raw, list) or not raw:
+            raise FootprintError("a Polygon footprint needs an exterior ring")
+        if len(raw) > 1:
+            raise FootprintError("Polygon footprints with holes are not supported: draw the "
+                                 "building's wall ring only")
+        coords = _coords(raw[0], "Polygon ring")
+        if len(coords) > 1 and np.allclose(coords[0], coords[-1]):
+            coords = coords[:-1]
+        if len(coords) < 3:
+            raise FootprintError("a Polygon footprint needs at least three distinct vertices")
+        closed = True
+    else:
+        raise FootprintError(f"unsupported footprint geometry {gtype!r}: use LineString for a "
+                             "free-standing wall or Polygon for a closed building")
+    _check_shape(coords, closed)
+    return Footprint(coords=coords, closed=closed, expected_height_m=height, ground_z=ground,
+                     geojson=json.loads(json.dumps(obj)))
+
+
+def _check_shape(coords: np.ndarray, closed: bool) -> None:
+    import shapely
+
+    if closed:
+        geom = shapely.Polygon(coords)
+        if geom.area < 1e-4:
+            raise FootprintError("the Polygon footprint is degenerate (zero area): its vertices "
+                                 "lie on a line")
+        if not geom.is_valid:
+            raise FootprintError("the Polygon footprint intersects itself; redraw the ring so "
+                                 "that its edges do not cross")
+    else:
+        geom = shapely.LineString(coords)
+        if geom.length < 0.1:
+            raise FootprintError(f"the LineString footprint is degenerate: it is only "
+                                 f"{geom.length:.3f} m long")
+        if not geom.is_simple:
+            raise FootprintError("the LineString footprint crosses itself; draw a wall as a "
+                                 "line that does not self-intersect")
+
+
+def load_footprint(path: str | Path) -> Footprint:
+    """Read and validate a GeoJSON footprint file."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise FootprintError("file not found", source=str(path)) from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise FootprintError(f"cannot read the file ({exc})", source=str(path)) from None
+    try:
+        obj = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise FootprintError(f"not valid JSON (line {exc.lineno}: {exc.msg})",
+                             source=str(path)) from None
+    return parse_footprint(obj, source=str(path))
+
+
+# --------------------------------------------------------------------------- base curve
+
+
+def _round_corners(pts: np.ndarray, closed: bool, radius: float, step: float) -> np.ndarray:
+    """Replace each corner of a polyline by a circular arc of ``radius`` (or less where the
+    adjacent edges are short), sampled every ``step`` metres or finer."""
+    n = len(pts)
+    out: list[np.ndarray] = []
+    if not closed:
+        out.append(pts[0])
+    vertices = range(n) if closed else range(1, n - 1)
+    for k in vertices:
+        prev, cur, nxt = pts[k - 1], pts[k], pts[(k + 1) % n]
+        e1, e2 = cur - prev, nxt - cur
+        l1, l2 = float(np.hypot(*e1)), float(np.hypot(*e2))
+        d1, d2 = e1 / l1, e2 / l2
+        turn = math.atan2(d1[0] * d2[1] - d1[1] * d2[0], float(d1 @ d2))
+        if abs(turn) < 1e-3 or radius <= 0:
+            out.append(cur)
+            continue
+        half = math.tan(abs(turn) / 2)
+        trim = min(radius * half, 0.5 * l1, 0.5 * l2)
+        r = trim / half
+        start = cur - d1 * trim
+        left = np.array([-d1[1], d1[0]])
+        center = start + np.sign(turn) * r * left
+        a0 = math.atan2(*(start - center)[::-1])
+        n_arc = max(2, int(math.ceil(abs(turn) * r / (step / 4))) + 1)
+        angles = a0 + np.linspace(0.0, turn, n_arc)
+        out.extend(center + r * np.stack([np.cos(angles), np.sin(angles)], axis=1))
+    if not closed:
+        out.append(pts[-1])
+    return np.asarray(out)
+
+
+@dataclass(frozen=True)
+class BaseCurve:
+    """The base curve resampled at column boundaries.
+
+    Attributes
+    ----------
+    vertices : (W + 1, 2) float64
+        Points at arc length ``k * spacing``, k = 0..W (closed: the last equals the first).
+    centers : (W, 2) float64
+        Column centres, at arc length ``(i + 0.5) * spacing``.
+    normals : (W, 2) float64
+        Unit left normals at the column centres (path ``a`` looks along ``-normals``).
+    spacing : float
+        Column spacing along the curve, within a fraction of a percent of the pixel size.
+    closed : bool
+    """
+
+    vertices: np.ndarray
+    centers: np.ndarray
+    normals: np.ndarray
+    spacing: float
+    closed: bool
+    reversed: bool = False
+    extension: float = 0.0
+
+    @property
+    def width(self) -> int:
+        return len(self.centers)
+
+    @property
+    def length(self) -> float:
+        return self.spacing * self.width
+
+
+def _interp_curve(poly: np.ndarray, cum: np.ndarray, s: np.ndarray) -> np.ndarray:
+    return np.stack([np.interp(s, cum, poly[:, 0]), np.interp(s, cum, poly[:, 1])], axis=1)
+
+
+def base_curve(footprint: Footprint, origin_xy: np.ndarray, *, pixel_size: float,
+               corner_radius: float = 0.5, end_extension: float = 1.0) -> BaseCurve:
+    """Build the rounded, resampled base curve of a footprint in local coordinates.
+
+    Parameters
+    ----------
+    footprint : Footprint
+    origin_xy : (2,) float64
+        The cloud's local origin (x, y); the curve is returned relative to it.
+    pixel_size : float
+        Column spacing target in metres.
+    corner_radius : float
+        Radius of the arcs that replace corners.
+    end_extension : float
+        How far an open line is extended past each end, so that wall ends are imaged.
+    """
+    pts = np.asarray(footprint.coords, dtype=np.float64) - np.asarray(origin_xy)[:2]
+    closed = footprint.closed
+    flipped = False
+    if closed:
+        # orient the ring clockwise, so that the left normal points outwards (path a = outer)
+        x, y = pts[:, 0], pts[:, 1]
+        signed_area = 0.5 * float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
+        if signed_area > 0:
+            pts = pts[::-1].copy()
+            flipped = True
+    else:
+        d0 = pts[1] - pts[0]
+        d1 = pts[-1] - pts[-2]
+        pts = pts.copy()
+        pts[0] = pts[0] - d0 / np.hypot(*d0) * end_extension
+        pts[-1] = pts[-1] + d1 / np.hypot(*d1) * end_extension
+    poly = _round_corners(pts, closed, corner_radius, pixel_size)
+    if closed:
+        poly = np.vstack([poly, poly[:1]])
+    seg = np.hypot(*np.diff(poly, axis=0).T)
+    keep = np.concatenate([[True], seg > 1e-12])
+    poly = poly[keep]
+    cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(poly, axis=0).T))])
+    length = float(cum[-1])
+    width = max(1, int(round(length / pixel_size)) if closed else int(math.ceil(length / pixel_size)))
+    spacing = length / width
+    vertices = _interp_curve(poly, cum, np.arange(width + 1) * spacing)
+    if closed:
+        vertices[-1] = vertices[0]
+    centers = _interp_curve(poly, cum, (np.arange(width) + 0.5) * spacing)
+    # tangent from points half a column either side (wrapping for a ring)
+    s_lo = (np.arange(width) + 0.25) * spacing
+    s_hi = (np.arange(width) + 0.75) * spacing
+    tangent = _interp_curve(poly, cum, s_hi) - _interp_curve(poly, cum, s_lo)
+    tangent /= np.maximum(np.hypot(*tangent.T), 1e-12)[:, None]
+    normals = np.stack([-tangent[:, 1], tangent[:, 0]], axis=1)
+    return BaseCurve(vertices=vertices, centers=centers, normals=normals, spacing=spacing,
+                     closed=closed, reversed=flipped, extension=0.0 if closed else end_extension)
+
+
+def footprint_geometry(footprint: Footprint):
+    """Return the footprint as a shapely geometry (in the CRS)."""
+    import shapely
+
+    if footprint.closed:
+        return shapely.Polygon(footprint.coords)
+    return shapely.LineString(footprint.coords)
+
+
+def crop_mask(xy: np.ndarray, footprint: Footprint, *, buffer_m: float = 1.5,
+              origin_xy: np.ndarray | None = None, cell: float = 0.05) -> np.ndarray:
+    """Return a boolean mask of the points within ``buffer_m`` of the footprint.
+
+    A Polygon footprint keeps its interior too. The test is made on a raster of
+    ``cell``-sized squares (exact for cells wholly inside or outside the buffer zone; the
+    boundary is resolved to one cell), so it stays fast on tens of millions of points.
+
+    Parameters
+    ----------
+    xy : (N, 2) float array, local coordinates (add ``origin_xy`` to reach the CRS)
+    """
+    import shapely
+
+    origin_xy = np.zeros(2) if origin_xy is None else np.asarray(origin_xy, dtype=np.float64)[:2]
+    zone = footprint_geometry(footprint).buffer(buffer_m)
+    x0, y0, x1, y1 = zone.bounds
+    x0 -= origin_xy[0]
+    x1 -= origin_xy[0]
+    y0 -= origin_xy[1]
+    y1 -= origin_xy[1]
+    nx = max(1, int(math.ceil((x1 - x0) / cell)))
+    ny = max(1, int(math.ceil((y1 - y0) / cell)))
+    gx = x0 + (np.arange(nx) + 0.5) * cell + origin_xy[0]
+    gy = y0 + (np.arange(ny) + 0.5) * cell + origin_xy[1]
+    shapely.prepare(zone)
+    grid = shapely.contains_xy(zone, *np.meshgrid(gx, gy))  # (ny, nx)
+    ix = np.floor((xy[:, 0] - x0) / cell).astype(np.int64)
+    iy = np.floor((xy[:, 1] - y0) / cell).astype(np.int64)
+    inside = (ix >= 0) & (ix < nx) & (iy >= 0) & (iy < ny)
+    out = np.zeros(len(xy), dtype=bool)
+    out[inside] = grid[iy[inside], ix[inside]]
+    return out
+
+
+def crop_to_footprint(cloud, footprint: Footprint, *, buffer_m: float = 1.5):
+    """Cut a structure out of a larger site cloud: its points within ``buffer_m`` of the
+    footprint (and inside a Polygon). Raises FootprintError if none are there."""
+    keep = crop_mask(cloud.xyz[:, :2].astype(np.float64), footprint, buffer_m=buffer_m,
+                     origin_xy=cloud.origin[:2])
+    if not keep.any():
+        raise FootprintError(outside_message(cloud, footprint))
+    return cloud.subset(keep)
+
+
+def outside_message(cloud, footprint: Footprint) -> str:
+    lo = cloud.xyz[:, :2].min(axis=0) + cloud.origin[:2] if len(cloud) else np.zeros(2)
+    hi = cloud.xyz[:, :2].max(axis=0) + cloud.origin[:2] if len(cloud) else np.zeros(2)
+    flo, fhi = footprint.coords.min(axis=0), footprint.coords.max(axis=0)
+    return (f"the footprint lies outside the cloud: the cloud spans x {lo[0]:.2f}..{hi[0]:.2f}, "
+            f"y {lo[1]:.2f}..{hi[1]:.2f} but the footprint spans x {flo[0]:.2f}..{fhi[0]:.2f}, "
+            f"y {flo[1]:.2f}..{fhi[1]:.2f}; check that both use the same CRS")

@@ -1,0 +1,414 @@
+"""MCOP projection: a structure's points -> a 5-channel MCOP image (DESIGN.md §1).
+
+Pure geometry: arrays and small dataclasses in, an :class:`McopImage` out; no files.
+``project_cloud`` validates its input, builds the base curve, a ground-plane lookup of the
+nearest curve segment, estimates what the footprint leaves open (ground, face offsets,
+guide), then runs one Numba pass over the points (:mod:`pirqa.mcop._kernels`).
+``project_reference`` is the slow, obvious NumPy version the tests compare against.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+from scipy.spatial import cKDTree
+
+from pirqa.cloud import PointCloud
+from pirqa.errors import FootprintError, PirqaInputError
+from pirqa.mcop import _kernels
+from pirqa.mcop.camera import TurnShape, rotation_channel, turn_rows_for_heights, turn_shape
+from pirqa.mcop.footprint import BaseCurve, Footprint, base_curve, outside_message
+from pirqa.mcop.image import McopImage, PathLayout
+
+STANDARD_HEIGHTS = (256, 384)
+_REACH = 3.0  # metres from the base curve that the lookup grid covers
+_ESTIMATE_POINTS = 1_000_000
+
+
+@dataclass(frozen=True)
+class Lookup:
+    """Ground-plane raster: the nearest base-curve segment of each cell (-1: out of reach)."""
+
+    grid: np.ndarray
+    x0: float
+    y0: float
+    cell: float
+    vertices: np.ndarray
+    cum: np.ndarray
+    closed: bool
+
+
+def build_lookup(curve: BaseCurve, *, reach: float = _REACH, max_cells: int = 40_000_000
+                 ) -> Lookup:
+    vertices = curve.vertices
+    cum = np.arange(len(vertices), dtype=np.float64) * curve.spacing
+    lo = vertices.min(axis=0) - reach
+    hi = vertices.max(axis=0) + reach
+    cell = curve.spacing
+    while math.prod(np.ceil((hi - lo) / cell)) > max_cells:
+        cell *= 1.5
+    nx, ny = (int(v) for v in np.ceil((hi - lo) / cell))
+    mids = 0.5 * (vertices[1:] + vertices[:-1])
+    tree = cKDTree(mids)
+    grid = np.full((ny, nx), -1, dtype=np.int64)
+    xs = lo[0] + (np.arange(nx) + 0.5) * cell
+    rows_per_chunk = max(1, 2_000_000 // nx)
+    for r0 in range(0, ny, rows_per_chunk):
+        ys = lo[1] + (np.arange(r0, min(ny, r0 + rows_per_chunk)) + 0.5) * cell
+        gx, gy = np.meshgrid(xs, ys)
+        dist, idx = tree.query(np.stack([gx.ravel(), gy.ravel()], axis=1),
+                               distance_upper_bound=reach + 2 * cell, workers=-1)
+        idx = np.where(np.isfinite(dist), idx, -1)
+        grid[r0:r0 + len(ys)] = idx.reshape(len(ys), nx)
+    return Lookup(grid=grid, x0=float(lo[0]), y0=float(lo[1]), cell=float(cell),
+                  vertices=vertices, cum=cum, closed=curve.closed)
+
+
+def curve_coordinates(xyz: np.ndarray, lookup: Lookup) -> tuple[np.ndarray, np.ndarray]:
+    """Arc length ``s`` (-1 out of reach) and signed offset ``u`` of each point, (N,) each."""
+    return _kernels.curve_coords(np.ascontiguousarray(xyz, dtype=np.float32), lookup.grid,
+                                 lookup.x0, lookup.y0, lookup.cell, lookup.vertices, lookup.cum,
+                                 lookup.closed)
+
+
+# --------------------------------------------------------------------------- estimation
+
+
+def _fill_columns(values: np.ndarray, closed: bool) -> np.ndarray:
+    """Fill NaN columns by linear interpolation (periodic for a ring)."""
+    ok = np.isfinite(values)
+    if ok.all() or not ok.any():
+        return np.where(ok, values, 0.0) if not ok.any() else values
+    idx = np.arange(len(values))
+    if closed:
+        return np.interp(idx, idx[ok], values[ok], period=len(values))
+    return np.interp(idx, idx[ok], values[ok])
+
+
+def _smooth(values: np.ndarray, window: int, closed: bool, kind: str) -> np.ndarray:
+    window = max(1, int(window) | 1)
+    mode = "wrap" if closed else "nearest"
+    if kind == "median":
+        return ndimage.median_filter(values, size=window, mode=mode)
+    if kind == "max":
+        return ndimage.maximum_filter1d(values, size=window, mode=mode)
+    return ndimage.uniform_filter1d(values, size=window, mode=mode)
+
+
+def estimate_ground(col: np.ndarray, u: np.ndarray, z: np.ndarray, width: int, *,
+                    spacing: float, closed: bool) -> np.ndarray:
+    """Per-column ground height: the lowest points near the curve, median-smoothed over 1 m."""
+    near = np.abs(u) < 1.5
+    low = np.full(width, np.inf)
+    np.minimum.at(low, col[near], z[near])
+    low[~np.isfinite(low)] = np.nan
+    low = _fill_columns(low, closed)
+    return _smooth(low, round(1.0 / spacing), closed, "median")
+
+
+def estimate_face_offsets(u: np.ndarray, v: np.ndarray) -> tuple[float, float]:
+    """Distances from the base curve to the near (left) and far face: high quantiles of the
+    points' offsets on each side, above the ground band."""
+    body = (v > 0.15) & (np.abs(u) < 1.5)
+    left, right = u[body & (u > 0)], -u[body & (u < 0)]
+    a = float(np.quantile(left, 0.995)) if len(left) > 20 else 0.05
+    b = float(np.quantile(right, 0.995)) if len(right) > 20 else 0.05
+    return float(np.clip(a, 0.02, 1.5)), float(np.clip(b, 0.02, 1.5))
+
+
+def estimate_guide(col: np.ndarray, u: np.ndarray, v: np.ndarray, width: int, *,
+                   spacing: float, closed: bool, face: float) -> np.ndarray:
+    """Expected height per column from the highest observed points along the footprint:
+    the per-column maximum, spread over 1.5 m either side (eroded stretches take their
+    neighbours' height) and averaged over 1 m."""
+    body = (np.abs(u) <= face + 0.1) & (v > 0)
+    top = np.full(width, -np.inf)
+    np.maximum.at(top, col[body], v[body])
+    top[~np.isfinite(top)] = np.nan
+    top = _fill_columns(top, closed)
+    top = _smooth(top, round(3.0 / spacing), closed, "max")
+    top = _smooth(top, round(1.0 / spacing), closed, "mean")
+    return np.maximum(top, 0.3)
+
+
+def guide_heights(guide, footprint: Footprint, curve: BaseCurve) -> np.ndarray | None:
+    """Per-column heights from a user guide: one number or heights at equally spaced
+    positions along the footprint, first vertex to last. None if there is no guide."""
+    if guide is None:
+        if footprint.expected_height_m is None:
+            return None
+        guide = footprint.expected_height_m
+    values = np.atleast_1d(np.asarray(guide, dtype=np.float64))
+    if values.ndim != 1 or not len(values) or not np.all(np.isfinite(values)) \
+            or np.any(values <= 0):
+        raise PirqaInputError("the guide must be one positive height or a list of positive "
+                              "heights along the footprint", source="guide")
+    if len(values) == 1:
+        return np.full(curve.width, values[0])
+    s = (np.arange(curve.width) + 0.5) * curve.spacing
+    if curve.closed:
+        frac = s / curve.length
+        if curve.reversed:
+            frac = 1.0 - frac
+        return np.interp(frac, np.linspace(0, 1, len(values) + 1), np.append(values, values[0]))
+    inner = curve.length - 2 * curve.extension
+    frac = np.clip((s - curve.extension) / max(inner, 1e-9), 0, 1)
+    return np.interp(frac, np.linspace(0, 1, len(values)), values)
+
+
+# --------------------------------------------------------------------------- projection
+
+
+@dataclass(frozen=True)
+class Camera:
+    """Everything the kernel needs besides the points (image columns: path a, then b)."""
+
+    lookup: Lookup
+    curve: BaseCurve
+    ground: np.ndarray  # (W_base,) local z
+    guide: np.ndarray  # (2 W_base,)
+    turn_rows: np.ndarray  # (2 W_base,) int
+    start_u: np.ndarray  # (2 W_base,)
+    shape: TurnShape
+    pixel_size: float
+    height_px: int
+    faces: tuple[float, float]
+
+
+def plan_camera(cloud: PointCloud, footprint: Footprint, *, pixel_size: float = 0.02,
+                height_px: int | None = None, guide=None, camera_distance: float = 0.25,
+                corner_radius: float = 0.5) -> Camera:
+    """Build the base curve and lookup, estimate ground, faces and guide, size the image."""
+    if not (0.002 <= pixel_size <= 0.5):
+        raise PirqaInputError(f"pixel size must be between 0.002 and 0.5 m, got {pixel_size}",
+                              source="--pixel-size")
+    if height_px is not None and not (32 <= int(height_px) <= 4096):
+        raise PirqaInputError(f"image height must be 32..4096 pixels, got {height_px}",
+                              source="--height-px")
+    curve = base_curve(footprint, cloud.origin[:2], pixel_size=pixel_size,
+                       corner_radius=corner_radius)
+    lookup = build_lookup(curve)
+    stride = max(1, len(cloud) // _ESTIMATE_POINTS)
+    sample = cloud.xyz[::stride]
+    s, u = curve_coordinates(sample, lookup)
+    near = s >= 0
+    if near.sum() < 10:
+        raise FootprintError(outside_message(cloud, footprint))
+    s, u, z = s[near], u[near].astype(np.float64), sample[near, 2].astype(np.float64)
+    col = np.minimum((s / curve.spacing).astype(np.int64), curve.width - 1)
+    if footprint.ground_z is not None:
+        ground = np.full(curve.width, footprint.ground_z - cloud.origin[2])
+    else:
+        ground = estimate_ground(col, u, z, curve.width, spacing=curve.spacing,
+                                 closed=curve.closed)
+    v = z - ground[col]
+    faces = estimate_face_offsets(u, v)
+    heights = guide_heights(guide, footprint, curve)
+    if heights is None:
+        heights = estimate_guide(col, u, v, curve.width, spacing=curve.spacing,
+                                 closed=curve.closed, face=max(faces))
+    shape = turn_shape(pixel_size=pixel_size, camera_distance=camera_distance,
+                       top_width=faces[0] + faces[1])
+    guide2 = np.concatenate([heights, heights[::-1]])
+    if height_px is None:
+        need = int(np.ceil(guide2.max() / pixel_size)) + shape.turn_rows + 2
+        height_px = next((h for h in STANDARD_HEIGHTS if need <= h), STANDARD_HEIGHTS[-1])
+    height_px = int(height_px)
+    rows = turn_rows_for_heights(guide2, pixel_size=pixel_size, height_px=height_px,
+                                 shape=shape)
+    start_u = np.concatenate([np.full(curve.width, faces[0] + shape.radius),
+                              np.full(curve.width, faces[1] + shape.radius)])
+    return Camera(lookup=lookup, curve=curve, ground=ground, guide=guide2, turn_rows=rows,
+                  start_u=start_u, shape=shape, pixel_size=pixel_size, height_px=height_px,
+                  faces=faces)
+
+
+def _check_cloud(cloud: PointCloud) -> None:
+    if len(cloud) == 0:
+        raise PirqaInputError("the cloud has no points", source="cloud")
+    bad = ~np.isfinite(cloud.xyz).all(axis=1)
+    if bad.any():
+        raise PirqaInputError(f"{int(bad.sum())} points have NaN or infinite coordinates; "
+                              "remove them before projecting", source="cloud")
+
+
+def project_cloud(cloud: PointCloud, footprint: Footprint, *, pixel_size: float = 0.02,
+                  height_px: int | None = None, guide=None, camera_distance: float = 0.25,
+                  corner_radius: float = 0.5, reference: bool = False) -> McopImage:
+    """Project a structure's points into an MCOP image.
+
+    Parameters
+    ----------
+    cloud : PointCloud
+        The structure's points (crop a site first with ``crop_to_footprint``).
+    footprint : Footprint
+    pixel_size : float
+        Column spacing and turtle step, metres (default 2 cm).
+    height_px : int, optional
+        Image height; by default 256 or 384, whichever holds the guide and the turn.
+    guide : float or sequence of float, optional
+        Expected height above ground: one number or heights along the footprint. Defaults to
+        the footprint's ``expected_height_m``, else estimated from the highest points.
+    camera_distance : float
+        Distance of the slit camera from the faces, metres.
+    reference : bool
+        Use the slow NumPy reference instead of the kernel (for tests).
+
+    Returns
+    -------
+    McopImage
+        Height ``height_px``, width twice the base curve's columns (path a, then path b).
+    """
+    _check_cloud(cloud)
+    cam = plan_camera(cloud, footprint, pixel_size=pixel_size, height_px=height_px,
+                      guide=guide, camera_distance=camera_distance, corner_radius=corner_radius)
+    run = project_reference if reference else project_kernel
+    depth, index = run(cloud.xyz, cam)
+    return assemble(cloud, footprint, cam, depth, index)
+
+
+def project_kernel(xyz: np.ndarray, cam: Camera) -> tuple[np.ndarray, np.ndarray]:
+    lk, sh = cam.lookup, cam.shape
+    return _kernels.project_points(
+        np.ascontiguousarray(xyz, dtype=np.float32), lk.grid, lk.x0, lk.y0, lk.cell,
+        lk.vertices, lk.cum, lk.closed, cam.curve.spacing, cam.curve.width,
+        np.ascontiguousarray(cam.ground, dtype=np.float64), cam.turn_rows,
+        np.ascontiguousarray(cam.start_u, dtype=np.float64), cam.pixel_size, sh.radius,
+        sh.arc_rows, sh.top_rows, sh.step, cam.height_px)
+
+
+def assemble(cloud: PointCloud, footprint: Footprint, cam: Camera, depth: np.ndarray,
+             index: np.ndarray) -> McopImage:
+    """Turn the kernel's depth and index buffers into an :class:`McopImage`."""
+    height, width2 = depth.shape
+    mask = index >= 0
+    channels = np.zeros((5, height, width2), dtype=np.float32)
+    picked = index[mask]
+    if cloud.colors is not None:
+        channels[0:3][:, mask] = cloud.colors[picked].T
+    else:
+        channels[0:3][:, mask] = 0.5
+    channels[3] = depth
+    channels[4] = rotation_channel(cam.turn_rows, height_px=height, shape=cam.shape)
+    shadow = None
+    if "shadow" in cloud.extra:
+        shadow = np.zeros((height, width2), dtype=bool)
+        shadow[mask] = np.asarray(cloud.extra["shadow"]).astype(bool)[picked]
+    w = cam.curve.width
+    centers = np.concatenate([cam.curve.centers, cam.curve.centers[::-1]])
+    normals = np.concatenate([cam.curve.normals, -cam.curve.normals[::-1]])
+    ground = np.concatenate([cam.ground, cam.ground[::-1]])
+    names = ("outer", "inner") if cam.curve.closed else ("left", "right")
+    paths = (PathLayout(names[0], 0, w, cam.curve.closed),
+             PathLayout(names[1], w, w, cam.curve.closed))
+    return McopImage(
+        channels=channels, mask=mask, pixel_size=cam.pixel_size,
+        column_spacing=cam.curve.spacing, centers=centers, normals=normals,
+        ground=ground.astype(np.float64), guide=cam.guide.astype(np.float64),
+        start_u=cam.start_u.astype(np.float64), turn=cam.shape, paths=paths,
+        origin=cloud.origin.copy(), crs=cloud.crs, footprint=footprint.geojson, shadow=shadow,
+        meta={"points_in": int(len(cloud)), "pixels_observed": int(mask.sum()),
+              "face_offsets_m": list(cam.faces)},
+    )
+
+
+# --------------------------------------------------------------------------- reference
+
+
+def _row_depth_reference(u, v, j0, start_u, p, shape: TurnShape):
+    """Vectorised twin of ``_kernels._row_depth``: (row, depth) per point, row -1 if none."""
+    k, top, radius, step = shape.arc_rows, shape.top_rows, shape.radius, shape.step
+    vc = p * (j0 + 0.5)
+    c1 = start_u - radius
+    c2 = c1 - top * p
+    row = np.full(len(u), -1, dtype=np.int64)
+    depth = np.zeros(len(u))
+    below = v < vc
+    near_side = below & (u >= 0.5 * (c1 + c2))
+    up = near_side & (v >= 0)
+    row[up] = (v[up] / p).astype(np.int64)
+    depth[up] = (start_u - u)[up]
+    down = below & ~near_side
+    m = np.floor((vc - v) / p + 0.5).astype(np.int64)
+    row[down] = (j0 + 2 * k + top + m)[down]
+    depth[down] = (u - (c2 - radius))[down]
+    above = ~below
+    arc1 = above & (u >= c1)
+    ang = np.arctan2(v - vc, u - c1)
+    row[arc1] = (j0 + np.floor(ang / step + 0.5).astype(np.int64))[arc1]
+    depth[arc1] = (radius - np.hypot(u - c1, v - vc))[arc1]
+    across = above & ~arc1 & (u > c2)
+    t = np.floor((c1 - u) / p + 0.5).astype(np.int64)
+    row[across] = (j0 + k + t)[across]
+    depth[across] = (vc + radius - v)[across]
+    arc2 = above & ~arc1 & ~across
+    ang = np.arctan2(c2 - u, v - vc)
+    row[arc2] = (j0 + k + top + np.floor(ang / step + 0.5).astype(np.int64))[arc2]
+    depth[arc2] = (radius - np.hypot(c2 - u, v - vc))[arc2]
+    return row, depth
+
+
+def project_reference(xyz: np.ndarray, cam: Camera) -> tuple[np.ndarray, np.ndarray]:
+    """Slow, obvious projection: brute-force nearest segment, vectorised rows, sort z-buffer."""
+    xyz = np.asarray(xyz, dtype=np.float32).astype(np.float64)
+    verts = cam.lookup.vertices
+    a, b = verts[:-1], verts[1:]
+    seg = b - a
+    l2 = np.maximum((seg ** 2).sum(axis=1), 1e-300)
+    n = len(xyz)
+    s = np.full(n, -1.0)
+    u = np.zeros(n)
+    for lo in range(0, n, 2000):
+        q = xyz[lo:lo + 2000, None, :2] - a[None]
+        t = np.clip((q * seg[None]).sum(-1) / l2[None], 0, 1)
+        d = q - t[..., None] * seg[None]
+        d2 = (d ** 2).sum(-1)
+        k = d2.argmin(axis=1)
+        rows = np.arange(len(k))
+        dist = np.sqrt(d2[rows, k])
+        cross = seg[k, 0] * q[rows, k, 1] - seg[k, 1] * q[rows, k, 0]
+        s[lo:lo + 2000] = cam.lookup.cum[k] + t[rows, k] * np.sqrt(l2[k])
+        u[lo:lo + 2000] = np.where(cross < 0, -dist, dist)
+    # the kernel only sees points inside its lookup grid's reach
+    lk = cam.lookup
+    cx = np.floor((xyz[:, 0] - lk.x0) / lk.cell).astype(np.int64)
+    cy = np.floor((xyz[:, 1] - lk.y0) / lk.cell).astype(np.int64)
+    ny, nx = lk.grid.shape
+    inside = (cx >= 0) & (cy >= 0) & (cx < nx) & (cy < ny)
+    inside[inside] = lk.grid[cy[inside], cx[inside]] >= 0
+    w = cam.curve.width
+    c = np.minimum((s / cam.curve.spacing).astype(np.int64), w - 1)
+    v = xyz[:, 2] - cam.ground[c]
+    depth = np.full((cam.height_px, 2 * w), np.inf, dtype=np.float32)
+    index = np.full((cam.height_px, 2 * w), -1, dtype=np.int64)
+    pix, dep, idx = [], [], []
+    for side in (0, 1):
+        col = c if side == 0 else 2 * w - 1 - c
+        us = u if side == 0 else -u
+        row, d = _row_depth_reference(us, v, cam.turn_rows[col], cam.start_u[col],
+                                      cam.pixel_size, cam.shape)
+        ok = inside & (row >= 0) & (row < cam.height_px) & (d > 0)
+        pix.append(row[ok] * 2 * w + col[ok])
+        dep.append(d[ok].astype(np.float32))
+        idx.append(np.nonzero(ok)[0])
+    pix, dep, idx = np.concatenate(pix), np.concatenate(dep), np.concatenate(idx)
+    order = np.lexsort((idx, dep, pix))
+    pix, dep, idx = pix[order], dep[order], idx[order]
+    first = np.ones(len(pix), dtype=bool)
+    first[1:] = pix[1:] != pix[:-1]
+    depth.ravel()[pix[first]] = dep[first]
+    index.ravel()[pix[first]] = idx[first]
+    return depth, index
+
+
+def heights_from_sequence(values: Sequence[float] | float | None):
+    """Parse a CLI guide: None, one number, or comma-separated heights."""
+    if values is None:
+        return None
+    if isinstance(values, int | float):
+        return float(values)
+    return [float(x) for x in values]
