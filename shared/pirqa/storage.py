@@ -1,0 +1,696 @@
+"""The object store: one interface, an S3 backend (MinIO SDK) and a local-folder backend.
+
+Large things (clouds, MCOP files, checkpoints, outputs) live here; the database and the broker
+only carry their keys. Keys are built by the server (:func:`upload_key`, :func:`artifact_key`)
+under the owning team's prefix, never from client paths.
+
+Nothing here reads a whole object into memory: transfers go in chunks of at most
+:data:`CHUNK` bytes, except that :class:`S3Store` holds one multipart *part* at a time (the MinIO
+SDK sends a part from memory), which the upload's part size bounds.
+
+Presigned URLs: the S3 backend signs with the S3 server's own scheme. The local backend signs
+with an HMAC over (method, key, expiry[, upload id, part]) and returns a path on the API,
+``/v1/blobs/<key>?...``, that the API serves after :meth:`LocalStore.verify` checks it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import hmac
+import io
+import json
+import mimetypes
+import os
+import re
+import shutil
+import tempfile
+import time
+import unicodedata
+import uuid
+from abc import ABC, abstractmethod
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from datetime import UTC, datetime, timedelta
+from pathlib import Path
+from typing import IO, Any, BinaryIO
+from urllib.parse import quote, urlencode
+
+from pirqa.errors import PirqaError, PirqaInputError
+
+CHUNK = 1024 * 1024
+DEFAULT_TYPE = "application/octet-stream"
+BLOB_ROUTE = "/v1/blobs/"
+
+
+class ObjectNotFoundError(PirqaError, FileNotFoundError):
+    """No object under that key (or no multipart upload with that id)."""
+
+
+@dataclass(frozen=True)
+class ObjectInfo:
+    key: str
+    size: int
+    etag: str
+    content_type: str = DEFAULT_TYPE
+    last_modified: datetime | None = None
+
+
+@dataclass(frozen=True)
+class PartInfo:
+    n: int
+    etag: str
+    size: int
+
+
+# ---------------------------------------------------------------------------------------- keys
+
+_SAFE = re.compile(r"[^A-Za-z0-9._-]+")
+
+
+def safe_filename(name: str, *, default: str = "file") -> str:
+    """Reduce a client-given file name to ``[A-Za-z0-9._-]``, without folders or leading dots."""
+    base = re.split(r"[\\/]", name or "")[-1]
+    base = unicodedata.normalize("NFKD", base).encode("ascii", "ignore").decode()
+    base = _SAFE.sub("_", base).strip("._-")[:200]
+    return base or default
+
+
+def upload_key(team_id: str, upload_id: str, filename: str) -> str:
+    """Key of an uploaded file."""
+    return f"teams/{team_id}/uploads/{upload_id}/{safe_filename(filename)}"
+
+
+def artifact_key(team_id: str, job_id: str, name: str) -> str:
+    """Key of a job's artifact (re-runs of the job write the same key)."""
+    return f"teams/{team_id}/jobs/{job_id}/{safe_filename(name)}"
+
+
+def team_prefix(team_id: str) -> str:
+    return f"teams/{team_id}/"
+
+
+def check_key(key: str) -> str:
+    """Return ``key`` if it is a clean relative object key, else raise PirqaInputError."""
+    parts = key.split("/")
+    if (not key or key.startswith("/") or "\\" in key or "\x00" in key
+            or any(p in ("", ".", "..") for p in parts)):
+        raise PirqaInputError(f"{key!r} is not a valid object key", source="key")
+    return key
+
+
+def sha256_file(path: str | os.PathLike[str]) -> str:
+    """Hex sha256 of a file, read in chunks."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(CHUNK), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _copy(src: IO[bytes], dst: IO[bytes], length: int | None, *hashes: Any) -> int:
+    """Copy ``length`` bytes (or all) from src to dst in chunks, updating ``hashes``."""
+    done = 0
+    while length is None or done < length:
+        want = CHUNK if length is None else min(CHUNK, length - done)
+        chunk = src.read(want)
+        if not chunk:
+            break
+        dst.write(chunk)
+        for h in hashes:
+            h.update(chunk)
+        done += len(chunk)
+    if length is not None and done != length:
+        raise PirqaInputError(f"expected {length} bytes but the stream ended after {done}",
+                              source="stream")
+    return done
+
+
+# ----------------------------------------------------------------------------------- interface
+
+
+class ObjectStore(ABC):
+    """Where large objects live. Keys are relative paths like ``teams/<id>/jobs/<id>/x.npz``."""
+
+    @abstractmethod
+    def put_stream(self, key: str, stream: IO[bytes], length: int, *,
+                   content_type: str = DEFAULT_TYPE) -> ObjectInfo:
+        """Store ``length`` bytes read from ``stream`` under ``key``."""
+
+    def put_file(self, key: str, path: str | os.PathLike[str], *,
+                 content_type: str | None = None) -> ObjectInfo:
+        """Store a local file under ``key``."""
+        ctype = content_type or mimetypes.guess_type(str(path))[0] or DEFAULT_TYPE
+        with open(path, "rb") as f:
+            return self.put_stream(key, f, os.fstat(f.fileno()).st_size, content_type=ctype)
+
+    def put_bytes(self, key: str, data: bytes, *, content_type: str = DEFAULT_TYPE) -> ObjectInfo:
+        """Store a small object from memory."""
+        return self.put_stream(key, io.BytesIO(data), len(data), content_type=content_type)
+
+    @abstractmethod
+    def open_stream(self, key: str) -> contextlib.AbstractContextManager[IO[bytes]]:
+        """Open the object for reading: ``with store.open_stream(key) as f: f.read(n)``."""
+
+    def get_file(self, key: str, path: str | os.PathLike[str]) -> ObjectInfo:
+        """Download the object to ``path`` (written atomically)."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".part-")
+        try:
+            with os.fdopen(fd, "wb") as out, self.open_stream(key) as src:
+                _copy(src, out, None)
+            os.replace(tmp, path)
+        except BaseException:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(tmp)
+            raise
+        return self.stat(key)
+
+    def get_bytes(self, key: str) -> bytes:
+        """Read a small object into memory."""
+        with self.open_stream(key) as f:
+            return f.read()
+
+    def sha256(self, key: str) -> str:
+        """Hex sha256 of the stored object, streamed."""
+        h = hashlib.sha256()
+        with self.open_stream(key) as f:
+            for chunk in iter(lambda: f.read(CHUNK), b""):
+                h.update(chunk)
+        return h.hexdigest()
+
+    @abstractmethod
+    def stat(self, key: str) -> ObjectInfo:
+        """Size, etag and content type; raises :class:`ObjectNotFoundError`."""
+
+    def exists(self, key: str) -> bool:
+        try:
+            self.stat(key)
+        except ObjectNotFoundError:
+            return False
+        return True
+
+    @abstractmethod
+    def delete(self, key: str) -> None:
+        """Delete the object; deleting a missing object is not an error."""
+
+    @abstractmethod
+    def list(self, prefix: str = "") -> list[ObjectInfo]:
+        """Every object whose key starts with ``prefix``, sorted by key."""
+
+    def delete_prefix(self, prefix: str) -> int:
+        """Delete every object under ``prefix``; return how many."""
+        if not prefix:
+            raise PirqaInputError("refusing to delete every object: give a prefix",
+                                  source="prefix")
+        infos = self.list(prefix)
+        for info in infos:
+            self.delete(info.key)
+        return len(infos)
+
+    # multipart
+    @abstractmethod
+    def create_multipart(self, key: str, *, content_type: str = DEFAULT_TYPE) -> str:
+        """Start a multipart upload to ``key``; return its upload id."""
+
+    @abstractmethod
+    def upload_part(self, key: str, upload_id: str, n: int, stream: IO[bytes],
+                    length: int) -> PartInfo:
+        """Store part ``n`` (from 1); sending a part again replaces it."""
+
+    @abstractmethod
+    def list_parts(self, key: str, upload_id: str) -> list[PartInfo]:
+        """The parts received so far, by number."""
+
+    @abstractmethod
+    def complete_multipart(self, key: str, upload_id: str,
+                           parts: Iterable[PartInfo] | None = None) -> ObjectInfo:
+        """Join the parts (all received ones by default) into the object."""
+
+    @abstractmethod
+    def abort_multipart(self, key: str, upload_id: str) -> None:
+        """Drop the multipart upload and its parts; aborting twice is not an error."""
+
+    # presigned URLs
+    @abstractmethod
+    def presign_get(self, key: str, ttl_s: int, *, filename: str | None = None) -> str:
+        """A URL that downloads the object for ``ttl_s`` seconds."""
+
+    @abstractmethod
+    def presign_put(self, key: str, ttl_s: int) -> str:
+        """A URL that accepts one PUT of the whole object for ``ttl_s`` seconds."""
+
+    @abstractmethod
+    def presign_upload_part(self, key: str, upload_id: str, n: int, ttl_s: int) -> str:
+        """A URL that accepts a PUT of part ``n`` of the multipart upload."""
+
+    @abstractmethod
+    def check(self) -> None:
+        """Raise if the store cannot be reached (for health checks)."""
+
+
+# ------------------------------------------------------------------------------- local folder
+
+
+class LocalStore(ObjectStore):
+    """Objects as files under ``root`` (the embedded default).
+
+    Layout: ``data/<key>`` the objects, ``meta/<key>.json`` their content types,
+    ``multipart/<upload id>/<n>`` parts in flight, ``tmp/`` files being written.
+    Writes go to ``tmp/`` first and are renamed into place, so readers never see half an object.
+    """
+
+    def __init__(self, root: str | os.PathLike[str], *, secret_key: str | bytes,
+                 base_url: str = "") -> None:
+        self.root = Path(root).resolve()
+        self._secret = secret_key.encode() if isinstance(secret_key, str) else secret_key
+        if not self._secret:
+            raise PirqaInputError("the local store needs a secret key to sign URLs",
+                                  source="secret_key")
+        self.base_url = base_url.rstrip("/")
+        for sub in ("data", "meta", "multipart", "tmp"):
+            (self.root / sub).mkdir(parents=True, exist_ok=True)
+
+    def _path(self, key: str) -> Path:
+        return self.root / "data" / check_key(key)
+
+    def _meta(self, key: str) -> Path:
+        return self.root / "meta" / (check_key(key) + ".json")
+
+    def _mp_dir(self, upload_id: str) -> Path:
+        if not re.fullmatch(r"[0-9a-f]{32}", upload_id or ""):
+            raise ObjectNotFoundError(f"no multipart upload {upload_id!r}")
+        return self.root / "multipart" / upload_id
+
+    def _write(self, dest: Path, stream: IO[bytes], length: int | None) -> tuple[int, str]:
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=self.root / "tmp")
+        md5 = hashlib.md5(usedforsecurity=False)
+        try:
+            with os.fdopen(fd, "wb") as out:
+                size = _copy(stream, out, length, md5)
+            os.replace(tmp, dest)
+        except BaseException:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(tmp)
+            raise
+        return size, md5.hexdigest()
+
+    def put_stream(self, key: str, stream: IO[bytes], length: int, *,
+                   content_type: str = DEFAULT_TYPE) -> ObjectInfo:
+        size, etag = self._write(self._path(key), stream, length)
+        self._write_meta(key, content_type, etag)
+        return self.stat(key)
+
+    def _write_meta(self, key: str, content_type: str, etag: str) -> None:
+        meta = json.dumps({"content_type": content_type, "etag": etag}).encode()
+        self._write(self._meta(key), io.BytesIO(meta), len(meta))
+
+    @contextlib.contextmanager
+    def open_stream(self, key: str) -> Iterator[IO[bytes]]:
+        try:
+            f = open(self._path(key), "rb")  # closed by the with below
+        except (FileNotFoundError, IsADirectoryError, NotADirectoryError):
+            raise ObjectNotFoundError(f"no object {key!r}") from None
+        with f:
+            yield f
+
+    def stat(self, key: str) -> ObjectInfo:
+        path = self._path(key)
+        try:
+            st = path.stat()
+        except (FileNotFoundError, NotADirectoryError):
+            raise ObjectNotFoundError(f"no object {key!r}") from None
+        if not path.is_file():
+            raise ObjectNotFoundError(f"no object {key!r}")
+        try:
+            meta = json.loads(self._meta(key).read_text())
+        except (FileNotFoundError, ValueError):
+            meta = {}
+        return ObjectInfo(key=key, size=st.st_size, etag=meta.get("etag", ""),
+                          content_type=meta.get("content_type") or DEFAULT_TYPE,
+                          last_modified=datetime.fromtimestamp(st.st_mtime, UTC))
+
+    def delete(self, key: str) -> None:
+        for p in (self._path(key), self._meta(key)):
+            with contextlib.suppress(FileNotFoundError):
+                p.unlink()
+
+    def list(self, prefix: str = "") -> list[ObjectInfo]:
+        data = self.root / "data"
+        out = []
+        for dirpath, _dirs, files in os.walk(data):
+            for name in files:
+                key = Path(dirpath, name).relative_to(data).as_posix()
+                if key.startswith(prefix):
+                    out.append(self.stat(key))
+        return sorted(out, key=lambda i: i.key)
+
+    def create_multipart(self, key: str, *, content_type: str = DEFAULT_TYPE) -> str:
+        upload_id = uuid.uuid4().hex
+        d = self._mp_dir(upload_id)
+        d.mkdir(parents=True)
+        (d / "upload.json").write_text(json.dumps({"key": check_key(key),
+                                                   "content_type": content_type}))
+        return upload_id
+
+    def _mp_info(self, key: str, upload_id: str) -> dict[str, str]:
+        d = self._mp_dir(upload_id)
+        try:
+            info = json.loads((d / "upload.json").read_text())
+        except FileNotFoundError:
+            raise ObjectNotFoundError(f"no multipart upload {upload_id!r}") from None
+        if info["key"] != key:
+            raise ObjectNotFoundError(f"multipart upload {upload_id!r} is not for {key!r}")
+        return info
+
+    def upload_part(self, key: str, upload_id: str, n: int, stream: IO[bytes],
+                    length: int) -> PartInfo:
+        self._mp_info(key, upload_id)
+        if not 1 <= n <= 10000:
+            raise PirqaInputError(f"part number must be between 1 and 10000, got {n}",
+                                  source="n")
+        size, etag = self._write(self._mp_dir(upload_id) / f"{n:05d}", stream, length)
+        return PartInfo(n=n, etag=etag, size=size)
+
+    def list_parts(self, key: str, upload_id: str) -> list[PartInfo]:
+        self._mp_info(key, upload_id)
+        parts = []
+        for p in sorted(self._mp_dir(upload_id).glob("[0-9]" * 5)):
+            md5 = hashlib.md5(usedforsecurity=False)
+            with open(p, "rb") as f:
+                for chunk in iter(lambda f=f: f.read(CHUNK), b""):
+                    md5.update(chunk)
+            parts.append(PartInfo(n=int(p.name), etag=md5.hexdigest(), size=p.stat().st_size))
+        return parts
+
+    def complete_multipart(self, key: str, upload_id: str,
+                           parts: Iterable[PartInfo] | None = None) -> ObjectInfo:
+        info = self._mp_info(key, upload_id)
+        d = self._mp_dir(upload_id)
+        numbers = ([p.n for p in parts] if parts is not None
+                   else [int(p.name) for p in sorted(d.glob("[0-9]" * 5))])
+        if not numbers:
+            raise PirqaInputError("a multipart upload needs at least one part", source="parts")
+        streams = _ConcatReader([d / f"{n:05d}" for n in numbers])
+        with streams:
+            _size, etag = self._write(self._path(key), streams, None)
+        self._write_meta(key, info["content_type"], f"{etag}-{len(numbers)}")
+        shutil.rmtree(d, ignore_errors=True)
+        return self.stat(key)
+
+    def abort_multipart(self, key: str, upload_id: str) -> None:
+        with contextlib.suppress(ObjectNotFoundError):
+            self._mp_info(key, upload_id)
+            shutil.rmtree(self._mp_dir(upload_id), ignore_errors=True)
+
+    # signed URLs served by the API
+    def _sign(self, method: str, key: str, expires: int, upload_id: str = "",
+              part: int = 0) -> str:
+        msg = f"{method}\n{key}\n{expires}\n{upload_id}\n{part}".encode()
+        return hmac.new(self._secret, msg, hashlib.sha256).hexdigest()
+
+    def _url(self, key: str, query: dict[str, Any]) -> str:
+        return f"{self.base_url}{BLOB_ROUTE}{quote(check_key(key))}?{urlencode(query)}"
+
+    def presign_get(self, key: str, ttl_s: int, *, filename: str | None = None) -> str:
+        expires = int(time.time()) + int(ttl_s)
+        return self._url(key, {"expires": expires, "sig": self._sign("GET", key, expires)})
+
+    def presign_put(self, key: str, ttl_s: int) -> str:
+        expires = int(time.time()) + int(ttl_s)
+        return self._url(key, {"expires": expires, "sig": self._sign("PUT", key, expires)})
+
+    def presign_upload_part(self, key: str, upload_id: str, n: int, ttl_s: int) -> str:
+        expires = int(time.time()) + int(ttl_s)
+        return self._url(key, {"upload_id": upload_id, "part": n, "expires": expires,
+                               "sig": self._sign("PUT", key, expires, upload_id, n)})
+
+    def verify(self, method: str, key: str, *, expires: int, sig: str, upload_id: str = "",
+               part: int = 0, now: float | None = None) -> bool:
+        """True if ``sig`` was made by this store for that request and has not expired."""
+        if (now if now is not None else time.time()) > expires:
+            return False
+        want = self._sign(method, key, expires, upload_id, part)
+        return hmac.compare_digest(want, sig or "")
+
+    def check(self) -> None:
+        for sub in ("data", "tmp"):
+            if not os.access(self.root / sub, os.W_OK):
+                raise OSError(f"the object folder {self.root / sub} is not writable")
+
+
+class _ConcatReader(io.RawIOBase):
+    """Read several files one after the other as one stream."""
+
+    def __init__(self, paths: list[Path]) -> None:
+        self._paths = list(paths)
+        self._f: BinaryIO | None = None
+
+    def readable(self) -> bool:
+        return True
+
+    def read(self, size: int = -1) -> bytes:
+        while True:
+            if self._f is None:
+                if not self._paths:
+                    return b""
+                p = self._paths.pop(0)
+                try:
+                    self._f = open(p, "rb")  # closed when exhausted
+                except FileNotFoundError:
+                    raise PirqaInputError(f"part {int(p.name)} was never uploaded",
+                                          source="parts") from None
+            chunk = self._f.read(size if size and size > 0 else CHUNK)
+            if chunk:
+                return chunk
+            self._f.close()
+            self._f = None
+
+    def close(self) -> None:
+        if self._f is not None:
+            self._f.close()
+        super().close()
+
+
+# ------------------------------------------------------------------------------------------ S3
+
+
+class S3Store(ObjectStore):
+    """Objects in one bucket of an S3 server (MinIO, SeaweedFS, AWS) via the MinIO SDK."""
+
+    def __init__(self, *, endpoint: str, access_key: str, secret_key: str, bucket: str,
+                 secure: bool = False, region: str | None = None,
+                 create_bucket: bool = True) -> None:
+        from minio import Minio
+
+        endpoint = re.sub(r"^https?://", "", endpoint).rstrip("/")
+        self.client = Minio(endpoint, access_key=access_key or None,
+                            secret_key=secret_key or None, secure=secure,
+                            region=region or None)
+        self.bucket = bucket
+        if create_bucket:
+            self.ensure_bucket()
+
+    def ensure_bucket(self) -> None:
+        from minio.error import S3Error
+
+        if not self.client.bucket_exists(self.bucket):
+            try:
+                self.client.make_bucket(self.bucket)
+            except S3Error as exc:  # created by another process meanwhile
+                if exc.code not in ("BucketAlreadyOwnedByYou", "BucketAlreadyExists"):
+                    raise
+
+    @staticmethod
+    def _not_found(exc: Exception, what: str) -> Exception:
+        from minio.error import S3Error
+
+        if isinstance(exc, S3Error) and exc.code in ("NoSuchKey", "NoSuchUpload",
+                                                     "NoSuchObject", "NotFound"):
+            return ObjectNotFoundError(f"no {what}")
+        return exc
+
+    def put_stream(self, key: str, stream: IO[bytes], length: int, *,
+                   content_type: str = DEFAULT_TYPE) -> ObjectInfo:
+        self.client.put_object(self.bucket, check_key(key), stream, length,
+                               content_type=content_type, part_size=16 * CHUNK)
+        return self.stat(key)
+
+    def put_file(self, key: str, path: str | os.PathLike[str], *,
+                 content_type: str | None = None) -> ObjectInfo:
+        ctype = content_type or mimetypes.guess_type(str(path))[0] or DEFAULT_TYPE
+        self.client.fput_object(self.bucket, check_key(key), str(path), content_type=ctype,
+                                part_size=16 * CHUNK)
+        return self.stat(key)
+
+    @contextlib.contextmanager
+    def open_stream(self, key: str) -> Iterator[IO[bytes]]:
+        try:
+            resp = self.client.get_object(self.bucket, check_key(key))
+        except Exception as exc:
+            raise self._not_found(exc, f"object {key!r}") from exc
+        try:
+            yield resp  # urllib3 response: .read(n) streams
+        finally:
+            resp.close()
+            resp.release_conn()
+
+    def get_file(self, key: str, path: str | os.PathLike[str]) -> ObjectInfo:
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        try:
+            self.client.fget_object(self.bucket, check_key(key), str(path))
+        except Exception as exc:
+            raise self._not_found(exc, f"object {key!r}") from exc
+        return self.stat(key)
+
+    def stat(self, key: str) -> ObjectInfo:
+        try:
+            obj = self.client.stat_object(self.bucket, check_key(key))
+        except Exception as exc:
+            raise self._not_found(exc, f"object {key!r}") from exc
+        return ObjectInfo(key=key, size=int(obj.size or 0), etag=(obj.etag or "").strip('"'),
+                          content_type=obj.content_type or DEFAULT_TYPE,
+                          last_modified=obj.last_modified)
+
+    def delete(self, key: str) -> None:
+        self.client.remove_object(self.bucket, check_key(key))
+
+    def list(self, prefix: str = "") -> list[ObjectInfo]:
+        out = [ObjectInfo(key=o.object_name, size=int(o.size or 0),
+                          etag=(o.etag or "").strip('"'), last_modified=o.last_modified)
+               for o in self.client.list_objects(self.bucket, prefix=prefix or None,
+                                                 recursive=True)
+               if not o.is_dir]
+        return sorted(out, key=lambda i: i.key)
+
+    def delete_prefix(self, prefix: str) -> int:
+        from minio.deleteobjects import DeleteObject
+
+        if not prefix:
+            raise PirqaInputError("refusing to delete every object: give a prefix",
+                                  source="prefix")
+        keys = [i.key for i in self.list(prefix)]
+        errors = list(self.client.remove_objects(self.bucket, (DeleteObject(k) for k in keys)))
+        if errors:
+            raise OSError(f"could not delete {len(errors)} objects under {prefix!r}: "
+                          f"{errors[0]}")
+        return len(keys)
+
+    def create_multipart(self, key: str, *, content_type: str = DEFAULT_TYPE) -> str:
+        return self.client._create_multipart_upload(self.bucket, check_key(key),
+                                                    {"Content-Type": content_type})
+
+    def upload_part(self, key: str, upload_id: str, n: int, stream: IO[bytes],
+                    length: int) -> PartInfo:
+        if not 1 <= n <= 10000:
+            raise PirqaInputError(f"part number must be between 1 and 10000, got {n}",
+                                  source="n")
+        buf = io.BytesIO()
+        _copy(stream, buf, length)
+        try:
+            etag = self.client._upload_part(self.bucket, check_key(key), buf.getvalue(), None,
+                                            upload_id, n)
+        except Exception as exc:
+            raise self._not_found(exc, f"multipart upload {upload_id!r}") from exc
+        return PartInfo(n=n, etag=etag.strip('"'), size=length)
+
+    def list_parts(self, key: str, upload_id: str) -> list[PartInfo]:
+        parts: list[PartInfo] = []
+        marker: str | None = None
+        while True:
+            try:
+                res = self.client._list_parts(self.bucket, check_key(key), upload_id,
+                                              max_parts=1000, part_number_marker=marker)
+            except Exception as exc:
+                raise self._not_found(exc, f"multipart upload {upload_id!r}") from exc
+            parts += [PartInfo(n=p.part_number, etag=p.etag, size=int(p.size or 0))
+                      for p in res.parts]
+            if not res.is_truncated or not res.next_part_number_marker:
+                break
+            marker = res.next_part_number_marker
+        return sorted(parts, key=lambda p: p.n)
+
+    def complete_multipart(self, key: str, upload_id: str,
+                           parts: Iterable[PartInfo] | None = None) -> ObjectInfo:
+        from minio.datatypes import Part
+
+        chosen = list(parts) if parts is not None else self.list_parts(key, upload_id)
+        if not chosen:
+            raise PirqaInputError("a multipart upload needs at least one part", source="parts")
+        try:
+            self.client._complete_multipart_upload(
+                self.bucket, check_key(key), upload_id,
+                [Part(part_number=p.n, etag=p.etag) for p in sorted(chosen, key=lambda p: p.n)])
+        except Exception as exc:
+            raise self._not_found(exc, f"multipart upload {upload_id!r}") from exc
+        return self.stat(key)
+
+    def abort_multipart(self, key: str, upload_id: str) -> None:
+        with contextlib.suppress(ObjectNotFoundError):
+            try:
+                self.client._abort_multipart_upload(self.bucket, check_key(key), upload_id)
+            except Exception as exc:
+                raise self._not_found(exc, f"multipart upload {upload_id!r}") from exc
+
+    def presign_get(self, key: str, ttl_s: int, *, filename: str | None = None) -> str:
+        headers = ({"response-content-disposition": f'attachment; filename="{filename}"'}
+                   if filename else None)
+        return self.client.presigned_get_object(self.bucket, check_key(key),
+                                                expires=timedelta(seconds=ttl_s),
+                                                response_headers=headers)
+
+    def presign_put(self, key: str, ttl_s: int) -> str:
+        return self.client.presigned_put_object(self.bucket, check_key(key),
+                                                expires=timedelta(seconds=ttl_s))
+
+    def presign_upload_part(self, key: str, upload_id: str, n: int, ttl_s: int) -> str:
+        return self.client.get_presigned_url(
+            "PUT", self.bucket, check_key(key), expires=timedelta(seconds=ttl_s),
+            extra_query_params={"uploadId": upload_id, "partNumber": str(n)})
+
+    def check(self) -> None:
+        self.client.bucket_exists(self.bucket)
+
+
+def make_store(*, s3_endpoint: str, s3_access_key: str, s3_secret_key: str, s3_bucket: str,
+               s3_secure: bool, local_root: str | os.PathLike[str], secret_key: str,
+               s3_region: str = "") -> ObjectStore:
+    """Build the store the settings describe: S3 if an endpoint is given, else a local folder."""
+    if s3_endpoint:
+        return S3Store(endpoint=s3_endpoint, access_key=s3_access_key, secret_key=s3_secret_key,
+                       bucket=s3_bucket, secure=s3_secure, region=s3_region)
+    return LocalStore(local_root, secret_key=secret_key)
+
+
+def store_from_settings(settings: Any) -> ObjectStore:
+    """Build the store of a :class:`pirqa.config.Settings` (for service start-up code)."""
+    return make_store(s3_endpoint=settings.s3_endpoint, s3_access_key=settings.s3_access_key,
+                      s3_secret_key=settings.s3_secret_key, s3_bucket=settings.s3_bucket,
+                      s3_secure=settings.s3_secure, s3_region=settings.s3_region,
+                      local_root=settings.objects_dir, secret_key=resolve_secret_key(settings))
+
+
+def resolve_secret_key(settings: Any) -> str:
+    """The settings' secret key, or one made once and kept in ``data_dir/secret_key``."""
+    if settings.secret_key:
+        return settings.secret_key
+    path = Path(settings.data_dir) / "secret_key"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        return path.read_text().strip()
+    except FileNotFoundError:
+        pass
+    key = os.urandom(32).hex()
+    fd, tmp = tempfile.mkstemp(dir=path.parent)
+    with os.fdopen(fd, "w") as f:
+        f.write(key)
+    os.chmod(tmp, 0o600)
+    try:
+        os.link(tmp, path)  # fails if another process made it first: use theirs
+    except FileExistsError:
+        pass
+    finally:
+        os.unlink(tmp)
+    return path.read_text().strip()
