@@ -1,0 +1,68 @@
+"""``pirqa project``: a cloud and its footprint -> an MCOP file (and previews)."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def _guide(text: str):
+    try:
+        values = [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"{text!r} is not a height in metres or a comma-separated list of heights") from None
+    if not values:
+        raise argparse.ArgumentTypeError("give at least one height")
+    return values[0] if len(values) == 1 else values
+
+
+def register(sub) -> None:
+    p = sub.add_parser("project", help="project a structure's cloud into an MCOP image")
+    p.add_argument("cloud", help="point cloud (.ply, .las, .laz, .xyz, .txt)")
+    p.add_argument("--footprint", required=True, help="GeoJSON footprint of the structure")
+    p.add_argument("--out", required=True, help="output MCOP file (.npz)")
+    p.add_argument("--pixel-size", type=float, default=0.02, help="metres per pixel (0.02)")
+    p.add_argument("--height-px", type=int, default=None,
+                   help="image height in pixels (default: 256 or 384, whichever fits)")
+    p.add_argument("--guide-height", type=_guide, default=None,
+                   help="expected height above ground in metres, or heights along the "
+                        "footprint separated by commas (default: the footprint's "
+                        "expected_height_m, else estimated from the highest points)")
+    p.add_argument("--camera-distance", type=float, default=0.25,
+                   help="distance of the slit camera from the faces, metres")
+    p.add_argument("--crop-buffer", type=float, default=1.5,
+                   help="keep points within this many metres of the footprint")
+    p.add_argument("--deshadow", choices=("match", "mask"), default=None,
+                   help="correct points flagged as shadowed (a 'shadow' attribute)")
+    p.add_argument("--previews", metavar="DIR", default=None, help="also write PNG previews")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from pirqa.io import read_cloud
+    from pirqa.mcop import crop_to_footprint, load_footprint, project_cloud, save_mcop
+    from pirqa.mcop.deshadow import deshadow
+    from pirqa.mcop.preview import write_previews
+    from pirqa.progress import step
+
+    footprint = load_footprint(args.footprint)
+    with step(f"reading {args.cloud}"):
+        cloud = read_cloud(args.cloud)
+    if cloud.crs is None and footprint.geojson.get("crs") is None:
+        pass  # nothing to compare; both are taken to share the cloud's coordinates
+    with step("cropping by the footprint"):
+        cloud = crop_to_footprint(cloud, footprint, buffer_m=args.crop_buffer)
+    with step(f"projecting {len(cloud):,} points"):
+        image = project_cloud(cloud, footprint, pixel_size=args.pixel_size,
+                              height_px=args.height_px, guide=args.guide_height,
+                              camera_distance=args.camera_distance)
+    if args.deshadow:
+        image = deshadow(image, method=args.deshadow)
+    with step(f"writing {args.out}"):
+        save_mcop(args.out, image)
+    if args.previews:
+        write_previews(image, args.previews)
+    share = image.mask.mean()
+    print(f"{args.out}: {image.height} x {image.width} MCOP image from {len(cloud):,} points, "
+          f"{share:.1%} of pixels observed")
+    return 0
