@@ -132,6 +132,9 @@ def _copy(src: IO[bytes], dst: IO[bytes], length: int | None, *hashes: Any) -> i
 class ObjectStore(ABC):
     """Where large objects live. Keys are relative paths like ``teams/<id>/jobs/<id>/x.npz``."""
 
+    #: the smallest size of a multipart part other than the last one
+    min_part_size: int = 1
+
     @abstractmethod
     def put_stream(self, key: str, stream: IO[bytes], length: int, *,
                    content_type: str = DEFAULT_TYPE) -> ObjectInfo:
@@ -480,6 +483,8 @@ class _ConcatReader(io.RawIOBase):
 class S3Store(ObjectStore):
     """Objects in one bucket of an S3 server (MinIO, SeaweedFS, AWS) via the MinIO SDK."""
 
+    min_part_size = 5 * 1024 * 1024  # the S3 rule; MinIO and SeaweedFS enforce it
+
     def __init__(self, *, endpoint: str, access_key: str, secret_key: str, bucket: str,
                  secure: bool = False, region: str | None = None,
                  create_bucket: bool = True) -> None:
@@ -605,12 +610,19 @@ class S3Store(ObjectStore):
                                               max_parts=1000, part_number_marker=marker)
             except Exception as exc:
                 raise self._not_found(exc, f"multipart upload {upload_id!r}") from exc
-            parts += [PartInfo(n=p.part_number, etag=p.etag, size=int(p.size or 0))
-                      for p in res.parts]
+            parts += res.parts
             if not res.is_truncated or not res.next_part_number_marker:
                 break
             marker = res.next_part_number_marker
-        return sorted(parts, key=lambda p: p.n)
+        # some servers (SeaweedFS) list every version of a part sent twice: keep the newest
+        newest: dict[int, Any] = {}
+        for p in parts:
+            old = newest.get(p.part_number)
+            if old is None or (p.last_modified and old.last_modified
+                               and p.last_modified >= old.last_modified):
+                newest[p.part_number] = p
+        return [PartInfo(n=n, etag=p.etag, size=int(p.size or 0))
+                for n, p in sorted(newest.items())]
 
     def complete_multipart(self, key: str, upload_id: str,
                            parts: Iterable[PartInfo] | None = None) -> ObjectInfo:
