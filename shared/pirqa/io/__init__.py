@@ -1,0 +1,86 @@
+"""Point-cloud files: PLY, LAS/LAZ and XYZ text, read into and written from a PointCloud.
+
+>>> cloud = read_cloud("site.laz")          # doctest: +SKIP
+>>> write_cloud("structure.ply", cloud)     # doctest: +SKIP
+
+The format follows the file's extension. Anything unreadable (missing, empty, truncated,
+garbage, non-finite or absurd coordinates, a header that claims more points than the file
+or the machine can hold) raises :class:`pirqa.errors.CloudReadError` naming the file and
+the reason; a header's point count is checked before any array is allocated.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from pirqa.cloud import PointCloud
+from pirqa.errors import CloudReadError, PirqaInputError
+
+from .las import read_las, write_las
+from .ply import read_ply, write_ply
+from .xyz import read_xyz, write_xyz
+
+__all__ = ["SUPPORTED_EXTENSIONS", "read_cloud", "write_cloud"]
+
+_READERS = {".ply": read_ply, ".las": read_las, ".laz": read_las,
+            ".xyz": read_xyz, ".txt": read_xyz, ".xyzrgb": read_xyz}
+_WRITERS = {".ply": write_ply, ".las": write_las, ".laz": write_las,
+            ".xyz": write_xyz, ".txt": write_xyz, ".xyzrgb": write_xyz}
+SUPPORTED_EXTENSIONS = tuple(sorted(_READERS))
+DEFAULT_CHUNK_POINTS = 1_000_000
+
+
+def _extension(path: str | os.PathLike) -> str:
+    return Path(path).suffix.lower()
+
+
+def _unsupported(path, ext: str) -> str:
+    what = f"unknown extension {ext!r}" if ext else "no file extension"
+    return f"{what}; supported: {', '.join(SUPPORTED_EXTENSIONS)}"
+
+
+def read_cloud(path: str | os.PathLike, *,
+               chunk_points: int = DEFAULT_CHUNK_POINTS) -> PointCloud:
+    """Read a point cloud, choosing the format by the file's extension.
+
+    Parameters
+    ----------
+    path
+        A ``.ply``, ``.las``, ``.laz``, ``.xyz``, ``.txt`` or ``.xyzrgb`` file.
+    chunk_points
+        How many points the binary readers convert at a time; bounds the memory used on
+        top of the output arrays.
+
+    Returns
+    -------
+    PointCloud
+        ``xyz`` (N, 3) float32 around ``origin`` (float64, the minimum corner rounded down
+        to a metre), colours 0..1 if the file has them, and the source's CRS, LAS scale and
+        offset and other per-point attributes where the format carries them.
+
+    Raises
+    ------
+    CloudReadError
+        For any file that cannot give a usable cloud; the message names the file and why.
+    """
+    ext = _extension(path)
+    reader = _READERS.get(ext)
+    if reader is None:
+        raise CloudReadError(_unsupported(path, ext), source=str(path))
+    return reader(path, chunk_points=chunk_points)
+
+
+def write_cloud(path: str | os.PathLike, cloud: PointCloud) -> None:
+    """Write ``cloud`` in the format given by the extension of ``path``.
+
+    PLY: binary little-endian, double world coordinates, uchar colours, extras as
+    properties. LAS/LAZ: the cloud's scale/offset/CRS when present (so a cloud read from
+    LAS overlays its source exactly), extras as standard or extra-byte dimensions. XYZ
+    text: world coordinates and 0..255 colours; extras are not written.
+    """
+    ext = _extension(path)
+    writer = _WRITERS.get(ext)
+    if writer is None:
+        raise PirqaInputError(_unsupported(path, ext), source=str(path))
+    writer(path, cloud)

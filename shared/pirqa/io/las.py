@@ -1,0 +1,286 @@
+"""LAS and LAZ clouds through laspy (LAZ with the lazrs backend).
+
+Reading keeps what a written-back file needs to overlay the source exactly: the scale, the
+LAS offset and the CRS (WKT). Colours become 0..1 (16-bit; files whose colours never exceed
+255 hold 8-bit values, a common writer habit, and are read as such). Every other dimension
+(classification, intensity, GPS time, extra bytes...) goes to ``cloud.extra``. Points are
+read ``chunk_points`` at a time into preallocated arrays: the integer coordinates are
+collected in an int32 buffer that is then turned, in place and chunk by chunk, into the
+float32 local coordinates, so the peak memory stays close to the output size.
+
+Writing reuses the cloud's scale, offset and CRS when it has them (a cloud read from LAS
+written back lands on the same integer grid), else a 1 mm scale and an offset at the
+cloud's minimum corner. The point format is the smallest standard one that holds the
+colours and the standard dimensions found in ``cloud.extra``; other extras become LAS
+extra-byte dimensions. Files are LAS 1.4; ``.laz`` files are compressed.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import struct
+from pathlib import Path
+
+import laspy
+import lazrs
+import numpy as np
+import pyproj
+
+from pirqa.cloud import PointCloud
+from pirqa.errors import CloudReadError, PirqaInputError
+
+from ._common import (
+    check_coordinates,
+    check_fits_memory,
+    choose_origin,
+    fail,
+    file_size,
+    restore_flags,
+)
+
+log = logging.getLogger(__name__)
+
+# What laspy and lazrs raise on malformed bytes: the one place Pirqa turns a library's
+# exceptions into its own error, because the bytes come from users.
+_PARSE_ERRORS = (laspy.errors.LaspyException, lazrs.LazrsError, ValueError, EOFError, OSError,
+                 IndexError, KeyError, OverflowError, MemoryError, struct.error)
+# A LAZ point takes at least this fraction of a byte (1 M identical points: 0.007 B each).
+_MIN_LAZ_BYTES_PER_POINT = 1e-3
+_COORDS = ("X", "Y", "Z")
+_RGB = ("red", "green", "blue")
+_FORMATS = (0, 1, 2, 3, 6, 7, 8)  # the point formats Pirqa writes (no waveforms)
+_INT32 = np.iinfo(np.int32)
+
+
+def _standard_dims() -> dict[int, set[str]]:
+    return {fmt: set(laspy.PointFormat(fmt).dimension_names) for fmt in _FORMATS}
+
+
+_DIMS_BY_FORMAT = _standard_dims()
+_STANDARD = set().union(*_DIMS_BY_FORMAT.values()) - set(_COORDS) - set(_RGB)
+
+
+def read_las(path: str | os.PathLike, *, chunk_points: int = 1_000_000) -> PointCloud:
+    """Read a LAS or LAZ file, keeping scale, offset, CRS, colours and other dimensions."""
+    size = file_size(path)
+    try:
+        with laspy.open(path, laz_backend=laspy.LazBackend.Lazrs) as reader:
+            return _read(path, reader, size, max(int(chunk_points), 1))
+    except CloudReadError:
+        raise
+    except _PARSE_ERRORS as exc:
+        raise fail(path, f"not a readable LAS/LAZ file ({type(exc).__name__}: "
+                         f"{_short(exc)})") from None
+
+
+def _short(exc: BaseException, limit: int = 200) -> str:
+    text = " ".join(str(exc).split()) or "no detail"
+    return text if len(text) <= limit else text[:limit] + "..."
+
+
+def _read(path, reader: laspy.LasReader, size: int, chunk_points: int) -> PointCloud:
+    header = reader.header
+    n = int(header.point_count)
+    scale = np.asarray(header.scales, dtype=np.float64)
+    offset = np.asarray(header.offsets, dtype=np.float64)
+    if not (np.isfinite(scale).all() and (scale > 0).all()):
+        raise fail(path, f"LAS header has an invalid scale {scale.tolist()}: scales must be "
+                         f"positive numbers")
+    if not np.isfinite(offset).all():
+        raise fail(path, f"LAS header has a non-finite offset {offset.tolist()}")
+    if n == 0:
+        raise fail(path, "the file holds no points (its header declares 0)")
+    _check_declared_count(path, header, n, size)
+    dims = list(header.point_format.dimension_names)
+    has_rgb = all(c in dims for c in _RGB)
+    others = [d for d in dims if d not in _COORDS and d not in _RGB]
+    per_point = 12 + (12 if has_rgb else 0) + sum(_dim_bytes(header, d) for d in others)
+    check_fits_memory(path, n, per_point)
+
+    ints = np.empty((n, 3), dtype=np.int32)  # becomes the float32 xyz, in place
+    colors = np.empty((n, 3), dtype=np.float32) if has_rgb else None
+    extra: dict[str, np.ndarray] = {}
+    done = 0
+    for chunk in reader.chunk_iterator(chunk_points):
+        m = len(chunk)
+        if m == 0:
+            break
+        if done + m > n:
+            raise fail(path, f"the file holds more points than its header declares ({n:,})")
+        for k, name in enumerate(_COORDS):
+            ints[done:done + m, k] = np.asarray(chunk[name])
+        if colors is not None:
+            for k, name in enumerate(_RGB):
+                colors[done:done + m, k] = np.asarray(chunk[name])
+        for name in others:
+            values = np.asarray(chunk[name])
+            columns = [values] if values.ndim == 1 else list(values.T)
+            for j, col in enumerate(columns):
+                key = name if values.ndim == 1 else f"{name}_{j}"
+                if key not in extra:
+                    extra[key] = np.empty(n, dtype=col.dtype)
+                extra[key][done:done + m] = col
+        done += m
+    if done < n:
+        raise fail(path, f"truncated: header declares {n:,} points but the file holds {done:,}")
+
+    lo = ints.min(axis=0) * scale + offset
+    hi = ints.max(axis=0) * scale + offset
+    check_coordinates(path, 0, n, lo, hi)
+    origin = choose_origin(lo)
+    shift = offset - origin
+    xyz = ints.view(np.float32)
+    for a in range(0, n, chunk_points):
+        block = ints[a:a + chunk_points].astype(np.float64)  # a copy: safe to overwrite below
+        block *= scale
+        block += shift
+        xyz[a:a + chunk_points] = block
+    if colors is not None:
+        top = float(colors.max())
+        colors /= np.float32(255.0 if top <= 255.0 else 65535.0)
+    return PointCloud(xyz=xyz, origin=origin, colors=colors, crs=_read_crs(path, header),
+                      scale=scale, las_offset=offset, extra=restore_flags(extra))
+
+
+def _check_declared_count(path, header: laspy.LasHeader, n: int, size: int) -> None:
+    """Refuse a point count the file cannot hold, before anything is allocated."""
+    room = max(size - int(header.offset_to_point_data), 0)
+    if header.are_points_compressed:
+        holds = int(room / _MIN_LAZ_BYTES_PER_POINT)
+        if n > holds:
+            raise fail(path, f"truncated or corrupt: header declares {n:,} points but "
+                             f"{room:,} bytes of compressed data cannot hold more than "
+                             f"{holds:,}")
+    else:
+        holds = room // max(header.point_format.size, 1)
+        if n > holds:
+            raise fail(path, f"truncated: header declares {n:,} points but the file holds "
+                             f"{holds:,}")
+
+
+def _dim_bytes(header: laspy.LasHeader, name: str) -> int:
+    info = header.point_format.dimension_by_name(name)
+    return max(1, -(-info.num_bits // 8)) * max(1, info.num_elements)
+
+
+def _read_crs(path, header: laspy.LasHeader) -> str | None:
+    """The CRS as WKT: the file's own WKT when it has one, else converted from GeoTIFF keys."""
+    for vlr in header.vlrs:
+        if isinstance(vlr, laspy.vlrs.known.WktCoordinateSystemVlr):
+            wkt = (vlr.string or "").strip("\x00 \n")
+            if wkt:
+                try:
+                    pyproj.CRS.from_wkt(wkt)
+                    return wkt
+                except pyproj.exceptions.CRSError:
+                    break
+    try:
+        crs = header.parse_crs()
+    except (pyproj.exceptions.CRSError, *_PARSE_ERRORS) as exc:
+        log.warning("%s: ignoring a CRS that cannot be parsed (%s)", path, _short(exc))
+        return None
+    return None if crs is None else crs.to_wkt()
+
+
+def write_las(path: str | os.PathLike, cloud: PointCloud, *,
+              chunk_points: int = 1_000_000) -> None:
+    """Write ``cloud`` as LAS 1.4 (``.laz``: compressed with lazrs)."""
+    n = len(cloud)
+    if n == 0:
+        raise PirqaInputError("cannot write an empty cloud to LAS", source=str(path))
+    extra = {name: np.asarray(values) for name, values in cloud.extra.items()}
+    fmt = _choose_format(cloud.colors is not None, extra)
+    header = laspy.LasHeader(point_format=fmt, version="1.4")
+    extra_params = []
+    for name, values in extra.items():
+        if name in _DIMS_BY_FORMAT[fmt]:
+            continue
+        if values.ndim != 1:
+            raise PirqaInputError(f"per-point attribute {name!r} must hold one value per point",
+                                  source=name)
+        if len(name.encode("utf-8")) > 32:
+            raise PirqaInputError(f"per-point attribute name {name!r} is longer than the 32 "
+                                  f"bytes a LAS extra dimension allows", source=name)
+        dtype = np.dtype("u1") if values.dtype == np.bool_ else values.dtype.newbyteorder("=")
+        if dtype.kind not in "iuf":
+            raise PirqaInputError(f"per-point attribute {name!r} has type {values.dtype}, "
+                                  f"which LAS cannot hold", source=name)
+        extra_params.append(laspy.ExtraBytesParams(name=name, type=dtype))
+    if extra_params:
+        header.add_extra_dims(extra_params)
+
+    lo = cloud.xyz.min(axis=0).astype(np.float64) + cloud.origin
+    hi = cloud.xyz.max(axis=0).astype(np.float64) + cloud.origin
+    scale, offset = _grid(cloud, lo, hi)
+    header.scales = scale
+    header.offsets = offset
+    if cloud.crs:
+        header.vlrs.append(laspy.vlrs.known.WktCoordinateSystemVlr(_wkt1(path, cloud.crs)))
+        header.global_encoding.wkt = True
+
+    laz = Path(path).suffix.lower() == ".laz"
+    with laspy.open(path, mode="w", header=header, do_compress=laz,
+                    laz_backend=laspy.LazBackend.Lazrs if laz else None) as writer:
+        for a in range(0, n, chunk_points):
+            b = min(a + chunk_points, n)
+            record = laspy.ScaleAwarePointRecord.zeros(b - a, header=header)
+            world = cloud.xyz[a:b].astype(np.float64) + cloud.origin
+            ints = np.round((world - offset) / scale).astype(np.int32)
+            for k, name in enumerate(_COORDS):
+                record[name] = ints[:, k]
+            if cloud.colors is not None:
+                rgb = np.round(np.clip(cloud.colors[a:b], 0.0, 1.0) * 65535.0).astype(np.uint16)
+                for k, name in enumerate(_RGB):
+                    record[name] = rgb[:, k]
+            for name, values in extra.items():
+                record[name] = values[a:b].astype(record[name].dtype, copy=False)
+            writer.write_points(record)
+
+
+def _wkt1(path, crs: str) -> str:
+    """The CRS as the WKT that LAS 1.4 asks for: a source's own WKT verbatim, else WKT1."""
+    try:
+        parsed = pyproj.CRS.from_user_input(crs)
+    except pyproj.exceptions.CRSError as exc:
+        raise PirqaInputError(f"the cloud's CRS cannot be written to LAS ({_short(exc)})",
+                              source=str(path)) from None
+    if crs.lstrip().upper().startswith(("PROJCS", "GEOGCS", "GEOCCS", "COMPD_CS", "VERT_CS")):
+        return crs
+    return parsed.to_wkt(version="WKT1_GDAL") or parsed.to_wkt()
+
+
+def _choose_format(has_rgb: bool, extra: dict[str, np.ndarray]) -> int:
+    """The smallest point format holding the colours and the standard dimensions in ``extra``."""
+    wanted = {name for name in extra if name in _STANDARD}
+    if has_rgb:
+        wanted |= set(_RGB)
+    big_class = "classification" in extra and len(extra["classification"]) and \
+        int(np.max(extra["classification"])) > 31
+    for fmt in _FORMATS:
+        if big_class and fmt < 6:
+            continue
+        if wanted <= _DIMS_BY_FORMAT[fmt]:
+            return fmt
+    # the standard names come from more than one family (e.g. scan_angle_rank and nir):
+    # the richest format, the rest as extra bytes
+    return 8 if has_rgb else 6
+
+
+def _grid(cloud: PointCloud, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The scale and offset to write with: the cloud's own when its points fit them."""
+    scale = np.asarray(cloud.scale if cloud.scale is not None else np.full(3, 0.001),
+                       dtype=np.float64)
+    if cloud.las_offset is not None and _fits(lo, hi, scale, cloud.las_offset):
+        return scale, np.asarray(cloud.las_offset, dtype=np.float64)
+    offset = np.floor(lo)
+    if not _fits(lo, hi, scale, offset):
+        raise PirqaInputError(f"the cloud spans {(hi - lo).max():,.0f} m, too much for LAS "
+                              f"integers at a {scale.min()} m scale")
+    return scale, offset
+
+
+def _fits(lo, hi, scale, offset) -> bool:
+    a = (np.asarray(lo) - offset) / scale
+    b = (np.asarray(hi) - offset) / scale
+    return bool((a >= _INT32.min).all() and (b <= _INT32.max).all())
