@@ -48,8 +48,6 @@ def run(args) -> int:
     footprint = load_footprint(args.footprint)
     with step(f"reading {args.cloud}"):
         cloud = read_cloud(args.cloud)
-    if cloud.crs is None and footprint.geojson.get("crs") is None:
-        pass  # nothing to compare; both are taken to share the cloud's coordinates
     with step("cropping by the footprint"):
         cloud = crop_to_footprint(cloud, footprint, buffer_m=args.crop_buffer)
     with step(f"projecting {len(cloud):,} points"):

@@ -78,6 +78,10 @@ def _row_depth(u, v, j0, start_u, p, radius, arc_rows, top_rows, step):
     c1 = start_u - radius
     c2 = c1 - top_rows * p
     if v < vc:
+        if c2 + 2 * p < u < c1 - 2 * p and v >= vc - min(radius, 0.1):
+            # a top surface just below the guide: seen from above, not edge-on from the side
+            t = int(math.floor((c1 - u) / p + 0.5))
+            return j0 + arc_rows + t, vc + radius - v
         if u >= 0.5 * (c1 + c2):
             if v < 0.0:
                 return -1, 0.0

@@ -327,7 +327,8 @@ def _row_depth_reference(u, v, j0, start_u, p, shape: TurnShape):
     c2 = c1 - top * p
     row = np.full(len(u), -1, dtype=np.int64)
     depth = np.zeros(len(u))
-    below = v < vc
+    band = (v < vc) & (u > c2 + 2 * p) & (u < c1 - 2 * p) & (v >= vc - min(radius, 0.1))
+    below = (v < vc) & ~band
     near_side = below & (u >= 0.5 * (c1 + c2))
     up = near_side & (v >= 0)
     row[up] = (v[up] / p).astype(np.int64)
@@ -336,16 +337,16 @@ def _row_depth_reference(u, v, j0, start_u, p, shape: TurnShape):
     m = np.floor((vc - v) / p + 0.5).astype(np.int64)
     row[down] = (j0 + 2 * k + top + m)[down]
     depth[down] = (u - (c2 - radius))[down]
-    above = ~below
+    above = v >= vc
     arc1 = above & (u >= c1)
     ang = np.arctan2(v - vc, u - c1)
     row[arc1] = (j0 + np.floor(ang / step + 0.5).astype(np.int64))[arc1]
     depth[arc1] = (radius - np.hypot(u - c1, v - vc))[arc1]
-    across = above & ~arc1 & (u > c2)
+    across = (above & ~arc1 & (u > c2)) | band
     t = np.floor((c1 - u) / p + 0.5).astype(np.int64)
     row[across] = (j0 + k + t)[across]
     depth[across] = (vc + radius - v)[across]
-    arc2 = above & ~arc1 & ~across
+    arc2 = above & ~arc1 & ~across & ~band
     ang = np.arctan2(c2 - u, v - vc)
     row[arc2] = (j0 + k + top + np.floor(ang / step + 0.5).astype(np.int64))[arc2]
     depth[arc2] = (radius - np.hypot(c2 - u, v - vc))[arc2]
