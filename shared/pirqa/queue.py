@@ -108,7 +108,6 @@ def celery_config(settings: Settings) -> dict[str, Any]:
         "result_expires": 3600,
         "task_track_started": False,
         "worker_send_task_events": False,
-        "worker_hijack_root_logger": False,
         "broker_connection_retry_on_startup": True,
         "broker_connection_max_retries": None,
         "broker_channel_error_retry": True,

@@ -1,0 +1,214 @@
+"""Celery workers against the real services: routing, projection, faults, metrics.
+
+The jobs here are submitted the way the API submits them (``create_job`` + ``enqueue_job`` +
+``mark_enqueued``) so that each fault test can reach into the processes it breaks; the HTTP
+path end to end is in ``test_e2e_http.py``.
+"""
+
+from __future__ import annotations
+
+import io
+import time
+import urllib.request
+from pathlib import Path
+
+import pytest
+from fixtures_services import (  # noqa: F401 - fixtures
+    Seeded,
+    Stack,
+    free_port,
+    redis_db,
+    restart_redis,
+    seaweed,
+    seed_projection_input,
+    stack,
+    wait_for,
+    write_wall,
+)
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+import pirqa.queue as q
+from pirqa.db import Artifact, Job, make_engine
+from pirqa.jobs import create_job, get_job, mark_enqueued
+
+pytestmark = pytest.mark.integration
+
+
+@pytest.fixture(scope="module")
+def engine(stack: Stack):
+    q.configure(stack.settings())
+    eng = make_engine(stack.database_url)
+    yield eng
+    eng.dispose()
+
+
+@pytest.fixture(scope="module")
+def wall_input(stack: Stack, tmp_path_factory: pytest.TempPathFactory) -> Seeded:
+    path = tmp_path_factory.mktemp("walls") / "wall.ply"
+    footprint = write_wall(path, length=4.0, height=1.5)
+    return seed_projection_input(stack, path, footprint)
+
+
+def submit(engine, seeded: Seeded, *, params: dict | None = None) -> str:
+    """Create a projection job and send it, as the API does."""
+    with Session(engine) as session:
+        job = create_job(session, team_id=seeded.team_id, kind="project",
+                         structure_id=seeded.structure_id, upload_id=seeded.upload_id,
+                         params=params or {})
+        job_id = job.id
+        task_id = q.enqueue_job(job_id, "project")
+        mark_enqueued(session, job_id, task_id=task_id)
+    return job_id
+
+
+def job_row(engine, job_id: str) -> Job:
+    with Session(engine, expire_on_commit=False) as session:
+        job = get_job(session, job_id)
+        assert job is not None
+        session.expunge(job)
+        return job
+
+
+def wait_finished(engine, job_id: str, timeout: float = 90.0) -> Job:
+    return wait_for(lambda: (j := job_row(engine, job_id)).state in
+                    ("succeeded", "failed", "cancelled") and j,
+                    timeout=timeout, interval=0.2, what=f"job {job_id} to finish")
+
+
+def artifacts(engine, job_id: str) -> list[Artifact]:
+    with Session(engine) as session:
+        rows = session.scalars(select(Artifact).where(Artifact.job_id == job_id)).all()
+        for row in rows:
+            session.expunge(row)
+        return list(rows)
+
+
+def test_ping_is_routed_to_each_queue(stack: Stack, engine) -> None:
+    for queue in q.ALL_QUEUES:
+        result = q.app.send_task(q.PING_TASKS[queue]).get(timeout=30)
+        assert result["queue"] == queue
+        assert result["routing_key"] == queue
+        # the worker that answered consumes exactly that queue
+        assert result["hostname"].startswith(f"{queue}-") or queue == "maintenance"
+    # GPU workers have not imported torch in their pool child just by starting
+    assert q.app.send_task(q.PING_TASKS["inference"]).get(timeout=30)["torch_loaded"] is False
+
+
+def test_projection_job_succeeds_and_outputs_parse(stack: Stack, engine,
+                                                   wall_input: Seeded) -> None:
+    from pirqa.mcop import load_mcop
+    from pirqa.storage import store_from_settings
+
+    job_id = submit(engine, wall_input)
+    job = wait_finished(engine, job_id)
+    assert job.state == "succeeded", job.error
+    assert job.progress == 1.0 and job.attempts == 1
+    names = sorted(a.name for a in artifacts(engine, job_id))
+    assert names == ["mcop.npz", "preview-color.png", "preview-depth.png", "preview-mask.png",
+                     "preview-rotation.png"]
+    store = store_from_settings(stack.settings())
+    image = load_mcop(io.BytesIO(store.get_bytes(f"teams/{wall_input.team_id}/jobs/{job_id}/"
+                                                 "mcop.npz")))
+    assert image.mask.any() and image.height in (256, 384)
+    from PIL import Image
+
+    png = Image.open(io.BytesIO(store.get_bytes(
+        f"teams/{wall_input.team_id}/jobs/{job_id}/preview-color.png")))
+    assert png.size == (image.width, image.height)
+
+
+def test_duplicate_message_of_finished_job_does_nothing(stack: Stack, engine,
+                                                        wall_input: Seeded) -> None:
+    job_id = submit(engine, wall_input)
+    first = wait_finished(engine, job_id)
+    assert first.state == "succeeded"
+    before = {a.name: a.created_at for a in artifacts(engine, job_id)}
+    # a second delivery (a broker redelivery, a reconciler resend) of the same job
+    result = q.app.send_task("pirqa.projection.project", args=[job_id])
+    time.sleep(3)
+    again = job_row(engine, job_id)
+    assert again.attempts == 1 and again.state == "succeeded"
+    assert {a.name: a.created_at for a in artifacts(engine, job_id)} == before
+    assert result.id  # it was sent
+
+
+def test_corrupt_cloud_fails_with_actionable_error(stack: Stack, engine, wall_input: Seeded,
+                                                   tmp_path: Path) -> None:
+    bad = tmp_path / "broken.ply"
+    good = Path(tmp_path / "ok.ply")
+    footprint = write_wall(good)
+    bad.write_bytes(good.read_bytes()[: good.stat().st_size // 3])  # truncated mid-body
+    seeded = seed_projection_input(stack, bad, footprint)
+    bad_id = submit(engine, seeded)
+    ok_id = submit(engine, wall_input)
+    failed = wait_finished(engine, bad_id)
+    assert failed.state == "failed"
+    assert failed.attempts == 1  # bad input is not retried
+    assert "broken.ply" in failed.error and "/tmp" not in failed.error
+    assert artifacts(engine, bad_id) == []
+    # the other job, submitted after it, is unaffected
+    assert wait_finished(engine, ok_id).state == "succeeded"
+
+
+def test_bad_params_fail_the_job_naming_the_parameter(stack: Stack, engine,
+                                                      wall_input: Seeded) -> None:
+    job = wait_finished(engine, submit(engine, wall_input, params={"pixel_size": 7}))
+    assert job.state == "failed" and "params.pixel_size" in job.error and job.attempts == 1
+
+
+def test_worker_killed_mid_job_job_still_succeeds_once(stack: Stack, engine,
+                                                       tmp_path: Path) -> None:
+    from pirqa.storage import store_from_settings
+
+    # a bigger wall, so that the job is still running when the worker dies
+    path = tmp_path / "long-wall.ply"
+    footprint = write_wall(path, length=30.0, height=2.0, step=0.015)
+    seeded = seed_projection_input(stack, path, footprint)
+    job_id = submit(engine, seeded)
+    wait_for(lambda: job_row(engine, job_id).state == "running", timeout=60, interval=0.02,
+             what="the job to start")
+    stack.procs["projection"].kill9()
+    assert job_row(engine, job_id).state == "running"  # died mid-job
+    stack.worker("projection")  # a worker is back; the reconciler resends the lost job
+    job = wait_finished(engine, job_id, timeout=120)
+    assert job.state == "succeeded", job.error
+    assert job.attempts == 2
+    arts = artifacts(engine, job_id)
+    assert len(arts) == 5 and len({a.name for a in arts}) == 5
+    keys = [o.key for o in store_from_settings(stack.settings()).list(
+        f"teams/{seeded.team_id}/jobs/{job_id}/")]
+    assert sorted(keys) == sorted(a.object_key for a in arts)  # nothing left over, no doubles
+
+
+def test_redis_restart_with_queued_jobs_loses_none(stack: Stack, engine,
+                                                   wall_input: Seeded) -> None:
+    # hold the queue: no projection worker while the jobs wait and Redis restarts
+    stack.procs["projection"].stop()
+    job_ids = [submit(engine, wall_input) for _ in range(3)]
+    assert q.queue_depths(stack.settings())["projection"] >= 3
+    restart_redis(down_s=0.5)  # Redis keeps nothing on disk: the queue is gone
+    assert q.queue_depths(stack.settings())["projection"] == 0
+    stack.worker("projection")
+    finished = [wait_finished(engine, job_id, timeout=120) for job_id in job_ids]
+    assert [j.state for j in finished] == ["succeeded"] * 3, [j.error for j in finished]
+    assert all(j.attempts == 1 for j in finished)
+
+
+def test_worker_serves_job_metrics(stack: Stack, engine, wall_input: Seeded) -> None:
+    from pirqa.metrics import parse_exposition
+
+    port = free_port()
+    stack.worker("projection", metrics_port=port)
+    job_id = submit(engine, wall_input)
+    assert wait_finished(engine, job_id).state == "succeeded"
+    text = urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=10).read().decode()
+    samples = parse_exposition(text)
+    finished = {tuple(sorted(lab.items())): v for lab, v in samples["pirqa_jobs_finished_total"]}
+    assert finished[(("kind", "project"), ("status", "succeeded"))] >= 1
+    stages = {lab["stage"] for lab, _ in samples["pirqa_job_stage_duration_seconds_count"]}
+    assert {"download", "read", "crop", "project", "previews", "store"} <= stages
+    assert any(v > 0 for _, v in samples["pirqa_points_processed_total"])
+    assert {lab["queue"] for lab, _ in samples["pirqa_queue_depth"]} >= set(q.QUEUES)
+    assert not any("job_id" in lab or "team" in lab for series in samples.values()
+                   for lab, _ in series)
