@@ -1,0 +1,1 @@
+"""Artifacts: the files a job produced, downloaded through short-lived presigned URLs."""

@@ -1,0 +1,1 @@
+"""API keys: made and hashed here, checked on every request."""

@@ -1,0 +1,101 @@
+"""Dependencies as ``Annotated`` aliases, so that routes stay short."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import Annotated
+
+from fastapi import Depends, Request
+from sqlalchemy.orm import Session
+
+from pirqa.config import Settings
+from pirqa.storage import ObjectStore
+from services.api.errors import Forbidden, Unauthorized
+
+
+def get_session(request: Request) -> Iterator[Session]:
+    session = request.app.state.sessionmaker()
+    try:
+        yield session
+    except BaseException:
+        session.rollback()
+        raise
+    finally:
+        session.close()
+
+
+def get_settings_dep(request: Request) -> Settings:
+    return request.app.state.settings
+
+
+def get_store(request: Request) -> ObjectStore:
+    return request.app.state.store
+
+
+SessionDep = Annotated[Session, Depends(get_session)]
+SettingsDep = Annotated[Settings, Depends(get_settings_dep)]
+StoreDep = Annotated[ObjectStore, Depends(get_store)]
+
+
+@dataclass(frozen=True)
+class Principal:
+    """Who is calling: the key's id, prefix and role, and its team."""
+
+    key_id: str
+    prefix: str
+    role: str
+    team_id: str
+    team_name: str
+
+    @property
+    def can_write(self) -> bool:
+        return self.role in ("operator", "member")
+
+    @property
+    def is_operator(self) -> bool:
+        return self.role == "operator"
+
+
+def current_key(request: Request, session: SessionDep) -> Principal:
+    from services.api.auth import service as auth
+
+    header = request.headers.get("authorization", "")
+    scheme, _, token = header.partition(" ")
+    if scheme.lower() != "bearer" or not token.strip():
+        raise Unauthorized("send an API key as 'Authorization: Bearer <key>'",
+                           headers={"WWW-Authenticate": "Bearer"})
+    principal = auth.authenticate(session, token=token.strip())
+    if principal is None:
+        raise Unauthorized("the API key is unknown, revoked or expired; ask an operator for "
+                           "a new one", headers={"WWW-Authenticate": "Bearer"})
+    return principal
+
+
+CurrentKey = Annotated[Principal, Depends(current_key)]
+
+
+def require_writer(key: Principal) -> None:
+    """Raise 403 for a read-only key (call it after the row lookup, so others' rows stay 404)."""
+    if not key.can_write:
+        raise Forbidden(f"this key has the role {key.role!r}, which can only read; use a "
+                        "member or operator key to change data")
+
+
+def require_operator(key: Principal) -> None:
+    if not key.is_operator:
+        raise Forbidden(f"this needs an operator key; this key has the role {key.role!r}")
+
+
+def writer_key(key: CurrentKey) -> Principal:
+    require_writer(key)
+    return key
+
+
+def operator_key(key: CurrentKey) -> Principal:
+    require_operator(key)
+    return key
+
+
+WriterKey = Annotated[Principal, Depends(writer_key)]
+OperatorKey = Annotated[Principal, Depends(operator_key)]

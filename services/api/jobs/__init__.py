@@ -1,0 +1,1 @@
+"""Jobs: submit (with Idempotency-Key), read, cancel, retry. The state machine is pirqa.jobs."""

@@ -1,0 +1,73 @@
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from fastapi import APIRouter, Header, Query, Response
+
+from pirqa.db import Job
+from services.api.deps import CurrentKey, SessionDep, SettingsDep, WriterKey, require_writer
+from services.api.errors import error_responses, not_found
+from services.api.jobs import service
+from services.api.jobs.schemas import JobCreate, JobPublic
+
+router = APIRouter(tags=["jobs"], responses=error_responses(401, 403, 404))
+
+
+def _get(session, key, job_id: str) -> Job:
+    job = service.get(session, team_id=key.team_id, job_id=job_id)
+    if job is None:
+        raise not_found("job", job_id)
+    return job
+
+
+@router.post("/v1/jobs", response_model=JobPublic, status_code=202,
+             responses={200: {"description": "the job submitted earlier with this "
+                                             "Idempotency-Key", "model": JobPublic},
+                        **error_responses(409, 422)})
+def submit_job(body: JobCreate, key: WriterKey, session: SessionDep, settings: SettingsDep,
+               response: Response,
+               idempotency_key: Annotated[str | None, Header(alias="Idempotency-Key")] = None,
+               ) -> Job:
+    """Submit a job; repeating the request with the same Idempotency-Key returns the same job."""
+    job, created = service.submit(session, team_id=key.team_id, body=body,
+                                  idempotency_key=idempotency_key,
+                                  max_attempts=settings.job_max_attempts)
+    response.status_code = 202 if created else 200
+    response.headers["Location"] = f"/v1/jobs/{job.id}"
+    return job
+
+
+@router.get("/v1/jobs", response_model=list[JobPublic])
+def list_jobs(key: CurrentKey, session: SessionDep,
+              state: Literal["queued", "running", "succeeded", "failed", "cancelled"]
+              | None = None,
+              kind: Literal["project", "complete", "train"] | None = None,
+              limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+              offset: Annotated[int, Query(ge=0)] = 0) -> list[Job]:
+    """List the team's jobs, newest first."""
+    return service.list_jobs(session, team_id=key.team_id, state=state, kind=kind, limit=limit,
+                             offset=offset)
+
+
+@router.get("/v1/jobs/{job_id}", response_model=JobPublic)
+def read_job(job_id: str, key: CurrentKey, session: SessionDep) -> Job:
+    """Return a job's state, stage, progress and error."""
+    return _get(session, key, job_id)
+
+
+@router.post("/v1/jobs/{job_id}/cancel", response_model=JobPublic,
+             responses=error_responses(409))
+def cancel_job(job_id: str, key: CurrentKey, session: SessionDep) -> Job:
+    """Cancel a queued or running job (a running one stops at its next progress report)."""
+    job = _get(session, key, job_id)
+    require_writer(key)
+    return service.cancel(session, job=job)
+
+
+@router.post("/v1/jobs/{job_id}/retry", response_model=JobPublic, status_code=202,
+             responses=error_responses(409))
+def retry_job(job_id: str, key: CurrentKey, session: SessionDep) -> Job:
+    """Queue a failed or cancelled job again, with its attempts reset."""
+    job = _get(session, key, job_id)
+    require_writer(key)
+    return service.retry(session, job=job)

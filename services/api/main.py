@@ -1,0 +1,79 @@
+"""The API application: ``create_app(settings)``; ``pirqa serve`` runs it with uvicorn."""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+from fastapi import FastAPI
+from sqlalchemy import Engine
+
+import pirqa
+from pirqa.config import Settings, get_settings
+from pirqa.db import make_engine, make_sessionmaker
+from pirqa.storage import ObjectStore, store_from_settings
+from services.api import blobs, health
+from services.api.artifacts.routes import router as artifacts_router
+from services.api.errors import install_handlers
+from services.api.jobs.routes import router as jobs_router
+from services.api.models.routes import router as models_router
+from services.api.sites.routes import router as sites_router
+from services.api.structures.routes import router as structures_router
+from services.api.teams.routes import router as teams_router
+from services.api.uploads.routes import router as uploads_router
+
+log = logging.getLogger("pirqa.api")
+
+
+def create_app(settings: Settings | None = None, *, store: ObjectStore | None = None,
+               engine: Engine | None = None) -> FastAPI:
+    """Build the API for ``settings`` (default: the process's); ``store``/``engine`` override
+    the ones the settings describe (tests pass their own)."""
+    settings = settings or get_settings()
+    app = FastAPI(title="Pirqa", version=pirqa.__version__,
+                  description="Restore eroded archaeological structures in point clouds. "
+                              "Authenticate with 'Authorization: Bearer <API key>'.")
+    app.state.settings = settings
+    app.state.engine = engine or make_engine(settings.database_url)
+    app.state.sessionmaker = make_sessionmaker(app.state.engine)
+    app.state.store = store or store_from_settings(settings)
+    install_handlers(app)
+    for router in (teams_router, sites_router, structures_router, uploads_router, jobs_router,
+                   artifacts_router, models_router, blobs.router, health.router):
+        app.include_router(router)
+    _connect_queue(settings)
+    _instrument(app, settings)
+    return app
+
+
+def _connect_queue(settings: Settings) -> None:
+    try:
+        from pirqa import queue
+    except ImportError:
+        log.warning("pirqa.queue is not installed: submitted jobs stay queued")
+        return
+    queue.configure(settings)
+
+
+def _instrument(app: FastAPI, settings: Settings) -> None:
+    try:
+        from pirqa import metrics
+    except ImportError:
+        metrics = None
+    if metrics is not None:
+        depth: Any = None
+        try:
+            from pirqa import queue
+
+            def depth() -> dict[str, int]:
+                return queue.queue_depths(settings)
+        except ImportError:
+            pass
+        metrics.instrument_app(app, queue_depth=depth)
+        return
+    from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+    from starlette.responses import Response
+
+    @app.get("/metrics", include_in_schema=False)
+    def _metrics() -> Response:
+        return Response(generate_latest(), media_type=CONTENT_TYPE_LATEST)

@@ -1,0 +1,1 @@
+"""Model versions: the team's own and the institution's (team_id NULL); operators promote."""

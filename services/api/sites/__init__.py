@@ -1,0 +1,1 @@
+"""Sites: an excavation with its coordinate reference system."""

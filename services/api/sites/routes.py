@@ -1,0 +1,65 @@
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, Query, Response
+
+from services.api.deps import CurrentKey, SessionDep, WriterKey, require_writer
+from services.api.errors import error_responses, not_found
+from services.api.sites import service
+from services.api.sites.schemas import SiteCreate, SitePublic, SiteUpdate
+
+router = APIRouter(tags=["sites"], responses=error_responses(401, 403, 404))
+
+Limit = Annotated[int, Query(ge=1, le=1000)]
+Offset = Annotated[int, Query(ge=0)]
+
+
+def present(site) -> SitePublic:
+    return SitePublic.model_validate(site)
+
+
+@router.post("/v1/sites", response_model=SitePublic, status_code=201,
+             responses=error_responses(422))
+def create_site(body: SiteCreate, key: WriterKey, session: SessionDep) -> SitePublic:
+    """Create a site; its CRS must be one pyproj knows."""
+    return present(service.create(session, team_id=key.team_id, body=body))
+
+
+@router.get("/v1/sites", response_model=list[SitePublic])
+def list_sites(key: CurrentKey, session: SessionDep, limit: Limit = 100,
+               offset: Offset = 0) -> list[SitePublic]:
+    """List the team's sites, oldest first."""
+    return [present(s) for s in service.list_sites(session, team_id=key.team_id, limit=limit,
+                                                   offset=offset)]
+
+
+@router.get("/v1/sites/{site_id}", response_model=SitePublic)
+def read_site(site_id: str, key: CurrentKey, session: SessionDep) -> SitePublic:
+    """Return one site."""
+    site = service.get(session, team_id=key.team_id, site_id=site_id)
+    if site is None:
+        raise not_found("site", site_id)
+    return present(site)
+
+
+@router.patch("/v1/sites/{site_id}", response_model=SitePublic, responses=error_responses(422))
+def update_site(site_id: str, body: SiteUpdate, key: CurrentKey,
+                session: SessionDep) -> SitePublic:
+    """Rename a site or change its description."""
+    site = service.get(session, team_id=key.team_id, site_id=site_id)
+    if site is None:
+        raise not_found("site", site_id)
+    require_writer(key)
+    return present(service.update(session, site=site, body=body))
+
+
+@router.delete("/v1/sites/{site_id}", status_code=204)
+def delete_site(site_id: str, key: CurrentKey, session: SessionDep) -> Response:
+    """Delete a site and its structures."""
+    site = service.get(session, team_id=key.team_id, site_id=site_id)
+    if site is None:
+        raise not_found("site", site_id)
+    require_writer(key)
+    service.delete(session, site=site)
+    return Response(status_code=204)

@@ -1,0 +1,31 @@
+from __future__ import annotations
+
+from datetime import datetime
+
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class SiteCreate(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    name: str = Field(min_length=1, max_length=200)
+    crs: str = Field(min_length=1, max_length=2000,
+                     description="the clouds' CRS: 'EPSG:32719', a WKT or a PROJ string")
+    description: str | None = Field(default=None, max_length=10000)
+
+
+class SiteUpdate(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    name: str | None = Field(default=None, min_length=1, max_length=200)
+    description: str | None = Field(default=None, max_length=10000)
+
+
+class SitePublic(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+    id: str
+    team_id: str
+    name: str
+    crs: str
+    crs_epsg: int | None
+    description: str | None
+    created_at: datetime
+    updated_at: datetime

@@ -1,0 +1,1 @@
+"""Structures: one wall or building of a site, with its footprint and expected height."""

@@ -1,0 +1,69 @@
+from __future__ import annotations
+
+from typing import Any
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from pirqa.db import Site, Structure, utcnow
+from services.api.structures.schemas import StructureCreate, StructureUpdate
+
+
+def validate_footprint(obj: dict[str, Any]) -> tuple[dict[str, Any], float | None]:
+    """Return the footprint as a FeatureCollection and its expected height property.
+
+    Raises :class:`pirqa.errors.FootprintError` (a 422) with what is wrong with it.
+    """
+    from pirqa.mcop.footprint import parse_footprint
+
+    fp = parse_footprint(obj, source="footprint")
+    collection = fp.geojson
+    if collection.get("type") == "Feature":
+        collection = {"type": "FeatureCollection", "features": [collection]}
+    return collection, fp.expected_height_m
+
+
+def get(session: Session, *, team_id: str, structure_id: str) -> Structure | None:
+    row = session.get(Structure, structure_id)
+    return row if row is not None and row.team_id == team_id else None
+
+
+def list_structures(session: Session, *, site: Site, limit: int, offset: int) -> list[Structure]:
+    return list(session.scalars(select(Structure).where(Structure.site_id == site.id)
+                                .order_by(Structure.created_at, Structure.id)
+                                .limit(limit).offset(offset)))
+
+
+def create(session: Session, *, site: Site, body: StructureCreate) -> Structure:
+    footprint, height = validate_footprint(body.footprint)
+    now = utcnow()
+    row = Structure(team_id=site.team_id, site_id=site.id, name=body.name.strip(),
+                    footprint=footprint,
+                    expected_height_m=body.expected_height_m if body.expected_height_m
+                    is not None else height,
+                    notes=body.notes, created_at=now, updated_at=now)
+    session.add(row)
+    session.commit()
+    return row
+
+
+def update(session: Session, *, structure: Structure, body: StructureUpdate) -> Structure:
+    changes = body.model_dump(exclude_unset=True)
+    if changes.get("footprint") is not None:
+        structure.footprint, height = validate_footprint(changes["footprint"])
+        if "expected_height_m" not in changes and height is not None:
+            structure.expected_height_m = height
+    if changes.get("name") is not None:
+        structure.name = changes["name"].strip()
+    if "expected_height_m" in changes:
+        structure.expected_height_m = changes["expected_height_m"]
+    if "notes" in changes:
+        structure.notes = changes["notes"]
+    structure.updated_at = utcnow()
+    session.commit()
+    return structure
+
+
+def delete(session: Session, *, structure: Structure) -> None:
+    session.delete(structure)
+    session.commit()

@@ -1,0 +1,1 @@
+"""Teams: every row of Pirqa belongs to one."""

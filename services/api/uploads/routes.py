@@ -1,0 +1,135 @@
+from __future__ import annotations
+
+import hashlib
+import tempfile
+from typing import IO, Annotated
+
+from fastapi import APIRouter, Path, Query, Request, Response
+from starlette.concurrency import run_in_threadpool
+
+from pirqa.db import Upload
+from services.api.deps import CurrentKey, SessionDep, SettingsDep, StoreDep, WriterKey
+from services.api.deps import require_writer as _require_writer
+from services.api.errors import Invalid, error_responses, not_found
+from services.api.uploads import service
+from services.api.uploads.schemas import PartPublic, PresignedPart, UploadCreate, UploadPublic
+
+router = APIRouter(tags=["uploads"], responses=error_responses(401, 403, 404))
+
+PartNumber = Annotated[int, Path(ge=1, le=service.MAX_PARTS)]
+SPOOL_IN_MEMORY = 1024 * 1024
+
+
+def _get(session, key, upload_id: str, *, lock: bool = False) -> Upload:
+    row = service.get(session, team_id=key.team_id, upload_id=upload_id, lock=lock)
+    if row is None:
+        raise not_found("upload", upload_id)
+    return row
+
+
+def _for_write(session, key, upload_id: str, *, lock: bool = False) -> Upload:
+    row = _get(session, key, upload_id, lock=lock)
+    _require_writer(key)
+    return row
+
+
+def absolute(request: Request, url: str) -> str:
+    """Make the local store's API-relative URLs absolute for the client."""
+    return str(request.base_url).rstrip("/") + url if url.startswith("/") else url
+
+
+async def spool_body(request: Request, *, limit: int, what: str) -> tuple[IO[bytes], int, str]:
+    """Stream the request body to a spool file; return (file at 0, size, sha256 hex).
+
+    More than ``limit`` bytes is refused as soon as they arrive.
+    """
+    spool = tempfile.SpooledTemporaryFile(max_size=SPOOL_IN_MEMORY)  # noqa: SIM115 - returned
+    digest = hashlib.sha256()
+    size = 0
+    try:
+        async for chunk in request.stream():
+            size += len(chunk)
+            if size > limit:
+                raise Invalid(f"{what} must have exactly {limit} bytes; more were sent")
+            digest.update(chunk)
+            spool.write(chunk)
+    except BaseException:
+        spool.close()
+        raise
+    spool.seek(0)
+    return spool, size, digest.hexdigest()
+
+
+@router.post("/v1/uploads", response_model=UploadPublic, status_code=201,
+             responses=error_responses(413, 422))
+def create_upload(body: UploadCreate, key: WriterKey, session: SessionDep, store: StoreDep,
+                  settings: SettingsDep) -> Upload:
+    """Start an upload; the answer says the part size and how many parts to send."""
+    return service.create(session, team_id=key.team_id, body=body, store=store,
+                          part_size=settings.part_size,
+                          max_upload_bytes=settings.max_upload_bytes)
+
+
+@router.get("/v1/uploads", response_model=list[UploadPublic])
+def list_uploads(key: CurrentKey, session: SessionDep,
+                 limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+                 offset: Annotated[int, Query(ge=0)] = 0) -> list[Upload]:
+    """List the team's uploads, oldest first."""
+    return service.list_uploads(session, team_id=key.team_id, limit=limit, offset=offset)
+
+
+@router.get("/v1/uploads/{upload_id}", response_model=UploadPublic)
+def read_upload(upload_id: str, key: CurrentKey, session: SessionDep) -> Upload:
+    """Return an upload with the parts received so far."""
+    return _get(session, key, upload_id)
+
+
+@router.put("/v1/uploads/{upload_id}/parts/{n}", response_model=PartPublic,
+            responses=error_responses(409, 422),
+            openapi_extra={"requestBody": {"required": True, "content": {
+                "application/octet-stream": {"schema": {"type": "string",
+                                                        "format": "binary"}}}}})
+async def put_part(upload_id: str, n: PartNumber, request: Request, key: CurrentKey,
+                   session: SessionDep, store: StoreDep) -> PartPublic:
+    """Send part ``n`` (from 1) as the raw request body; sending it again replaces it."""
+    upload = await run_in_threadpool(_for_write, session, key, upload_id)
+    service.require_open(upload)
+    expected = service.expected_part_size(upload, n)
+    declared = request.headers.get("content-length")
+    if declared is not None and declared.isdigit() and int(declared) != expected:
+        raise Invalid(f"part {n} must have exactly {expected} bytes, got {declared}")
+    spool, size, digest = await spool_body(request, limit=expected, what=f"part {n}")
+    with spool:
+        part = await run_in_threadpool(lambda: service.put_part(
+            session, upload=upload, n=n, stream=spool, length=size, sha256=digest, store=store))
+    return PartPublic(n=part.n, size_bytes=part.size_bytes, sha256=part.sha256, etag=part.etag)
+
+
+@router.post("/v1/uploads/{upload_id}/parts/{n}/url", response_model=PresignedPart,
+             responses=error_responses(409, 422))
+def presign_part(upload_id: str, n: PartNumber, request: Request, key: CurrentKey,
+                 session: SessionDep, store: StoreDep, settings: SettingsDep) -> PresignedPart:
+    """Return a short-lived URL to PUT part ``n`` to directly (for big files)."""
+    upload = _for_write(session, key, upload_id)
+    url, size, expires_at = service.presign_part(upload=upload, n=n, store=store,
+                                                 ttl_s=settings.presign_ttl_s)
+    return PresignedPart(n=n, url=absolute(request, url), size_bytes=size,
+                         expires_at=expires_at)
+
+
+@router.post("/v1/uploads/{upload_id}/commit", response_model=UploadPublic,
+             responses=error_responses(409, 422))
+def commit_upload(upload_id: str, key: CurrentKey, session: SessionDep,
+                  store: StoreDep) -> Upload:
+    """Join the parts and check the size and sha256; the upload is usable afterwards."""
+    upload = _for_write(session, key, upload_id, lock=True)
+    return service.commit(session, upload=upload, store=store)
+
+
+@router.delete("/v1/uploads/{upload_id}", status_code=204)
+def delete_upload(upload_id: str, key: CurrentKey, session: SessionDep,
+                  store: StoreDep) -> Response:
+    """Abort an upload or delete a committed file."""
+    upload = _for_write(session, key, upload_id)
+    service.delete(session, upload=upload, store=store)
+    return Response(status_code=204)

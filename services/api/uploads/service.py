@@ -1,0 +1,172 @@
+from __future__ import annotations
+
+import math
+import mimetypes
+from datetime import timedelta
+from typing import IO
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from pirqa.db import Upload, UploadPart, new_id, utcnow
+from pirqa.storage import ObjectStore, PartInfo, upload_key
+from services.api.errors import Conflict, Invalid, TooLarge
+from services.api.uploads.schemas import UploadCreate
+
+MAX_PARTS = 10000  # the S3 limit
+MiB = 1024 * 1024
+
+
+def choose_part_size(size_bytes: int, *, part_size: int, min_part_size: int) -> int:
+    """The configured part size, raised to the store's minimum and to fit in 10000 parts."""
+    size = max(part_size, min_part_size)
+    if math.ceil(size_bytes / size) > MAX_PARTS:
+        size = math.ceil(math.ceil(size_bytes / MAX_PARTS) / MiB) * MiB
+    return size
+
+
+def expected_part_size(upload: Upload, n: int) -> int:
+    """Bytes part ``n`` must have; raises 422 for a part number past the end."""
+    count = upload.part_count
+    if not 1 <= n <= count:
+        raise Invalid(f"part {n} is out of range: this upload of {upload.size_bytes} bytes has "
+                      f"parts 1 to {count} of {upload.part_size} bytes")
+    if n < count:
+        return upload.part_size
+    return upload.size_bytes - upload.part_size * (count - 1)
+
+
+def _fmt_numbers(ns: list[int]) -> str:
+    shown = ", ".join(str(n) for n in ns[:10])
+    return shown + (f" and {len(ns) - 10} more" if len(ns) > 10 else "")
+
+
+def get(session: Session, *, team_id: str, upload_id: str, lock: bool = False) -> Upload | None:
+    stmt = select(Upload).where(Upload.id == upload_id)
+    if lock:
+        stmt = stmt.with_for_update()
+    row = session.scalars(stmt).first()
+    return row if row is not None and row.team_id == team_id else None
+
+
+def list_uploads(session: Session, *, team_id: str, limit: int, offset: int) -> list[Upload]:
+    return list(session.scalars(select(Upload).where(Upload.team_id == team_id)
+                                .order_by(Upload.created_at, Upload.id)
+                                .limit(limit).offset(offset)))
+
+
+def create(session: Session, *, team_id: str, body: UploadCreate, store: ObjectStore,
+           part_size: int, max_upload_bytes: int) -> Upload:
+    """Register an upload and start its multipart upload in the store."""
+    if body.size_bytes > max_upload_bytes:
+        raise TooLarge(f"the file has {body.size_bytes} bytes but uploads may have at most "
+                       f"{max_upload_bytes} bytes; split the cloud or ask an operator to raise "
+                       "the limit")
+    upload_id = new_id()
+    key = upload_key(team_id, upload_id, body.filename)
+    ctype = mimetypes.guess_type(body.filename)[0] or "application/octet-stream"
+    multipart_id = store.create_multipart(key, content_type=ctype)
+    row = Upload(id=upload_id, team_id=team_id, filename=body.filename, state="created",
+                 size_bytes=body.size_bytes, sha256=body.sha256.lower(), object_key=key,
+                 part_size=choose_part_size(body.size_bytes, part_size=part_size,
+                                            min_part_size=store.min_part_size),
+                 multipart_id=multipart_id, created_at=utcnow())
+    session.add(row)
+    session.commit()
+    return row
+
+
+def require_open(upload: Upload) -> None:
+    if upload.state == "committed":
+        raise Conflict(f"upload {upload.id} is committed already; its parts cannot change "
+                       "(create a new upload to send another file)")
+    if upload.state == "aborted":
+        raise Conflict(f"upload {upload.id} was deleted; create a new upload")
+
+
+def put_part(session: Session, *, upload: Upload, n: int, stream: IO[bytes], length: int,
+             sha256: str, store: ObjectStore) -> UploadPart:
+    """Send part ``n`` to the store and record it; sending a part again replaces it."""
+    require_open(upload)
+    expected = expected_part_size(upload, n)
+    if length != expected:
+        raise Invalid(f"part {n} must have exactly {expected} bytes, got {length}")
+    info = store.upload_part(upload.object_key, upload.multipart_id or "", n, stream, length)
+    part = session.get(UploadPart, (upload.id, n))
+    if part is None:
+        part = UploadPart(upload_id=upload.id, n=n)
+        session.add(part)
+    part.size_bytes, part.etag, part.sha256, part.received_at = length, info.etag, sha256, utcnow()
+    session.commit()
+    return part
+
+
+def presign_part(*, upload: Upload, n: int, store: ObjectStore,
+                 ttl_s: int) -> tuple[str, int, object]:
+    """A URL that accepts a PUT of part ``n`` for ``ttl_s`` seconds; (url, size, expiry)."""
+    require_open(upload)
+    size = expected_part_size(upload, n)
+    url = store.presign_upload_part(upload.object_key, upload.multipart_id or "", n, ttl_s)
+    return url, size, utcnow() + timedelta(seconds=ttl_s)
+
+
+def commit(session: Session, *, upload: Upload, store: ObjectStore) -> Upload:
+    """Join the parts and check size and sha256; on a mismatch the parts are discarded."""
+    if upload.state == "committed":
+        return upload
+    require_open(upload)
+    count = upload.part_count
+    stored = {p.n: p for p in store.list_parts(upload.object_key, upload.multipart_id or "")}
+    recorded = {p.n: p for p in upload.parts}
+    missing = [n for n in range(1, count + 1) if n not in stored and n not in recorded]
+    if missing:
+        raise Conflict(f"part{'s' if len(missing) > 1 else ''} {_fmt_numbers(missing)} of "
+                       f"{count} {'have' if len(missing) > 1 else 'has'} not been uploaded; "
+                       "upload them and commit again", code="parts_missing")
+    chosen: list[PartInfo] = []
+    for n in range(1, count + 1):
+        have, mine = stored.get(n), recorded.get(n)
+        size = have.size if have is not None else mine.size_bytes
+        expected = expected_part_size(upload, n)
+        if size != expected:
+            raise Invalid(f"part {n} has {size} bytes but must have {expected}; upload it "
+                          "again and commit", code="part_size_mismatch")
+        # the API's own record is exact; a part sent to a presigned URL is known from the store
+        chosen.append(PartInfo(n=n, etag=mine.etag if mine is not None else have.etag,
+                               size=size))
+    info = store.complete_multipart(upload.object_key, upload.multipart_id or "", chosen)
+    digest = store.sha256(upload.object_key)
+    if info.size != upload.size_bytes or digest != upload.sha256:
+        _restart(session, upload=upload, store=store)
+        raise Invalid(f"the uploaded bytes ({info.size} bytes, sha256 {digest}) do not match "
+                      f"the file declared when the upload was created ({upload.size_bytes} "
+                      f"bytes, sha256 {upload.sha256}); the parts were discarded: upload every "
+                      "part again and commit", code="checksum_mismatch")
+    upload.state = "committed"
+    upload.committed_at = utcnow()
+    upload.multipart_id = None
+    session.commit()
+    return upload
+
+
+def _restart(session: Session, *, upload: Upload, store: ObjectStore) -> None:
+    store.delete(upload.object_key)
+    ctype = mimetypes.guess_type(upload.filename)[0] or "application/octet-stream"
+    upload.multipart_id = store.create_multipart(upload.object_key, content_type=ctype)
+    for part in list(upload.parts):
+        session.delete(part)
+    session.commit()
+    session.refresh(upload)
+
+
+def delete(session: Session, *, upload: Upload, store: ObjectStore) -> None:
+    """Abort the multipart upload or delete the object; the row stays as ``aborted``."""
+    if upload.state == "created" and upload.multipart_id:
+        store.abort_multipart(upload.object_key, upload.multipart_id)
+    store.delete(upload.object_key)
+    upload.state = "aborted"
+    upload.aborted_at = utcnow()
+    upload.multipart_id = None
+    for part in list(upload.parts):
+        session.delete(part)
+    session.commit()

@@ -1,0 +1,73 @@
+"""``pirqa serve [--host H] [--port P]``: migrate the database, then run the API.
+
+On the embedded default (no broker configured) the job workers start with it, as child
+processes (:func:`pirqa.queue.start_embedded_workers`), and stop when it stops.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+
+log = logging.getLogger("pirqa.serve")
+
+
+def register(sub) -> None:
+    p = sub.add_parser("serve", help="run the HTTP API (and, on the embedded default, workers)")
+    p.add_argument("--host", default=None, help="address to listen on (default PIRQA_HOST or "
+                                                "127.0.0.1)")
+    p.add_argument("--port", type=int, default=None, help="port (default PIRQA_PORT or 8000)")
+    p.add_argument("--workers", choices=("auto", "yes", "no"), default="auto",
+                   help="start embedded job workers: auto = when no broker is configured")
+    p.set_defaults(func=run)
+
+
+def start_workers(settings):
+    """Start the embedded workers if the queue module offers them; return a handle or None."""
+    try:
+        from pirqa import queue
+    except ImportError:
+        log.warning("pirqa.queue is not installed: jobs stay queued until a worker runs")
+        return None
+    start = getattr(queue, "start_embedded_workers", None)
+    if start is None:
+        log.warning("this pirqa.queue cannot start embedded workers; start 'pirqa worker'")
+        return None
+    return start(settings)
+
+
+def run(args: argparse.Namespace) -> int:
+    import uvicorn
+
+    from pirqa.config import get_settings
+    from pirqa.db import init_db
+    from services.api.main import create_app
+
+    settings = get_settings()
+    logging.basicConfig(level=settings.log_level.upper(),
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    init_db(settings.database_url)
+    app = create_app(settings)
+    want_workers = args.workers == "yes" or (args.workers == "auto" and settings.embedded_broker)
+    workers = start_workers(settings) if want_workers else None
+    host = args.host or settings.host
+    port = args.port if args.port is not None else settings.port
+    try:
+        print(f"pirqa API on http://{host}:{port} (database {_redact(settings.database_url)}, "
+              f"{'local' if settings.embedded_store else 'S3'} object store, "
+              f"{'embedded workers' if workers else 'no embedded workers'})", flush=True)
+        uvicorn.Server(uvicorn.Config(app, host=host, port=port,
+                                      log_level=settings.log_level.lower())).run()
+    finally:
+        if workers is not None:
+            workers.stop()
+    return 0
+
+
+def _redact(url: str) -> str:
+    from sqlalchemy.engine import make_url
+
+    try:
+        return make_url(url).render_as_string(hide_password=True)
+    except Exception:  # noqa: BLE001 - only for a log line
+        return "(unparsable URL)"
