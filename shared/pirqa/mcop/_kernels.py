@@ -51,6 +51,8 @@ def _nearest_on_curve(x, y, grid, gx0, gy0, cell, vertices, cum, closed):
             best = d2
             s_best = cum[k] + t * (cum[k + 1] - cum[k])
             side = bx * qy - by * qx
+    if closed and s_best >= cum[nseg]:
+        s_best -= cum[nseg]  # the ring's end vertex is its start
     u = math.sqrt(best)
     if side < 0:
         u = -u
@@ -135,7 +137,8 @@ def project_points(xyz, grid, gx0, gy0, cell, vertices, cum, closed, spacing, wi
                                 step)
             if row < 0 or row >= height or d <= 0.0:
                 continue
-            if d < depth[row, col]:
-                depth[row, col] = d
+            d32 = np.float32(d)
+            if d32 < depth[row, col]:
+                depth[row, col] = d32
                 index[row, col] = i
     return depth, index

@@ -372,8 +372,11 @@ def project_reference(xyz: np.ndarray, cam: Camera) -> tuple[np.ndarray, np.ndar
         rows = np.arange(len(k))
         dist = np.sqrt(d2[rows, k])
         cross = seg[k, 0] * q[rows, k, 1] - seg[k, 1] * q[rows, k, 0]
-        s[lo:lo + 2000] = cam.lookup.cum[k] + t[rows, k] * np.sqrt(l2[k])
+        cum = cam.lookup.cum
+        s[lo:lo + 2000] = cum[k] + t[rows, k] * (cum[k + 1] - cum[k])
         u[lo:lo + 2000] = np.where(cross < 0, -dist, dist)
+    if cam.curve.closed:
+        s = np.where(s >= cam.lookup.cum[-1], s - cam.lookup.cum[-1], s)
     # the kernel only sees points inside its lookup grid's reach
     lk = cam.lookup
     cx = np.floor((xyz[:, 0] - lk.x0) / lk.cell).astype(np.int64)
