@@ -148,7 +148,8 @@ def _check_shape(coords: np.ndarray, closed: bool) -> None:
 
     if closed:
         geom = shapely.Polygon(coords)
-        if geom.area < 1e-4:
+        centred = coords - coords.mean(axis=0)
+        if np.linalg.svd(centred, compute_uv=False)[-1] < 1e-6 * max(1.0, len(coords)):
             raise FootprintError("the Polygon footprint is degenerate (zero area): its vertices "
                                  "lie on a line")
         if not geom.is_valid:
