@@ -439,9 +439,11 @@ class LocalStore(ObjectStore):
         return hmac.compare_digest(want, sig or "")
 
     def check(self) -> None:
-        for sub in ("data", "tmp"):
-            if not os.access(self.root / sub, os.W_OK):
-                raise OSError(f"the object folder {self.root / sub} is not writable")
+        if not (self.root / "data").is_dir():
+            raise OSError(f"the object folder {self.root / 'data'} is missing")
+        fd, probe = tempfile.mkstemp(dir=self.root / "tmp")  # raises when it is not writable
+        os.close(fd)
+        os.unlink(probe)
 
 
 class _ConcatReader(io.RawIOBase):
