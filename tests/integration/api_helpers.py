@@ -5,7 +5,16 @@ from __future__ import annotations
 import hashlib
 from dataclasses import dataclass, field
 
+from fastapi import FastAPI
 from fastapi.testclient import TestClient
+from sqlalchemy import Engine
+
+from pirqa.config import Settings
+from pirqa.storage import ObjectStore
+
+# small parts so that multi-part uploads stay tiny in tests
+TEST_PART_SIZE = 1024
+TEST_MAX_UPLOAD = 200_000
 
 
 @dataclass
@@ -45,3 +54,9 @@ def upload_bytes(client: TestClient, headers: dict[str, str], data: bytes,
     r = client.post(f"/v1/uploads/{up['id']}/commit", headers=headers)
     assert r.status_code == 200, r.text
     return r.json()
+
+
+def make_app(settings: Settings, store: ObjectStore, engine: Engine) -> FastAPI:
+    from services.api.main import create_app
+
+    return create_app(settings, store=store, engine=engine)

@@ -12,7 +12,7 @@ import uuid
 from collections.abc import Callable, Iterator
 
 import pytest
-from api_helpers import TeamKeys
+from api_helpers import TEST_MAX_UPLOAD, TEST_PART_SIZE, TeamKeys, make_app
 from fastapi import FastAPI
 from fastapi.testclient import TestClient
 from fixtures_services import create_database, drop_database
@@ -20,11 +20,7 @@ from sqlalchemy import Engine
 
 from pirqa.config import Settings
 from pirqa.db import init_db, make_engine
-from pirqa.storage import LocalStore, ObjectStore
-
-# small parts so that multi-part uploads stay tiny in tests
-TEST_PART_SIZE = 1024
-TEST_MAX_UPLOAD = 200_000
+from pirqa.storage import LocalStore
 
 
 @pytest.fixture(scope="session")
@@ -58,12 +54,6 @@ def local_store(api_settings: Settings) -> LocalStore:
     return LocalStore(api_settings.objects_dir, secret_key=api_settings.secret_key)
 
 
-def make_app(settings: Settings, store: ObjectStore, engine: Engine) -> FastAPI:
-    from services.api.main import create_app
-
-    return create_app(settings, store=store, engine=engine)
-
-
 @pytest.fixture(scope="session")
 def app(api_settings: Settings, local_store: LocalStore, pg_engine: Engine) -> FastAPI:
     return make_app(api_settings, local_store, pg_engine)
@@ -91,3 +81,8 @@ def make_team(pg_url: str) -> Callable[..., TeamKeys]:
         return team
 
     return make
+
+
+# the real service processes (SeaweedFS, Redis database, Celery workers + beat): see
+# fixtures_services.py
+from fixtures_services import redis_db, seaweed, stack  # noqa: E402, F401, I001
