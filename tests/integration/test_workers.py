@@ -13,15 +13,12 @@ import urllib.request
 from pathlib import Path
 
 import pytest
-from fixtures_services import (  # noqa: F401 - fixtures
+from fixtures_services import (
     Seeded,
     Stack,
     free_port,
-    redis_db,
     restart_redis,
-    seaweed,
     seed_projection_input,
-    stack,
     wait_for,
     write_wall,
 )
