@@ -1,0 +1,189 @@
+"""Jobs over HTTP: submit with Idempotency-Key, state as the workers move it, cancel, retry,
+artifacts with presigned URLs, model versions."""
+
+from __future__ import annotations
+
+import pytest
+from api_helpers import WALL_FOOTPRINT, upload_bytes
+
+from pirqa import jobs
+from pirqa.db import make_sessionmaker
+from pirqa.storage import artifact_key
+
+pytestmark = pytest.mark.integration
+
+
+@pytest.fixture
+def inputs(client, make_team):
+    """A team with a site, a structure and a committed upload."""
+    team = make_team()
+    h = team.auth()
+    site = client.post("/v1/sites", headers=h, json={"name": "s", "crs": "EPSG:32719"}).json()
+    st = client.post(f"/v1/sites/{site['id']}/structures", headers=h,
+                     json={"name": "w", "footprint": WALL_FOOTPRINT}).json()
+    up = upload_bytes(client, h, b"ply\nformat ascii 1.0\n" * 10)
+    return team, st["id"], up["id"]
+
+
+def _submit(client, team, structure_id, upload_id, key=None, **extra):
+    headers = {**team.auth(), **({"Idempotency-Key": key} if key else {})}
+    return client.post("/v1/jobs", headers=headers, json={
+        "kind": "project", "structure_id": structure_id, "upload_id": upload_id, **extra})
+
+
+def test_submit_is_idempotent(client, inputs) -> None:
+    team, st, up = inputs
+    first = _submit(client, team, st, up, key="submit-1", params={"pixel_size": 0.02})
+    assert first.status_code == 202, first.text
+    job = first.json()
+    assert (job["state"], job["progress"], job["attempts"], job["kind"]) == ("queued", 0.0, 0,
+                                                                            "project")
+    assert job["params"] == {"pixel_size": 0.02} and first.headers["location"].endswith(job["id"])
+    assert job["enqueued_at"] is not None  # sent to the (embedded) broker
+    again = _submit(client, team, st, up, key="submit-1", params={"pixel_size": 0.02})
+    assert again.status_code == 200 and again.json()["id"] == job["id"]
+    other = _submit(client, team, st, up, key="submit-2")
+    assert other.status_code == 202 and other.json()["id"] != job["id"]
+    clash = _submit(client, team, st, up, key="submit-1", params={"pixel_size": 0.05})
+    assert clash.status_code == 409 and job["id"] in clash.json()["error"]["message"]
+    without = [_submit(client, team, st, up).json()["id"] for _ in range(2)]
+    assert len(set(without)) == 2
+    listed = client.get("/v1/jobs", headers=team.auth()).json()
+    assert len(listed) == 4 and listed[0]["id"] == without[1]  # newest first
+    assert [j["id"] for j in client.get("/v1/jobs?state=queued&limit=1",
+                                        headers=team.auth()).json()] == [without[1]]
+
+
+def test_submit_checks_its_inputs(client, inputs, make_team) -> None:
+    team, st, up = inputs
+    r = client.post("/v1/jobs", headers=team.auth(), json={"kind": "project",
+                                                           "structure_id": st})
+    assert r.status_code == 422 and "upload_id" in r.json()["error"]["message"]
+    r = client.post("/v1/jobs", headers=team.auth(), json={"kind": "paint"})
+    assert r.status_code == 422
+    r = _submit(client, team, st, "no-such-upload")
+    assert r.status_code == 404 and "upload" in r.json()["error"]["message"]
+    # another team's structure is not found either
+    other = make_team(roles=("member",))
+    r = client.post("/v1/jobs", headers=other.auth(), json={
+        "kind": "project", "structure_id": st, "upload_id": up})
+    assert r.status_code == 404
+    r = client.post("/v1/jobs", headers=team.auth(), json={"kind": "project",
+                    "structure_id": st, "upload_id": up, "params": [1, 2]})
+    assert r.status_code == 422
+
+
+def test_state_moves_with_the_worker_calls(client, inputs, pg_engine) -> None:
+    team, st, up = inputs
+    job_id = _submit(client, team, st, up).json()["id"]
+    with make_sessionmaker(pg_engine)() as s:
+        assert jobs.start_attempt(s, job_id, task_id="t1")
+        assert not jobs.start_attempt(s, job_id, task_id="t2")  # a duplicate delivery
+        jobs.set_progress(s, job_id, stage="projecting", progress=0.4)
+    got = client.get(f"/v1/jobs/{job_id}", headers=team.auth(role="viewer")).json()
+    assert (got["state"], got["stage"], got["progress"], got["attempts"]) == (
+        "running", "projecting", 0.4, 1)
+    with make_sessionmaker(pg_engine)() as s:
+        jobs.fail(s, job_id, error="The cloud has no points inside the footprint; check that "
+                                   "the footprint is in the cloud's CRS.")
+    got = client.get(f"/v1/jobs/{job_id}", headers=team.auth()).json()
+    assert got["state"] == "failed" and "footprint" in got["error"]
+    r = client.post(f"/v1/jobs/{job_id}/cancel", headers=team.auth())
+    assert r.status_code == 409 and "already failed" in r.json()["error"]["message"]
+    r = client.post(f"/v1/jobs/{job_id}/retry", headers=team.auth())
+    assert r.status_code == 202
+    assert (r.json()["state"], r.json()["attempts"], r.json()["error"]) == ("queued", 0, None)
+    assert r.json()["enqueued_at"] is not None
+    with make_sessionmaker(pg_engine)() as s:
+        assert jobs.start_attempt(s, job_id, task_id="t3")
+        assert jobs.succeed(s, job_id)
+    got = client.get(f"/v1/jobs/{job_id}", headers=team.auth()).json()
+    assert (got["state"], got["progress"], got["finished_at"] is not None) == ("succeeded", 1.0,
+                                                                               True)
+    r = client.post(f"/v1/jobs/{job_id}/retry", headers=team.auth())
+    assert r.status_code == 409
+
+
+def test_cancel(client, inputs, pg_engine) -> None:
+    team, st, up = inputs
+    job_id = _submit(client, team, st, up).json()["id"]
+    r = client.post(f"/v1/jobs/{job_id}/cancel", headers=team.auth())
+    assert r.status_code == 200 and r.json()["state"] == "cancelled"
+    assert client.post(f"/v1/jobs/{job_id}/cancel", headers=team.auth()).status_code == 200
+    with make_sessionmaker(pg_engine)() as s:
+        assert not jobs.start_attempt(s, job_id, task_id="late")  # the worker does nothing
+    assert client.get(f"/v1/jobs/{job_id}", headers=team.auth()).json()["attempts"] == 0
+    # a running job: the worker's next progress report learns about it
+    job2 = _submit(client, team, st, up).json()["id"]
+    with make_sessionmaker(pg_engine)() as s:
+        jobs.start_attempt(s, job2, task_id="w")
+    client.post(f"/v1/jobs/{job2}/cancel", headers=team.auth())
+    with make_sessionmaker(pg_engine)() as s:
+        assert not jobs.set_progress(s, job2, stage="projecting", progress=0.5)
+        assert not jobs.succeed(s, job2)
+    assert client.get(f"/v1/jobs/{job2}", headers=team.auth()).json()["state"] == "cancelled"
+
+
+def test_artifacts_list_and_download(client, inputs, pg_engine, local_store) -> None:
+    team, st, up = inputs
+    job_id = _submit(client, team, st, up).json()["id"]
+    assert client.get(f"/v1/jobs/{job_id}/artifacts", headers=team.auth()).json() == []
+    mcop, png = b"MCOP" * 100, b"\x89PNG fake"
+    with make_sessionmaker(pg_engine)() as s:
+        jobs.start_attempt(s, job_id, task_id="w")
+        for name, data, ctype in (("structure.mcop.npz", b"old", "application/x-npz"),
+                                  ("structure.mcop.npz", mcop, "application/x-npz"),
+                                  ("preview_rgb.png", png, "image/png")):
+            key = artifact_key(team.id, job_id, name)
+            local_store.put_bytes(key, data, content_type=ctype)
+            jobs.put_artifact(s, job_id=job_id, name=name, key=key, content_type=ctype,
+                              size_bytes=len(data))
+        jobs.succeed(s, job_id)
+    listed = client.get(f"/v1/jobs/{job_id}/artifacts", headers=team.auth(role="viewer"))
+    assert listed.status_code == 200
+    arts = listed.json()
+    assert [(a["name"], a["content_type"], a["size_bytes"]) for a in arts] == [
+        ("preview_rgb.png", "image/png", len(png)),
+        ("structure.mcop.npz", "application/x-npz", len(mcop))]
+    for art, data in zip(arts, (png, mcop), strict=True):
+        assert art["url"].startswith("http") and "sig=" in art["url"]
+        got = client.get(art["url"])  # the URL alone is the permission
+        assert got.status_code == 200 and got.content == data
+        assert got.headers["content-type"].startswith(art["content_type"])
+    tampered = arts[0]["url"].replace("preview_rgb.png", "structure.mcop.npz")
+    assert client.get(tampered).status_code == 403
+    r = client.get(f"/v1/jobs/{job_id}/artifacts/structure.mcop.npz", headers=team.auth(),
+                   follow_redirects=False)
+    assert r.status_code == 307
+    assert client.get(r.headers["location"]).content == mcop
+    r = client.get(f"/v1/jobs/{job_id}/artifacts/nothing.png", headers=team.auth())
+    assert r.status_code == 404 and r.json()["error"]["code"] == "not_found"
+
+
+def test_models_list_promote_retire(client, make_team, pg_engine) -> None:
+    from services.api.models import service as models
+
+    team = make_team()
+    with make_sessionmaker(pg_engine)() as s:
+        shared = models.create(s, team_id=None, name="institution-" + team.id[:6],
+                               metrics={"psnr": 21.0})
+        v1 = models.create(s, team_id=team.id, name="walls", metrics={"psnr": 22.5},
+                           manifest={"config": "tiny"})
+        v2 = models.create(s, team_id=team.id, name="walls", parent_id=v1.id)
+    listed = {m["id"] for m in client.get("/v1/models", headers=team.auth("viewer")).json()}
+    assert {shared.id, v1.id, v2.id} <= listed
+    got = client.get(f"/v1/models/{v1.id}", headers=team.auth("viewer")).json()
+    assert got["metrics"] == {"psnr": 22.5} and got["state"] == "candidate"
+    r = client.post(f"/v1/models/{v1.id}/promote", headers=team.auth("member"))
+    assert r.status_code == 403
+    assert client.post(f"/v1/models/{v1.id}/promote",
+                       headers=team.auth("operator")).json()["state"] == "active"
+    assert client.post(f"/v1/models/{v2.id}/promote",
+                       headers=team.auth("operator")).json()["state"] == "active"
+    assert client.get(f"/v1/models/{v1.id}", headers=team.auth()).json()["state"] == "retired"
+    r = client.post(f"/v1/models/{v1.id}/promote", headers=team.auth("operator"))
+    assert r.status_code == 409 and "retired" in r.json()["error"]["message"]
+    assert client.post(f"/v1/models/{v2.id}/retire",
+                       headers=team.auth("operator")).json()["state"] == "retired"
+    active = client.get("/v1/models?state=active", headers=team.auth()).json()
+    assert v2.id not in {m["id"] for m in active}
