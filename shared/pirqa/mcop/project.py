@@ -208,9 +208,12 @@ def plan_camera(cloud: PointCloud, footprint: Footprint, *, pixel_size: float = 
     v = z - ground[col]
     faces = estimate_face_offsets(u, v)
     heights = guide_heights(guide, footprint, curve)
-    if heights is None:
-        heights = estimate_guide(col, u, v, curve.width, spacing=curve.spacing,
-                                 closed=curve.closed, face=max(faces))
+    if heights is None or guide is None:
+        # without an explicit guide, the footprint's expected height is a floor: where
+        # points stand higher (a gable, a tower's crown), the structure is that tall there
+        observed = estimate_guide(col, u, v, curve.width, spacing=curve.spacing,
+                                  closed=curve.closed, face=max(faces))
+        heights = observed if heights is None else np.maximum(heights, observed)
     shape = turn_shape(pixel_size=pixel_size, camera_distance=camera_distance,
                        top_width=faces[0] + faces[1])
     guide2 = np.concatenate([heights, heights[::-1]])
@@ -251,8 +254,10 @@ def project_cloud(cloud: PointCloud, footprint: Footprint, *, pixel_size: float 
     height_px : int, optional
         Image height; by default 256 or 384, whichever holds the guide and the turn.
     guide : float or sequence of float, optional
-        Expected height above ground: one number or heights along the footprint. Defaults to
-        the footprint's ``expected_height_m``, else estimated from the highest points.
+        Expected height above ground: one number or heights along the footprint, used as
+        given. Without it, the footprint's ``expected_height_m`` is used where the points
+        stand lower and the highest points (smoothed) where they stand higher; without
+        either, the guide is estimated from the highest points.
     camera_distance : float
         Distance of the slit camera from the faces, metres.
     reference : bool
