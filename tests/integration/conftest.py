@@ -85,4 +85,4 @@ def make_team(pg_url: str) -> Callable[..., TeamKeys]:
 
 # the real service processes (SeaweedFS, Redis database, Celery workers + beat): see
 # fixtures_services.py
-from fixtures_services import redis_db, seaweed, stack  # noqa: E402, F401, I001
+from fixtures_services import live_api, redis_db, seaweed, stack  # noqa: E402, F401, I001

@@ -468,3 +468,39 @@ def seed_projection_input(stack: Stack, cloud_path: Path, footprint: dict, *,
             return Seeded(team.id, site.id, structure.id, upload_id, key)
     finally:
         engine.dispose()
+
+
+# ------------------------------------------------------------------------------ the API
+
+
+def start_api(env: dict[str, str], log: Path, *, workers: str = "no") -> tuple[Proc, str]:
+    """Run ``pirqa serve`` (uvicorn) in a subprocess on a free port; wait for /healthz."""
+    import httpx
+
+    port = free_port()
+    argv = [sys.executable, "-m", "pirqa.cli", "serve", "--host", "127.0.0.1", "--port",
+            str(port), "--workers", workers]
+    proc = Proc("api", argv, log).start(env)
+    url = f"http://127.0.0.1:{port}"
+
+    def healthy() -> bool:
+        if not proc.alive():
+            raise RuntimeError(f"the API exited:\n{tail(log)}")
+        return httpx.get(url + "/healthz", timeout=2).status_code == 200
+
+    try:
+        wait_for(healthy, timeout=60, interval=0.25, what="the API to answer /healthz")
+    except BaseException:
+        proc.stop()
+        raise
+    return proc, url
+
+
+@pytest.fixture(scope="session")
+def live_api(stack: Stack) -> Iterator[str]:
+    """``pirqa serve`` over the stack's database, S3 server and broker; yields its URL."""
+    proc, url = start_api(stack.env, stack.root / "api.log")
+    stack.procs["api"] = proc
+    stack.api_url = url
+    yield url
+    proc.stop()
