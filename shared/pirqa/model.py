@@ -708,13 +708,17 @@ def _vgg_normalised_layers(n_layers: int) -> list[nn.Module]:
     conv, then VGG19's 3x3 convs with reflection padding, ReLUs and ceil-mode max pools."""
     plan = [64, 64, "M", 128, 128, "M", 256, 256, 256, 256, "M", 512, 512, 512, 512, "M",
             512, 512, 512, 512]
-    layers: list[nn.Module] = [nn.Conv2d(3, 3, 1)]
+    # skip_init: the weights are loaded right after, so do not spend time drawing random ones
+    layers: list[nn.Module] = [torch.nn.utils.skip_init(nn.Conv2d, 3, 3, 1)]
     cin = 3
     for item in plan:
+        if len(layers) >= n_layers:
+            break
         if item == "M":
             layers.append(nn.MaxPool2d(2, 2, 0, ceil_mode=True))
         else:
-            layers += [nn.ReflectionPad2d(1), nn.Conv2d(cin, item, 3), nn.ReLU()]
+            layers += [nn.ReflectionPad2d(1), torch.nn.utils.skip_init(nn.Conv2d, cin, item, 3),
+                       nn.ReLU()]
             cin = item
     return layers[:n_layers]
 

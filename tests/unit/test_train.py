@@ -1,0 +1,178 @@
+"""The training loop: finite losses, learning, determinism, resumption, methods, DDP."""
+
+from __future__ import annotations
+
+import os
+import socket
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+import torch.multiprocessing as mp
+from prometheus_client import REGISTRY
+from wall_arrays import wall_image
+
+from pirqa.errors import PirqaInputError
+from pirqa.model import Generator, GeneratorConfig, inpaint, load_generator
+from pirqa.train import (
+    GENERATOR,
+    LAST,
+    METHODS,
+    TrainConfig,
+    evaluate,
+    hole_masks,
+    read_checkpoint,
+    train,
+)
+
+FAST = TrainConfig(window=16, crop_width=64, batch_size=2, max_steps=3, log_every=1,
+                   checkpoint_every=2, sim_layers=2, disc_ndf=16, eval_windows=3)
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def walls():
+    return [(f"wall{i}", *wall_image(32, 140 + 20 * i, seed=i)) for i in range(3)]
+
+
+def test_training_is_deterministic_with_a_seed(walls):
+    config = replace(FAST, max_steps=2)
+    a = train(config, walls).history
+    b = train(config, walls).history
+    c = train(replace(config, seed=1), walls).history
+    assert len(a) == 2 and a == b  # same seed: the same losses, bit for bit, on the CPU
+    assert a != c
+    for record in a:
+        assert all(np.isfinite(v) for v in record.values())
+
+
+def test_a_killed_run_resumes_at_its_step(walls, tmp_path):
+    config = replace(FAST, max_steps=4)
+    whole = train(config, walls, out_dir=tmp_path / "whole").history
+    # "kill" after two steps (checkpoint_every=2), then start again with the same command
+    first = train(replace(config, max_steps=2), walls, out_dir=tmp_path / "killed")
+    assert first.step == 2 and (tmp_path / "killed" / LAST).exists()
+    again = train(config, walls, out_dir=tmp_path / "killed")
+    assert again.resumed_from == 2 and again.step == 4
+    assert [r["step"] for r in again.history] == [3, 4]  # continues from 2, not from 0
+    assert again.history == whole[2:]  # and draws exactly what the uninterrupted run drew
+    fresh = train(config, walls, out_dir=tmp_path / "killed", resume=False)
+    assert fresh.resumed_from is None and fresh.history == whole
+
+
+def test_checkpoints_carry_config_and_manifest(walls, tmp_path):
+    train(FAST, walls, out_dir=tmp_path)
+    ckpt = read_checkpoint((tmp_path / LAST).read_bytes())
+    assert ckpt["step"] == 3
+    assert TrainConfig.from_dict(ckpt["config"]) == FAST
+    assert [m["id"] for m in ckpt["manifest"]] == ["wall0", "wall1", "wall2"]
+    assert all(len(m["sha1"]) == 40 for m in ckpt["manifest"])
+    assert not any(k.startswith("backbone.") for k in ckpt["discriminator"]["state_dict"])
+    g_full, g_small = load_generator(tmp_path / LAST), load_generator(tmp_path / GENERATOR)
+    ch, mask = walls[0][1], walls[0][2]
+    np.testing.assert_array_equal(inpaint(g_full, ch, mask), inpaint(g_small, ch, mask))
+    assert (tmp_path / GENERATOR).stat().st_size < 4_000_000
+
+
+def test_consistency_loss_decreases_in_a_short_run(walls):
+    result = train(replace(FAST, max_steps=16, lr=1e-3, checkpoint_every=100), walls)
+    cons = [r["cons"] for r in result.history]
+    assert np.mean(cons[-4:]) < 0.6 * np.mean(cons[:4])
+    assert all(np.isfinite(r["loss_d"]) and np.isfinite(r["loss_g"]) for r in result.history)
+
+
+@pytest.mark.parametrize("method", ["uair", "ssii_patch"])
+def test_baselines_are_configurations_of_the_same_trainer(walls, method):
+    config = TrainConfig.for_method(method, **{k: getattr(FAST, k) for k in (
+        "window", "crop_width", "batch_size", "log_every", "sim_layers", "disc_ndf")},
+        max_steps=1)
+    assert config.observation == METHODS[method].observation
+    result = train(config, walls)
+    (record,) = result.history
+    assert all(np.isfinite(v) for v in record.values())
+    if method == "ssii_patch":
+        assert config.discriminator == "patch" and not config.use_sim
+        assert record["sim"] == 0.0
+    else:
+        assert config.observation == "mask" and config.discriminator == "projected"
+
+
+def test_metrics_are_exported(walls):
+    before = REGISTRY.get_sample_value("pirqa_train_iterations_total") or 0.0
+    result = train(replace(FAST, max_steps=2), walls)
+    assert REGISTRY.get_sample_value("pirqa_train_iterations_total") == before + 2
+    assert REGISTRY.get_sample_value("pirqa_train_loss", {"term": "cons"}) == \
+        result.history[-1]["cons"]
+    assert REGISTRY.get_sample_value("pirqa_train_iterations_per_second") > 0
+    assert REGISTRY.get_sample_value("pirqa_train_learning_rate") == pytest.approx(3e-4)
+
+
+def test_learning_rate_schedule(walls):
+    logged = []
+    train(replace(FAST, max_steps=3, lr_decay_every=1, lr_decay=0.5), walls, log=logged.append)
+    assert [r["lr"] for r in logged if "lr" in r] == pytest.approx([1.5e-4, 7.5e-5, 3.75e-5])
+
+
+def test_evaluate_scores_hidden_known_pixels(walls):
+    torch.manual_seed(0)
+    g = Generator(GeneratorConfig.named("tiny")).eval()
+    scores = evaluate(g, walls, n_windows=3, window=16, seed=0)
+    assert scores["n_windows"] >= 1
+    for key in ("mae_rgb", "mae_depth", "score", "baseline_mae_rgb", "baseline_score"):
+        assert np.isfinite(scores[key]) and scores[key] >= 0
+    assert scores == evaluate(g, walls, n_windows=3, window=16, seed=0)  # repeatable
+
+
+def test_hole_masks_cover_the_requested_fraction():
+    holes = hole_masks(np.random.default_rng(0), 8, 32, 64, 0.25)
+    frac = holes.mean(dim=(1, 2, 3))
+    assert holes.shape == (8, 1, 32, 64) and torch.all(frac >= 0.25) and torch.all(frac < 0.7)
+    assert hole_masks(np.random.default_rng(0), 2, 8, 8, 0.0).sum() == 0
+
+
+def test_bad_training_inputs_raise_input_errors(walls):
+    mixed = [walls[0], ("tall", *wall_image(48, 100))]
+    with pytest.raises(PirqaInputError):
+        train(FAST, mixed)
+    with pytest.raises(PirqaInputError):
+        TrainConfig.for_method("gan-of-the-week")
+    with pytest.raises(PirqaInputError):
+        TrainConfig(observation="full")
+    with pytest.raises(PirqaInputError):  # a window that no image can supply
+        train(replace(FAST, window=30, min_known=1.0), walls)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _ddp_worker(rank: int, world: int, port: int, out: str, walls) -> None:
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank),
+                      WORLD_SIZE=str(world), LOCAL_RANK=str(rank))
+    torch.set_num_threads(1)
+    result = train(replace(FAST, max_steps=2), walls, out_dir=os.path.join(out, "ckpt"))
+    torch.save({"history": result.history, "generator": result.generator.state_dict()},
+               os.path.join(out, f"rank{rank}.pt"))
+
+
+def test_ddp_on_cpu_with_gloo(walls, tmp_path):
+    port = _free_port()
+    mp.spawn(_ddp_worker, args=(2, port, str(tmp_path), walls), nprocs=2, join=True)
+    r0, r1 = torch.load(tmp_path / "rank0.pt"), torch.load(tmp_path / "rank1.pt")
+    assert len(r0["history"]) == len(r1["history"]) == 2
+    assert r0["history"] != r1["history"]  # each rank drew its own crops and bank shard
+    for name, value in r0["generator"].items():  # averaged gradients: the ranks agree
+        torch.testing.assert_close(value, r1["generator"][name], msg=name)
+    saved = load_generator(tmp_path / "ckpt" / GENERATOR).state_dict()
+    for name, value in saved.items():
+        torch.testing.assert_close(value, r0["generator"][name], msg=name)
+    ckpt = read_checkpoint((tmp_path / "ckpt" / LAST).read_bytes())
+    assert ckpt["world_size"] == 2 and ckpt["step"] == 2
+    assert sorted(p.name for p in (tmp_path / "ckpt").iterdir()) == [GENERATOR, LAST]
