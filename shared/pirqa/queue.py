@@ -958,11 +958,12 @@ class EmbeddedWorkers:
 
 
 def stop_processes(procs: list[subprocess.Popen], *, timeout: float = 15.0) -> None:
-    """SIGTERM each process group, then SIGKILL what is left after ``timeout`` seconds."""
+    """SIGTERM each process (a Celery warm shutdown: it stops its own pool), then SIGKILL
+    each process group after ``timeout`` seconds."""
     for p in procs:
         if p.poll() is None:
             with contextlib.suppress(ProcessLookupError, PermissionError):
-                os.killpg(p.pid, signal.SIGTERM)
+                p.send_signal(signal.SIGTERM)
     deadline = time.monotonic() + timeout
     for p in procs:
         with contextlib.suppress(subprocess.TimeoutExpired):

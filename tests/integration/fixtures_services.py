@@ -63,13 +63,11 @@ def wait_for(check: Callable[[], Any], *, timeout: float, interval: float = 0.1,
 
 
 def stop_process(proc: subprocess.Popen, *, timeout: float = 10.0, group: bool = True) -> None:
-    """SIGTERM (the group), then SIGKILL after ``timeout``: SeaweedFS ignores SIGTERM a while."""
+    """SIGTERM the process, then SIGKILL (its group) after ``timeout``: SeaweedFS ignores
+    SIGTERM a while, and a Celery worker stops its own pool on SIGTERM."""
     if proc.poll() is None:
         with contextlib.suppress(ProcessLookupError, PermissionError):
-            if group:
-                os.killpg(proc.pid, signal.SIGTERM)
-            else:
-                proc.terminate()
+            proc.terminate()
         with contextlib.suppress(subprocess.TimeoutExpired):
             proc.wait(timeout=timeout)
     with contextlib.suppress(ProcessLookupError, PermissionError):
