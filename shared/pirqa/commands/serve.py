@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import signal
 
 log = logging.getLogger("pirqa.serve")
 
@@ -36,6 +37,14 @@ def start_workers(settings):
     return start(settings)
 
 
+class _Terminated(Exception):
+    """SIGTERM arrived; uvicorn re-raises it after its own shutdown, and we stop the workers."""
+
+
+def _on_sigterm(_signum: int, _frame: object) -> None:
+    raise _Terminated
+
+
 def run(args: argparse.Namespace) -> int:
     import uvicorn
 
@@ -52,13 +61,17 @@ def run(args: argparse.Namespace) -> int:
     workers = start_workers(settings) if want_workers else None
     host = args.host or settings.host
     port = args.port if args.port is not None else settings.port
+    previous = signal.signal(signal.SIGTERM, _on_sigterm)
     try:
         print(f"pirqa API on http://{host}:{port} (database {_redact(settings.database_url)}, "
               f"{'local' if settings.embedded_store else 'S3'} object store, "
               f"{'embedded workers' if workers else 'no embedded workers'})", flush=True)
         uvicorn.Server(uvicorn.Config(app, host=host, port=port,
                                       log_level=settings.log_level.lower())).run()
+    except _Terminated:
+        log.info("stopping on SIGTERM")
     finally:
+        signal.signal(signal.SIGTERM, previous)
         if workers is not None:
             workers.stop()
     return 0
