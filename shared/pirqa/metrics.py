@@ -36,6 +36,10 @@ from prometheus_client.core import GaugeMetricFamily
 
 PREFIX = "pirqa_"
 
+# the folder may sit on a fresh tmpfs: make it before the first metric writes its file
+if os.environ.get("PROMETHEUS_MULTIPROC_DIR"):
+    os.makedirs(os.environ["PROMETHEUS_MULTIPROC_DIR"], exist_ok=True)
+
 # seconds: requests are fast, jobs take minutes to hours
 HTTP_BUCKETS = (0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0)
 JOB_BUCKETS = (1, 5, 15, 30, 60, 120, 300, 600, 1200, 1800, 3600, 7200, 4 * 3600, 8 * 3600,

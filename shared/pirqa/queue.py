@@ -534,7 +534,10 @@ class PirqaTask(Task):
                            params=dict(job.params or {}), structure_id=job.structure_id,
                            upload_id=job.upload_id, model_version_id=job.model_version_id)
 
-        workdir = Path(tempfile.mkdtemp(prefix=f"pirqa-{job_id[:8]}-"))
+        # big inputs: under data_dir (a volume), not /tmp (often a small tmpfs)
+        work_root = settings.data_dir / "work"
+        work_root.mkdir(parents=True, exist_ok=True)
+        workdir = Path(tempfile.mkdtemp(prefix=f"job-{job_id[:8]}-", dir=work_root))
         ctx = JobContext(info, settings=settings, workdir=workdir)
         beat = _Heartbeat(ctx, task_id, float(settings.heartbeat_interval_s))
         beat.start()

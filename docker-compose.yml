@@ -1,0 +1,257 @@
+# Pirqa on one host: the API, the workers, and what they need.
+#
+#   docker compose up -d                       API, projector, CPU inferencer, trainer, beat
+#   docker compose --profile gpu up -d --scale inferencer-cpu=0
+#                                              ... with the GPU inferencer instead of the CPU one
+#   docker compose exec api pirqa admin create-team NAME
+#   docker compose exec api pirqa admin create-key --team NAME --role member
+#
+# Published ports: the API (8000), Grafana (3000) and Prometheus (9090, loopback only).
+# Secrets come from the environment (or an .env file); the defaults are for a laptop only.
+
+name: pirqa
+
+x-pirqa-env: &pirqa-env
+  PIRQA_DATABASE_URL: postgresql://pirqa:${POSTGRES_PASSWORD:-pirqa}@postgres:5432/pirqa
+  PIRQA_BROKER_URL: redis://redis:6379/0
+  PIRQA_S3_ENDPOINT: minio:9000
+  PIRQA_S3_ACCESS_KEY: ${MINIO_ROOT_USER:-pirqa}
+  PIRQA_S3_SECRET_KEY: ${MINIO_ROOT_PASSWORD:-pirqa-minio-secret}
+  PIRQA_S3_BUCKET: pirqa
+  PIRQA_S3_SECURE: "false"
+  PIRQA_SECRET_KEY: ${PIRQA_SECRET_KEY:-change-me}
+  PIRQA_DATA_DIR: /var/lib/pirqa
+  PROMETHEUS_MULTIPROC_DIR: /tmp/pirqa-metrics
+  # the longest job must finish well within Redis's visibility timeout
+  PIRQA_TASK_SOFT_TIME_LIMIT_S: "21600"
+  PIRQA_TASK_TIME_LIMIT_S: "22200"
+  PIRQA_VISIBILITY_TIMEOUT_S: "43200"
+
+x-app: &app
+  build: &app-build
+    context: .
+    dockerfile: Dockerfile
+    target: worker
+  image: pirqa/worker:0.1.0
+  environment: *pirqa-env
+  user: "10001:10001"
+  restart: unless-stopped
+  read_only: true
+  tmpfs:
+    - /tmp
+  volumes:
+    - pirqa-work:/var/lib/pirqa
+
+x-after-migrations: &after-migrations
+  postgres:
+    condition: service_healthy
+  redis:
+    condition: service_healthy
+  minio-init:
+    condition: service_completed_successfully
+  migrate:
+    condition: service_completed_successfully
+
+x-worker-health: &worker-health
+  test: ["CMD", "python", "-c",
+         "import urllib.request; urllib.request.urlopen('http://127.0.0.1:9101/metrics', timeout=3)"]
+  interval: 15s
+  timeout: 5s
+  retries: 5
+  start_period: 30s
+
+services:
+  postgres:
+    image: postgres:16.4-bookworm
+    environment:
+      POSTGRES_USER: pirqa
+      POSTGRES_PASSWORD: ${POSTGRES_PASSWORD:-pirqa}
+      POSTGRES_DB: pirqa
+    volumes:
+      - postgres-data:/var/lib/postgresql/data
+    healthcheck:
+      test: ["CMD-SHELL", "pg_isready -U pirqa -d pirqa"]
+      interval: 5s
+      timeout: 3s
+      retries: 20
+    restart: unless-stopped
+
+  redis:
+    image: redis:7.4.1-bookworm
+    # the broker only carries job ids; Postgres holds job state and the reconciler resends
+    # what a restart loses, but keeping the queue on disk saves that wait
+    command: ["redis-server", "--appendonly", "yes", "--save", ""]
+    volumes:
+      - redis-data:/data
+    healthcheck:
+      test: ["CMD", "redis-cli", "ping"]
+      interval: 5s
+      timeout: 3s
+      retries: 20
+    restart: unless-stopped
+
+  minio:
+    image: minio/minio:RELEASE.2024-10-13T13-34-11Z
+    command: ["server", "/data", "--console-address", ":9001"]
+    environment:
+      MINIO_ROOT_USER: ${MINIO_ROOT_USER:-pirqa}
+      MINIO_ROOT_PASSWORD: ${MINIO_ROOT_PASSWORD:-pirqa-minio-secret}
+    volumes:
+      - minio-data:/data
+    healthcheck:
+      test: ["CMD", "mc", "ready", "local"]
+      interval: 5s
+      timeout: 5s
+      retries: 20
+    restart: unless-stopped
+
+  minio-init:
+    image: minio/mc:RELEASE.2024-10-08T09-37-26Z
+    depends_on:
+      minio:
+        condition: service_healthy
+    environment:
+      MINIO_ROOT_USER: ${MINIO_ROOT_USER:-pirqa}
+      MINIO_ROOT_PASSWORD: ${MINIO_ROOT_PASSWORD:-pirqa-minio-secret}
+    entrypoint: ["/bin/sh", "-c"]
+    command:
+      - >-
+        mc alias set pirqa http://minio:9000 "$$MINIO_ROOT_USER" "$$MINIO_ROOT_PASSWORD" &&
+        mc mb --ignore-existing pirqa/pirqa &&
+        mc anonymous set none pirqa/pirqa
+    restart: "no"
+
+  migrate:
+    <<: *app
+    command: ["pirqa", "admin", "migrate"]
+    depends_on:
+      postgres:
+        condition: service_healthy
+    restart: "no"
+
+  api:
+    <<: *app
+    build:
+      <<: *app-build
+      target: api
+    image: pirqa/api:0.1.0
+    command: ["pirqa", "serve", "--host", "0.0.0.0", "--port", "8000", "--workers", "no"]
+    ports:
+      - "8000:8000"
+    depends_on: *after-migrations
+    healthcheck:
+      test: ["CMD", "python", "-c",
+             "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/healthz', timeout=3)"]
+      interval: 10s
+      timeout: 5s
+      retries: 5
+      start_period: 20s
+
+  projector:
+    <<: *app
+    command: ["pirqa", "worker", "--queues", "projection", "--concurrency", "2",
+              "--metrics-port", "9101"]
+    depends_on: *after-migrations
+    healthcheck: *worker-health
+
+  inferencer:
+    <<: *app
+    profiles: ["gpu"]
+    build:
+      <<: *app-build
+      target: gpu
+    image: pirqa/gpu:0.1.0
+    # one task per GPU: start one inferencer per GPU, each with its CUDA_VISIBLE_DEVICES
+    command: ["pirqa", "worker", "--queues", "inference", "--concurrency", "1",
+              "--metrics-port", "9101"]
+    environment:
+      <<: *pirqa-env
+      CUDA_VISIBLE_DEVICES: "0"
+    deploy:
+      resources:
+        reservations:
+          devices:
+            - driver: nvidia
+              count: 1
+              capabilities: [gpu]
+    depends_on: *after-migrations
+    healthcheck: *worker-health
+
+  inferencer-cpu:
+    <<: *app
+    build:
+      <<: *app-build
+      target: ml-cpu
+    image: pirqa/ml-cpu:0.1.0
+    command: ["pirqa", "worker", "--queues", "inference", "--concurrency", "1",
+              "--metrics-port", "9101"]
+    depends_on: *after-migrations
+    healthcheck: *worker-health
+
+  trainer:
+    <<: *app
+    build:
+      <<: *app-build
+      target: ml-cpu
+    image: pirqa/ml-cpu:0.1.0
+    command: ["pirqa", "worker", "--queues", "training", "--concurrency", "1",
+              "--metrics-port", "9101"]
+    depends_on: *after-migrations
+    healthcheck: *worker-health
+
+  beat:
+    <<: *app
+    # the reconciler: resends jobs whose message was lost, fails jobs past their attempts
+    command: ["pirqa", "beat", "--metrics-port", "9101"]
+    depends_on: *after-migrations
+    healthcheck: *worker-health
+
+  prometheus:
+    image: prom/prometheus:v2.55.1
+    command: ["--config.file=/etc/prometheus/prometheus.yml",
+              "--storage.tsdb.path=/prometheus", "--storage.tsdb.retention.time=30d"]
+    user: "65534:65534"
+    volumes:
+      - ./deploy/prometheus.yml:/etc/prometheus/prometheus.yml:ro
+      - prometheus-data:/prometheus
+    ports:
+      - "127.0.0.1:9090:9090"
+    depends_on:
+      api:
+        condition: service_healthy
+    healthcheck:
+      test: ["CMD", "wget", "-q", "-O", "/dev/null", "http://127.0.0.1:9090/-/healthy"]
+      interval: 10s
+      timeout: 5s
+      retries: 5
+    restart: unless-stopped
+
+  grafana:
+    image: grafana/grafana:11.3.0
+    user: "472:0"
+    environment:
+      GF_SECURITY_ADMIN_PASSWORD: ${GRAFANA_ADMIN_PASSWORD:-change-me}
+      GF_USERS_ALLOW_SIGN_UP: "false"
+    volumes:
+      - ./deploy/grafana/provisioning:/etc/grafana/provisioning:ro
+      - ./deploy/grafana/dashboards:/var/lib/grafana/dashboards:ro
+      - grafana-data:/var/lib/grafana
+    ports:
+      - "3000:3000"
+    depends_on:
+      prometheus:
+        condition: service_healthy
+    healthcheck:
+      test: ["CMD", "wget", "-q", "-O", "/dev/null", "http://127.0.0.1:3000/api/health"]
+      interval: 10s
+      timeout: 5s
+      retries: 5
+    restart: unless-stopped
+
+volumes:
+  postgres-data:
+  redis-data:
+  minio-data:
+  pirqa-work:
+  prometheus-data:
+  grafana-data:

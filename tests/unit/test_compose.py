@@ -1,0 +1,172 @@
+"""The deployment files, checked without Docker: docker-compose.yml, the Dockerfile,
+deploy/prometheus.yml and the Grafana dashboard."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import pytest
+import yaml
+
+from pirqa import metrics
+
+ROOT = Path(__file__).resolve().parents[2]
+INFRA = {"postgres", "redis", "minio", "minio-init", "prometheus", "grafana"}
+APP = {"migrate", "api", "projector", "inferencer", "inferencer-cpu", "trainer", "beat"}
+WORKERS = {"projector", "inferencer", "inferencer-cpu", "trainer", "beat"}
+ONE_SHOT = {"minio-init", "migrate"}
+
+
+@pytest.fixture(scope="module")
+def compose() -> dict:
+    return yaml.safe_load((ROOT / "docker-compose.yml").read_text())
+
+
+@pytest.fixture(scope="module")
+def services(compose: dict) -> dict:
+    return compose["services"]
+
+
+def test_every_required_service_is_there(services: dict) -> None:
+    assert set(services) == INFRA | APP
+
+
+def test_images_are_pinned_and_apps_are_built(services: dict) -> None:
+    targets = set(re.findall(r"^FROM \S+ AS (\S+)$", (ROOT / "Dockerfile").read_text(), re.M))
+    for name, svc in services.items():
+        image = svc.get("image", "")
+        if name in APP:
+            assert svc["build"]["dockerfile"] == "Dockerfile"
+            assert svc["build"]["target"] in targets, name
+        else:
+            assert "build" not in svc
+        tag = image.rsplit(":", 1)[-1] if ":" in image else ""
+        assert tag and tag != "latest", f"{name} image {image!r} is not pinned"
+
+
+def test_long_running_services_have_healthchecks(services: dict) -> None:
+    for name, svc in services.items():
+        if name in ONE_SHOT:
+            assert svc.get("restart") == "no"
+            continue
+        check = svc.get("healthcheck")
+        assert check and check["test"][0] in ("CMD", "CMD-SHELL"), name
+        assert check.get("interval") and check.get("retries"), name
+
+
+def test_dependencies_wait_for_health_or_completion(services: dict) -> None:
+    for name, svc in services.items():
+        deps = svc.get("depends_on", {})
+        assert isinstance(deps, dict), f"{name}: depends_on needs conditions"
+        for dep, cond in deps.items():
+            assert dep in services, (name, dep)
+            want = ("service_completed_successfully" if dep in ONE_SHOT
+                    else "service_healthy")
+            assert cond["condition"] == want, (name, dep)
+    for name in APP - {"migrate"}:
+        deps = services[name]["depends_on"]
+        assert {"postgres", "redis", "minio-init", "migrate"} <= set(deps), name
+    assert services["minio-init"]["depends_on"]["minio"]["condition"] == "service_healthy"
+
+
+def test_gpu_inferencer_reserves_a_gpu_under_its_profile(services: dict) -> None:
+    gpu = services["inferencer"]
+    assert gpu["profiles"] == ["gpu"]
+    devices = gpu["deploy"]["resources"]["reservations"]["devices"]
+    assert devices == [{"driver": "nvidia", "count": 1, "capabilities": ["gpu"]}]
+    assert "--concurrency" in gpu["command"]
+    assert gpu["command"][gpu["command"].index("--concurrency") + 1] == "1"
+    cpu = services["inferencer-cpu"]
+    assert "profiles" not in cpu and "deploy" not in cpu
+    assert cpu["command"][cpu["command"].index("--queues") + 1] == "inference"
+
+
+def test_workers_consume_their_queues(services: dict) -> None:
+    queues = {name: svc["command"][svc["command"].index("--queues") + 1]
+              for name, svc in services.items() if "--queues" in svc.get("command", [])}
+    assert queues == {"projector": "projection", "inferencer": "inference",
+                      "inferencer-cpu": "inference", "trainer": "training"}
+    assert services["beat"]["command"][:2] == ["pirqa", "beat"]
+    assert services["migrate"]["command"] == ["pirqa", "admin", "migrate"]
+
+
+def test_app_services_run_as_non_root(services: dict) -> None:
+    dockerfile = (ROOT / "Dockerfile").read_text()
+    # every final target switches to the unprivileged user
+    stages = re.split(r"^FROM ", dockerfile, flags=re.M)[1:]
+    for stage in stages:
+        name = stage.split()[2] if " AS " in stage.splitlines()[0] else ""
+        if name in ("api", "worker", "ml-cpu", "gpu"):
+            assert re.search(r"^USER pirqa$", stage, re.M), name
+    for name in APP:
+        assert services[name]["user"] == "10001:10001", name
+    for name in ("prometheus", "grafana"):
+        assert not str(services[name]["user"]).startswith("0")
+
+
+def test_only_the_needed_ports_are_published(services: dict) -> None:
+    published = {name: svc["ports"] for name, svc in services.items() if "ports" in svc}
+    assert published == {"api": ["8000:8000"], "grafana": ["3000:3000"],
+                         "prometheus": ["127.0.0.1:9090:9090"]}
+
+
+def test_environment_points_at_the_compose_services(services: dict) -> None:
+    env = services["api"]["environment"]
+    assert env["PIRQA_BROKER_URL"].startswith("redis://redis:6379")
+    assert "@postgres:5432/" in env["PIRQA_DATABASE_URL"]
+    assert env["PIRQA_S3_ENDPOINT"] == "minio:9000"
+    # Redis must not redeliver a running job: visibility timeout beyond the hard time limit
+    assert int(env["PIRQA_VISIBILITY_TIMEOUT_S"]) > int(env["PIRQA_TASK_TIME_LIMIT_S"]) \
+        >= int(env["PIRQA_TASK_SOFT_TIME_LIMIT_S"])
+    assert "PROMETHEUS_MULTIPROC_DIR" in env
+    for name in APP:
+        assert services[name]["environment"]["PIRQA_BROKER_URL"] == env["PIRQA_BROKER_URL"]
+
+
+def test_prometheus_scrapes_the_api_and_every_worker(services: dict) -> None:
+    config = yaml.safe_load((ROOT / "deploy" / "prometheus.yml").read_text())
+    targets = {t for job in config["scrape_configs"] for sc in job["static_configs"]
+               for t in sc["targets"]}
+    hosts = {t.split(":")[0] for t in targets} - {"127.0.0.1"}
+    assert hosts == {"api"} | WORKERS
+    for name in WORKERS:
+        cmd = services[name]["command"]
+        port = cmd[cmd.index("--metrics-port") + 1]
+        assert f"{name}:{port}" in targets
+        assert port in str(services[name]["healthcheck"]["test"])
+    assert "api:8000" in targets
+
+
+def test_grafana_is_provisioned_with_the_datasource_and_dashboard(services: dict) -> None:
+    prov = ROOT / "deploy" / "grafana" / "provisioning"
+    ds = yaml.safe_load((prov / "datasources" / "prometheus.yml").read_text())
+    source = ds["datasources"][0]
+    assert source["type"] == "prometheus" and source["url"] == "http://prometheus:9090"
+    boards = yaml.safe_load((prov / "dashboards" / "pirqa.yml").read_text())
+    mounts = services["grafana"]["volumes"]
+    path = boards["providers"][0]["options"]["path"]
+    assert any(m.endswith(f":{path}:ro") and "deploy/grafana/dashboards" in m for m in mounts)
+    dashboard = json.loads((ROOT / "deploy" / "grafana" / "dashboards"
+                            / "pirqa-overview.json").read_text())
+    for panel in dashboard["panels"]:
+        assert panel["datasource"]["uid"] == source["uid"]
+
+
+def test_dashboard_uses_only_metrics_pirqa_defines() -> None:
+    dashboard = json.loads((ROOT / "deploy" / "grafana" / "dashboards"
+                            / "pirqa-overview.json").read_text())
+    used = metrics.dashboard_metric_names(dashboard)
+    assert used, "the dashboard queries no Pirqa metric"
+    assert used <= metrics.metric_names(), used - metrics.metric_names()
+    # and it shows each family the issue asks for
+    for needed in ("pirqa_http_requests_total", "pirqa_http_request_duration_seconds_bucket",
+                   "pirqa_jobs_submitted_total", "pirqa_jobs_finished_total",
+                   "pirqa_job_duration_seconds_bucket", "pirqa_job_stage_duration_seconds_bucket",
+                   "pirqa_jobs_in_progress", "pirqa_queue_depth", "pirqa_points_processed_total",
+                   "pirqa_bytes_moved_total", "pirqa_job_last_success_timestamp_seconds"):
+        assert needed in used, needed
+    for panel in dashboard["panels"]:
+        for target in panel["targets"]:
+            assert "job_id" not in target["expr"] and "team" not in target["expr"]
