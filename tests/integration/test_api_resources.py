@@ -35,6 +35,9 @@ def test_bootstrap_with_the_cli(pg_url, client, tmp_path) -> None:
                           "no-such-team", "--role", "member"], env=env, capture_output=True,
                          text=True)
     assert bad.returncode == 2 and "create-team" in bad.stderr
+    migrated = subprocess.run([sys.executable, "-m", "pirqa.cli", "admin", "migrate"], env=env,
+                              capture_output=True, text=True, check=True)
+    assert "up to date" in migrated.stdout
 
 
 def test_admin_functions_refuse_bad_input(pg_url) -> None:
