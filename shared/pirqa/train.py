@@ -49,6 +49,7 @@ from __future__ import annotations
 import hashlib
 import io
 import logging
+import math
 import os
 import tempfile
 import time
@@ -495,7 +496,9 @@ def train(config: TrainConfig, images: Iterable[Any], *,
     dconfig = DiscriminatorConfig(kind=config.discriminator, ndf=config.disc_ndf,
                                   resize=config.disc_resize)
     discriminator = build_discriminator(dconfig).to(device)
-    vgg = VGG19Features(config.sim_layers).to(device) if config.use_sim else None
+    # VGG's reflection padding needs >= 2 pixels: relu{k}_1 runs at 1/2^(k-1) of the window
+    sim_layers = max(1, min(config.sim_layers, 5, int(math.log2(window))))
+    vgg = VGG19Features(sim_layers).to(device) if config.use_sim else None
     g_params = list(generator.parameters())
     d_params = [p for p in discriminator.parameters() if p.requires_grad]
     opt_g = torch.optim.Adam(g_params, lr=config.lr, betas=config.betas)

@@ -35,3 +35,19 @@ def wall_image(h: int, w: int, seed: int = 0, *, known_top: float = 0.7,
     mask = (yy < top[None, :]) & (rng.random((h, w)) >= dropout)
     ch[3][~mask] = np.inf
     return ch, mask
+
+
+def wall_mcop(h: int, w: int, seed: int = 0):
+    """A :class:`pirqa.mcop.McopImage` around :func:`wall_image` with a straight camera path."""
+    from pirqa.mcop import McopImage, PathLayout
+    from pirqa.mcop.camera import TurnShape
+
+    channels, mask = wall_image(h, w, seed)
+    xs = np.arange(w) * 0.02
+    return McopImage(
+        channels=channels, mask=mask, pixel_size=0.02, column_spacing=0.02,
+        centers=np.stack([xs, np.zeros(w)], 1), normals=np.tile([0.0, -1.0], (w, 1)),
+        ground=np.zeros(w), guide=np.full(w, 0.8 * h * 0.02), start_u=np.full(w, 0.5),
+        turn=TurnShape(arc_rows=2, radius=0.0255, top_rows=0),
+        paths=(PathLayout(name="outer", start=0, width=w, closed=False),),
+        origin=np.zeros(3))
