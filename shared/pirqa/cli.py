@@ -14,8 +14,8 @@ import sys
 from pirqa.errors import PirqaInputError
 
 # module names under pirqa.commands, in the order they appear in --help
-COMMAND_MODULES = ("synth", "project", "reproject", "preview", "complete", "eval", "train",
-                   "serve", "admin", "worker")
+COMMAND_MODULES = ("synth", "project", "reproject", "preview", "complete", "inpaint", "eval",
+                   "train", "serve", "admin", "worker")
 
 
 def build_parser() -> argparse.ArgumentParser:
