@@ -31,22 +31,30 @@ def test_bootstrap_with_the_cli(pg_url, client, tmp_path) -> None:
     again = subprocess.run([sys.executable, "-m", "pirqa.cli", "admin", "create-team", team],
                            env=env, capture_output=True, text=True)
     assert again.returncode == 2 and "exists already" in again.stderr
-    bad = subprocess.run([sys.executable, "-m", "pirqa.cli", "admin", "create-key", "--team",
-                          "no-such-team", "--role", "member"], env=env, capture_output=True,
-                         text=True)
-    assert bad.returncode == 2 and "create-team" in bad.stderr
-    migrated = subprocess.run([sys.executable, "-m", "pirqa.cli", "admin", "migrate"], env=env,
-                              capture_output=True, text=True, check=True)
-    assert "up to date" in migrated.stdout
 
 
-def test_admin_functions_refuse_bad_input(pg_url) -> None:
+def test_admin_functions_refuse_bad_input(pg_url, capsys) -> None:
+    from pirqa.cli import main
     from pirqa.commands.admin import create_key, create_team
 
     with pytest.raises(PirqaInputError, match="not a usable team name"):
         create_team(pg_url, "../etc")
     with pytest.raises(PirqaInputError, match="unknown role"):
         create_key(pg_url, team="x", role="admin")
+    with pytest.raises(PirqaInputError, match="create-team no-such-team"):
+        create_key(pg_url, team="no-such-team", role="member")
+    import os
+
+    os.environ["PIRQA_DATABASE_URL"] = pg_url  # get_settings() is cached: set it, then clear
+    from pirqa.config import get_settings
+
+    get_settings.cache_clear()
+    try:
+        assert main(["admin", "migrate"]) == 0
+        assert "up to date" in capsys.readouterr().out
+    finally:
+        del os.environ["PIRQA_DATABASE_URL"]
+        get_settings.cache_clear()
 
 
 def test_keys_are_checked(client, make_team) -> None:

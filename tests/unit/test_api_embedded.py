@@ -95,3 +95,10 @@ def test_errors_are_json_on_sqlite(embedded) -> None:
     assert r.status_code == 403 and r.json()["error"]["code"] == "forbidden"
     r = client.get("/v1/jobs/nope", headers=h)
     assert r.status_code == 404 and r.json()["error"]["message"] == "job nope does not exist"
+
+
+def test_cli_roles_match_the_database() -> None:
+    from pirqa.commands import admin
+    from pirqa.db import ROLES
+
+    assert admin.ROLES == ROLES

@@ -10,8 +10,10 @@ from __future__ import annotations
 
 import argparse
 
-from pirqa.db import ROLES
 from pirqa.errors import PirqaInputError
+
+# the same as pirqa.db.ROLES, written out so that building the CLI does not import SQLAlchemy
+ROLES = ("operator", "member", "viewer")
 
 
 def migrate(url: str) -> None:
