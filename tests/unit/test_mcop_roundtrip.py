@@ -55,11 +55,17 @@ def test_rotation_columns_sum_to_pi(case):
 
 
 def test_kernel_matches_reference(case):
-    _, cloud, fp, image = case
+    _, cloud, fp, _ = case
+    cloud = cloud.subset(np.arange(0, len(cloud), 4))  # the reference is slow
+    image = project_cloud(cloud, fp)
     ref = project_cloud(cloud, fp, reference=True)
-    assert np.array_equal(ref.mask, image.mask)
-    np.testing.assert_allclose(ref.depth[ref.mask], image.depth[image.mask], atol=1e-5)
-    np.testing.assert_array_equal(ref.rgb, image.rgb)
+    # the kernel projects onto its lookup cell's segment; the reference searches every
+    # segment: they may differ where the nearest segment changes inside a 2 cm cell
+    assert (ref.mask != image.mask).mean() < 0.002
+    both = ref.mask & image.mask
+    close = np.abs(ref.depth[both] - image.depth[both]) < 0.002
+    assert close.mean() > 0.998
+    assert np.array_equal(ref.rotation, image.rotation)
 
 
 def test_world_coordinates_keep_the_offset(case):

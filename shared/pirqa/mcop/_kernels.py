@@ -1,4 +1,10 @@
-"""Numba kernels of the MCOP projection. Private: call them through pirqa.mcop.project."""
+"""Numba kernels of the MCOP projection. Private: call them through pirqa.mcop.project.
+
+The ground-plane lookup stores, for each raster cell near the base curve, the index of the
+curve segment nearest to it; a point then searches that segment and two either side for
+its nearest position on the curve, which is exact except in the rare cells where the
+nearest segment lies further along (deep inside a corner's fan).
+"""
 
 from __future__ import annotations
 
@@ -9,54 +15,60 @@ import numpy as np
 
 
 @nb.njit(inline="always", cache=True)
-def _nearest_on_curve(x, y, grid, gx0, gy0, cell, vertices, cum, closed):
-    """Arc length s and signed offset u (left positive) of (x, y) from the base curve.
+def _segment_d2(x, y, vertices, k):
+    """Squared distance from (x, y) to segment k, and the clamped parameter t."""
+    ax = vertices[k, 0]
+    ay = vertices[k, 1]
+    bx = vertices[k + 1, 0] - ax
+    by = vertices[k + 1, 1] - ay
+    qx = x - ax
+    qy = y - ay
+    t = (qx * bx + qy * by) / (bx * bx + by * by)
+    if t < 0.0:
+        t = 0.0
+    elif t > 1.0:
+        t = 1.0
+    dx = qx - t * bx
+    dy = qy - t * by
+    return dx * dx + dy * dy, t, bx * qy - by * qx
 
-    Returns s = -1 where the point is outside the lookup grid's reach.
+
+@nb.njit(inline="always", cache=True)
+def _curve_position(x, y, grid, gx0, gy0, inv_cell, vertices, cum, closed, length):
+    """Arc length s (-1 outside the lookup's reach) and signed offset u (left positive).
+
+    Starts at the lookup cell's segment and walks along the curve while the distance
+    drops (a few steps at most, more only deep inside a corner's fan).
     """
     ny, nx = grid.shape
-    cx = int(math.floor((x - gx0) / cell))
-    cy = int(math.floor((y - gy0) / cell))
+    cx = int(math.floor((x - gx0) * inv_cell))
+    cy = int(math.floor((y - gy0) * inv_cell))
     if cx < 0 or cy < 0 or cx >= nx or cy >= ny:
         return -1.0, 0.0
-    k0 = grid[cy, cx]
-    if k0 < 0:
+    k = grid[cy, cx]
+    if k < 0:
         return -1.0, 0.0
     nseg = vertices.shape[0] - 1
-    best = 1e300
-    s_best = -1.0
-    side = 0.0
-    for dk in range(-3, 4):
-        k = k0 + dk
-        if closed:
-            k = k % nseg
-        elif k < 0 or k >= nseg:
-            continue
-        ax = vertices[k, 0]
-        ay = vertices[k, 1]
-        bx = vertices[k + 1, 0] - ax
-        by = vertices[k + 1, 1] - ay
-        qx = x - ax
-        qy = y - ay
-        l2 = bx * bx + by * by
-        t = (qx * bx + qy * by) / l2 if l2 > 0 else 0.0
-        if t < 0.0:
-            t = 0.0
-        elif t > 1.0:
-            t = 1.0
-        dx = qx - t * bx
-        dy = qy - t * by
-        d2 = dx * dx + dy * dy
-        if d2 < best:
-            best = d2
-            s_best = cum[k] + t * (cum[k + 1] - cum[k])
-            side = bx * qy - by * qx
-    if closed and s_best >= cum[nseg]:
-        s_best -= cum[nseg]  # the ring's end vertex is its start
+    best, t, side = _segment_d2(x, y, vertices, k)
+    for direction in (-1, 1):
+        for _ in range(nseg):
+            kk = k + direction
+            if closed:
+                kk = kk % nseg
+            elif kk < 0 or kk >= nseg:
+                break
+            d2, tt, ss = _segment_d2(x, y, vertices, kk)
+            if d2 < best:
+                best, t, side, k = d2, tt, ss, kk
+            else:
+                break
+    s = cum[k] + t * (cum[k + 1] - cum[k])
+    if closed and s >= length:
+        s -= length  # the ring's end vertex is its start
     u = math.sqrt(best)
     if side < 0:
         u = -u
-    return s_best, u
+    return s, u
 
 
 @nb.njit(cache=True)
@@ -65,9 +77,11 @@ def curve_coords(xyz, grid, gx0, gy0, cell, vertices, cum, closed):
     n = xyz.shape[0]
     s = np.empty(n, dtype=np.float64)
     u = np.empty(n, dtype=np.float32)
+    length = cum[cum.shape[0] - 1]
+    inv = 1.0 / cell
     for i in range(n):
-        si, ui = _nearest_on_curve(np.float64(xyz[i, 0]), np.float64(xyz[i, 1]), grid, gx0, gy0,
-                                   cell, vertices, cum, closed)
+        si, ui = _curve_position(np.float64(xyz[i, 0]), np.float64(xyz[i, 1]), grid, gx0, gy0,
+                                 inv, vertices, cum, closed, length)
         s[i] = si
         u[i] = ui
     return s, u
@@ -104,22 +118,13 @@ def _row_depth(u, v, j0, start_u, p, radius, arc_rows, top_rows, step):
 
 
 @nb.njit(cache=True)
-def project_points(xyz, grid, gx0, gy0, cell, vertices, cum, closed, spacing, width,
-                   ground, j0, start_u, p, radius, arc_rows, top_rows, step, height):
-    """Z-buffer every point into both paths' columns.
-
-    ``ground`` is per base column; ``j0`` and ``start_u`` are per image column (2 * width:
-    path a then path b, path b's column c imaging base column width - 1 - c).
-
-    Returns the (height, 2 * width) depth buffer (inf where empty) and the index of the
-    point in each pixel (-1 where empty).
-    """
+def _project_chunk(xyz, lo, hi, depth, index, grid, gx0, gy0, inv_cell, vertices, cum, closed,
+                   length, spacing, width, ground, j0, start_u, p, radius, arc_rows, top_rows,
+                   step, height):
     w2 = 2 * width
-    depth = np.full((height, w2), np.inf, dtype=np.float32)
-    index = np.full((height, w2), -1, dtype=np.int64)
-    for i in range(xyz.shape[0]):
-        s, u = _nearest_on_curve(np.float64(xyz[i, 0]), np.float64(xyz[i, 1]), grid, gx0, gy0,
-                                 cell, vertices, cum, closed)
+    for i in range(lo, hi):
+        s, u = _curve_position(np.float64(xyz[i, 0]), np.float64(xyz[i, 1]), grid, gx0, gy0,
+                               inv_cell, vertices, cum, closed, length)
         if s < 0.0:
             continue
         c = int(s / spacing)
@@ -141,4 +146,40 @@ def project_points(xyz, grid, gx0, gy0, cell, vertices, cum, closed, spacing, wi
             if d32 < depth[row, col]:
                 depth[row, col] = d32
                 index[row, col] = i
+
+
+@nb.njit(parallel=True, cache=True)
+def project_points(xyz, grid, gx0, gy0, cell, vertices, cum, closed, spacing, width,
+                   ground, j0, start_u, p, radius, arc_rows, top_rows, step, height, nchunks):
+    """Z-buffer every point into both paths' columns.
+
+    ``ground`` is per base column; ``j0`` and ``start_u`` are per image column (2 * width:
+    path a then path b, path b's column c imaging base column width - 1 - c). The points are
+    split into ``nchunks`` ranges, each z-buffered into its own buffers in parallel, then
+    merged; ties go to the lower point index, so the result does not depend on threading.
+
+    Returns the (height, 2 * width) depth buffer (inf where empty) and the index of the
+    point in each pixel (-1 where empty).
+    """
+    n = xyz.shape[0]
+    w2 = 2 * width
+    length = cum[cum.shape[0] - 1]
+    inv = 1.0 / cell
+    depths = np.full((nchunks, height, w2), np.inf, dtype=np.float32)
+    indices = np.full((nchunks, height, w2), -1, dtype=np.int64)
+    for t in nb.prange(nchunks):
+        lo = n * t // nchunks
+        hi = n * (t + 1) // nchunks
+        _project_chunk(xyz, lo, hi, depths[t], indices[t], grid, gx0, gy0, inv, vertices, cum,
+                       closed, length, spacing, width, ground, j0, start_u, p, radius,
+                       arc_rows, top_rows, step, height)
+    depth = depths[0].copy()
+    index = indices[0].copy()
+    for t in range(1, nchunks):
+        for r in nb.prange(height):
+            for c in range(w2):
+                d = depths[t, r, c]
+                if d < depth[r, c]:  # chunks are in index order: equal depth keeps the first
+                    depth[r, c] = d
+                    index[r, c] = indices[t, r, c]
     return depth, index

@@ -13,9 +13,9 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 from scipy import ndimage
-from scipy.spatial import cKDTree
 
 from pirqa.cloud import PointCloud
 from pirqa.errors import FootprintError, PirqaInputError
@@ -42,8 +42,10 @@ class Lookup:
     closed: bool
 
 
-def build_lookup(curve: BaseCurve, *, reach: float = _REACH, max_cells: int = 40_000_000
+def build_lookup(curve: BaseCurve, *, reach: float = _REACH, max_cells: int = 60_000_000
                  ) -> Lookup:
+    """Rasterise the base curve's neighbourhood: each cell within ``reach`` gets the index of
+    the nearest segment (a Euclidean distance transform from the rasterised curve)."""
     vertices = curve.vertices
     cum = np.arange(len(vertices), dtype=np.float64) * curve.spacing
     lo = vertices.min(axis=0) - reach
@@ -52,18 +54,20 @@ def build_lookup(curve: BaseCurve, *, reach: float = _REACH, max_cells: int = 40
     while math.prod(np.ceil((hi - lo) / cell)) > max_cells:
         cell *= 1.5
     nx, ny = (int(v) for v in np.ceil((hi - lo) / cell))
-    mids = 0.5 * (vertices[1:] + vertices[:-1])
-    tree = cKDTree(mids)
-    grid = np.full((ny, nx), -1, dtype=np.int64)
-    xs = lo[0] + (np.arange(nx) + 0.5) * cell
-    rows_per_chunk = max(1, 2_000_000 // nx)
-    for r0 in range(0, ny, rows_per_chunk):
-        ys = lo[1] + (np.arange(r0, min(ny, r0 + rows_per_chunk)) + 0.5) * cell
-        gx, gy = np.meshgrid(xs, ys)
-        dist, idx = tree.query(np.stack([gx.ravel(), gy.ravel()], axis=1),
-                               distance_upper_bound=reach + 2 * cell, workers=-1)
-        idx = np.where(np.isfinite(dist), idx, -1)
-        grid[r0:r0 + len(ys)] = idx.reshape(len(ys), nx)
+    s = np.arange(0.0, cum[-1], min(cell, curve.spacing) / 4)
+    k = np.minimum((s / curve.spacing).astype(np.int64), curve.width - 1)
+    frac = (s - cum[k]) / curve.spacing
+    pts = vertices[k] + frac[:, None] * (vertices[k + 1] - vertices[k])
+    ix = np.clip(((pts[:, 0] - lo[0]) / cell).astype(np.int64), 0, nx - 1)
+    iy = np.clip(((pts[:, 1] - lo[1]) / cell).astype(np.int64), 0, ny - 1)
+    seeds = np.ones((ny, nx), dtype=bool)
+    seeds[iy, ix] = False
+    segment = np.full((ny, nx), -1, dtype=np.int32)
+    segment[iy, ix] = k
+    dist, (near_y, near_x) = ndimage.distance_transform_edt(seeds, return_indices=True)
+    grid = segment[near_y, near_x]
+    del near_y, near_x
+    grid[dist * cell > reach] = -1
     return Lookup(grid=grid, x0=float(lo[0]), y0=float(lo[1]), cell=float(cell),
                   vertices=vertices, cum=cum, closed=curve.closed)
 
@@ -192,7 +196,7 @@ def plan_camera(cloud: PointCloud, footprint: Footprint, *, pixel_size: float = 
     curve = base_curve(footprint, cloud.origin[:2], pixel_size=pixel_size,
                        corner_radius=corner_radius)
     lookup = build_lookup(curve)
-    stride = max(1, len(cloud) // _ESTIMATE_POINTS)
+    stride = max(1, -(-len(cloud) // _ESTIMATE_POINTS))
     sample = cloud.xyz[::stride]
     s, u = curve_coordinates(sample, lookup)
     near = s >= 0
@@ -283,7 +287,7 @@ def project_kernel(xyz: np.ndarray, cam: Camera) -> tuple[np.ndarray, np.ndarray
         lk.vertices, lk.cum, lk.closed, cam.curve.spacing, cam.curve.width,
         np.ascontiguousarray(cam.ground, dtype=np.float64), cam.turn_rows,
         np.ascontiguousarray(cam.start_u, dtype=np.float64), cam.pixel_size, sh.radius,
-        sh.arc_rows, sh.top_rows, sh.step, cam.height_px)
+        sh.arc_rows, sh.top_rows, sh.step, cam.height_px, max(1, numba.get_num_threads()))
 
 
 def assemble(cloud: PointCloud, footprint: Footprint, cam: Camera, depth: np.ndarray,
