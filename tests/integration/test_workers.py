@@ -92,6 +92,24 @@ def test_ping_is_routed_to_each_queue(stack: Stack, engine) -> None:
     assert q.app.send_task(q.PING_TASKS["inference"]).get(timeout=30)["torch_loaded"] is False
 
 
+def _maps(pid: int) -> str:
+    return Path(f"/proc/{pid}/maps").read_text()
+
+
+def test_gpu_workers_initialise_torch_only_in_the_pool_child(stack: Stack, engine) -> None:
+    for queue, task in (("inference", "pirqa.inference.device"),
+                        ("training", "pirqa.training.device")):
+        info = q.app.send_task(task).get(timeout=60)
+        assert info["device"] in ("cpu", "cuda:0")
+        parent = stack.procs[queue].proc.pid
+        assert info["pid"] != parent  # the task ran in the forked pool child ...
+        assert "libtorch" in _maps(info["pid"])  # ... which loaded torch on first use
+        assert "libtorch" not in _maps(parent)  # the parent that forks never did
+        # the next task in the same child finds torch already there (loaded once)
+        again = q.app.send_task(q.PING_TASKS[queue]).get(timeout=30)
+        assert again["pid"] == info["pid"] and again["torch_loaded"] is True
+
+
 def test_projection_job_succeeds_and_outputs_parse(stack: Stack, engine,
                                                    wall_input: Seeded) -> None:
     from pirqa.mcop import load_mcop
@@ -176,6 +194,25 @@ def test_worker_killed_mid_job_job_still_succeeds_once(stack: Stack, engine,
     keys = [o.key for o in store_from_settings(stack.settings()).list(
         f"teams/{seeded.team_id}/jobs/{job_id}/")]
     assert sorted(keys) == sorted(a.object_key for a in arts)  # nothing left over, no doubles
+
+
+def test_cancel_while_running_stops_the_job(stack: Stack, engine, tmp_path: Path) -> None:
+    from pirqa.jobs import cancel
+
+    path = tmp_path / "long-wall.ply"
+    footprint = write_wall(path, length=30.0, height=2.0, step=0.015)
+    job_id = submit(engine, seed_projection_input(stack, path, footprint))
+    wait_for(lambda: job_row(engine, job_id).state == "running", timeout=60, interval=0.02,
+             what="the job to start")
+    with Session(engine) as session:
+        cancel(session, job_id)
+    # the worker notices (heartbeat or next stage), stops, and takes the next job
+    log = stack.procs["projection"].log
+    wait_for(lambda: any(job_id in line and "'outcome': 'cancelled'" in line
+                         for line in log.read_text(errors="replace").splitlines()),
+             timeout=60, interval=0.2, what="the worker to stop the cancelled job")
+    job = job_row(engine, job_id)
+    assert job.state == "cancelled" and job.progress < 1.0 and job.attempts == 1
 
 
 def test_redis_restart_with_queued_jobs_loses_none(stack: Stack, engine,
