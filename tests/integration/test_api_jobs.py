@@ -187,3 +187,14 @@ def test_models_list_promote_retire(client, make_team, pg_engine) -> None:
                        headers=team.auth("operator")).json()["state"] == "retired"
     active = client.get("/v1/models?state=active", headers=team.auth()).json()
     assert v2.id not in {m["id"] for m in active}
+
+
+def test_concurrent_submits_with_one_key_make_one_job(client, inputs) -> None:
+    from concurrent.futures import ThreadPoolExecutor
+
+    team, st, up = inputs
+    with ThreadPoolExecutor(6) as pool:
+        answers = list(pool.map(lambda _: _submit(client, team, st, up, key="race"), range(12)))
+    assert {r.status_code for r in answers} <= {200, 202}
+    assert len({r.json()["id"] for r in answers}) == 1
+    assert len(client.get("/v1/jobs", headers=team.auth()).json()) == 1

@@ -238,6 +238,13 @@ def test_health_metrics_openapi(client) -> None:
     client.get("/v1/sites")  # one more request to count
     m = client.get("/metrics")
     assert m.status_code == 200 and "pirqa_http_requests" in m.text
+    client.get("/v1/sites/some-id")
+    client.get("/v1/sites/other-id")
+    routes = {line.split('route="')[1].split('"')[0]
+              for line in client.get("/metrics").text.splitlines()
+              if line.startswith("pirqa_http_requests_total{")}
+    assert "/v1/sites/{site_id}" in routes  # route templates, never ids
+    assert not any("some-id" in r or "other-id" in r for r in routes)
     spec = client.get("/openapi.json").json()
     for path in ("/v1/sites", "/v1/sites/{site_id}", "/v1/sites/{site_id}/structures",
                  "/v1/uploads", "/v1/uploads/{upload_id}/parts/{n}",

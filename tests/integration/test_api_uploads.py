@@ -256,3 +256,20 @@ def test_s3_upload_retry_presign_and_checksum(s3_client, make_team) -> None:
     assert r.status_code == 422 and r.json()["error"]["code"] == "checksum_mismatch"
     assert client.get(f"/v1/uploads/{up2['id']}", headers=h).json()["state"] == "created"
     assert not store.exists(f"teams/{team.id}/uploads/{up2['id']}/scan.ply")
+
+
+def test_same_part_sent_concurrently(client, make_team, local_store) -> None:
+    from concurrent.futures import ThreadPoolExecutor
+
+    team = make_team(roles=("member",))
+    h = team.auth()
+    data = _data(TEST_PART_SIZE + 3, seed=9)
+    up = _create(client, h, data).json()
+    with ThreadPoolExecutor(4) as pool:
+        codes = list(pool.map(lambda _: client.put(
+            f"/v1/uploads/{up['id']}/parts/1", headers=h,
+            content=data[:TEST_PART_SIZE]).status_code, range(8)))
+    assert codes == [200] * 8
+    client.put(f"/v1/uploads/{up['id']}/parts/2", headers=h, content=data[TEST_PART_SIZE:])
+    assert client.get(f"/v1/uploads/{up['id']}", headers=h).json()["parts_received"] == [1, 2]
+    assert client.post(f"/v1/uploads/{up['id']}/commit", headers=h).status_code == 200

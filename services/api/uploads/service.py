@@ -6,6 +6,7 @@ from datetime import timedelta
 from typing import IO
 
 from sqlalchemy import select
+from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from pirqa.db import Upload, UploadPart, new_id, utcnow
@@ -92,13 +93,24 @@ def put_part(session: Session, *, upload: Upload, n: int, stream: IO[bytes], len
     if length != expected:
         raise Invalid(f"part {n} must have exactly {expected} bytes, got {length}")
     info = store.upload_part(upload.object_key, upload.multipart_id or "", n, stream, length)
-    part = session.get(UploadPart, (upload.id, n))
-    if part is None:
-        part = UploadPart(upload_id=upload.id, n=n)
-        session.add(part)
-    part.size_bytes, part.etag, part.sha256, part.received_at = length, info.etag, sha256, utcnow()
-    session.commit()
-    return part
+    return _record_part(session, upload_id=upload.id, n=n, size=length, etag=info.etag,
+                        sha256=sha256)
+
+
+def _record_part(session: Session, *, upload_id: str, n: int, size: int, etag: str,
+                 sha256: str) -> UploadPart:
+    for _ in range(2):
+        part = session.get(UploadPart, (upload_id, n), populate_existing=True)
+        if part is None:
+            part = UploadPart(upload_id=upload_id, n=n)
+            session.add(part)
+        part.size_bytes, part.etag, part.sha256, part.received_at = size, etag, sha256, utcnow()
+        try:
+            session.commit()
+            return part
+        except IntegrityError:  # the same part sent twice at once: the other row exists now
+            session.rollback()
+    raise RuntimeError(f"could not record part {n} of upload {upload_id}")
 
 
 def presign_part(*, upload: Upload, n: int, store: ObjectStore,
