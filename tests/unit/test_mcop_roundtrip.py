@@ -150,3 +150,17 @@ def test_points_far_from_the_footprint_are_ignored():
     s, _ = curve_coordinates(far, cam.lookup)
     assert np.all(s < 0)
     assert image.mask.sum() > 0.8 * len(cloud)
+
+
+@pytest.mark.parametrize("kind", ["wall", "building", "tower"])
+def test_synthetic_structures_round_trip(kind):
+    from pirqa.synth import make_structure
+
+    sample = make_structure(kind, seed=11)
+    fp = parse_footprint(sample.footprint)
+    for cloud in (sample.truth, sample.input):
+        image = project_cloud(cloud, fp)
+        assert np.abs(image.rotation.sum(axis=0) - np.pi).max() < 1e-5
+        precision, coverage = round_trip_scores(cloud, image)
+        assert precision <= P, f"{kind}: precision {precision:.4f} m"
+        assert coverage >= 0.90, f"{kind}: coverage {coverage:.3f}"
