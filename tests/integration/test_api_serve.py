@@ -62,6 +62,8 @@ def test_serve_embedded_starts_and_stops_its_workers(tmp_path: Path) -> None:
                        json={"name": "s", "crs": "EPSG:32718"})
         assert r.status_code == 201
         assert httpx.get(f"{base}/openapi.json").json()["info"]["title"] == "Pirqa"
+        metrics = httpx.get(f"{base}/metrics")
+        assert metrics.status_code == 200 and 'route="/v1/sites"' in metrics.text
         # the embedded workers are running beside it
         wait_for(lambda: len(_processes_with(data_dir) - {proc.pid}) >= 2, timeout=60,
                  interval=0.5, what="embedded workers")

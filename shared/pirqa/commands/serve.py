@@ -8,7 +8,11 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
+import shutil
 import signal
+import sys
+from pathlib import Path
 
 log = logging.getLogger("pirqa.serve")
 
@@ -53,6 +57,7 @@ def run(args: argparse.Namespace) -> int:
     from services.api.main import create_app
 
     settings = get_settings()
+    metrics_dir = _share_metrics(settings)
     logging.basicConfig(level=settings.log_level.upper(),
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     init_db(settings.database_url)
@@ -74,7 +79,25 @@ def run(args: argparse.Namespace) -> int:
         signal.signal(signal.SIGTERM, previous)
         if workers is not None:
             workers.stop()
+        if metrics_dir is not None:
+            shutil.rmtree(metrics_dir, ignore_errors=True)
     return 0
+
+
+def _share_metrics(settings) -> Path | None:
+    """On the embedded default, let the API's /metrics add up its workers' metrics too.
+
+    prometheus_client picks multiprocess mode from PROMETHEUS_MULTIPROC_DIR at its first
+    import, so this must run before the app (and pirqa.metrics) is imported.
+    """
+    if os.environ.get("PROMETHEUS_MULTIPROC_DIR") or "prometheus_client" in sys.modules:
+        return None
+    folder = settings.data_dir / "metrics" / f"serve-{os.getpid()}"
+    folder.mkdir(parents=True, exist_ok=True)
+    for stale in folder.glob("*.db"):
+        stale.unlink(missing_ok=True)
+    os.environ["PROMETHEUS_MULTIPROC_DIR"] = str(folder)
+    return folder
 
 
 def _redact(url: str) -> str:
