@@ -139,13 +139,72 @@ def estimate_guide(col: np.ndarray, u: np.ndarray, v: np.ndarray, width: int, *,
     return np.maximum(top, 0.3)
 
 
+@dataclass(frozen=True)
+class GuideProfile:
+    """A drawn outline of the expected height: heights at distances along the footprint
+    (metres from its first vertex), linearly interpolated, held flat beyond the ends."""
+
+    distances_m: tuple[float, ...]
+    heights_m: tuple[float, ...]
+
+    @classmethod
+    def per_metre(cls, heights: Sequence[float]) -> GuideProfile:
+        return cls(tuple(float(i) for i in range(len(heights))), tuple(map(float, heights)))
+
+    def __post_init__(self) -> None:
+        d = np.asarray(self.distances_m, dtype=np.float64)
+        h = np.asarray(self.heights_m, dtype=np.float64)
+        if d.shape != h.shape or d.ndim != 1 or not len(d):
+            raise PirqaInputError("a guide outline needs as many distances as heights, at "
+                                  "least one of each", source="guide")
+        if not (np.all(np.isfinite(d)) and np.all(np.isfinite(h))) or np.any(h <= 0) \
+                or np.any(np.diff(d) <= 0):
+            raise PirqaInputError("a guide outline needs increasing distances and positive "
+                                  "heights", source="guide")
+
+
+def parse_guide(obj):
+    """A guide as a client sends it: a number, a list of heights along the footprint,
+    ``{"height_m": h}``, ``{"per_metre": [...]}`` or ``{"outline": [[d, h], ...]}``."""
+    if obj is None or isinstance(obj, int | float | GuideProfile):
+        return obj
+    if isinstance(obj, list | tuple):
+        return [float(x) for x in obj]
+    if isinstance(obj, dict):
+        if "height_m" in obj:
+            return float(obj["height_m"])
+        if "per_metre" in obj:
+            return GuideProfile.per_metre(obj["per_metre"])
+        if "outline" in obj:
+            try:
+                d, h = zip(*obj["outline"], strict=True)
+            except (TypeError, ValueError):
+                raise PirqaInputError("a guide outline is a list of [distance_m, height_m] "
+                                      "pairs", source="guide") from None
+            return GuideProfile(tuple(map(float, d)), tuple(map(float, h)))
+    raise PirqaInputError("the guide must be a height in metres, a list of heights, or an "
+                          "object with height_m, per_metre or outline", source="guide")
+
+
+def _along_footprint(curve: BaseCurve, footprint: Footprint) -> np.ndarray:
+    """Each base column's distance along the footprint from its first vertex, metres."""
+    s = (np.arange(curve.width) + 0.5) * curve.spacing
+    if curve.closed:
+        return curve.length - s if curve.reversed else s
+    return np.clip(s - curve.extension, 0, None)
+
+
 def guide_heights(guide, footprint: Footprint, curve: BaseCurve) -> np.ndarray | None:
-    """Per-column heights from a user guide: one number or heights at equally spaced
-    positions along the footprint, first vertex to last. None if there is no guide."""
+    """Per-column heights from a user guide: one number, heights at equally spaced
+    positions along the footprint (first vertex to last), or a :class:`GuideProfile`.
+    None if there is no guide."""
     if guide is None:
         if footprint.expected_height_m is None:
             return None
         guide = footprint.expected_height_m
+    if isinstance(guide, GuideProfile):
+        return np.interp(_along_footprint(curve, footprint), guide.distances_m,
+                         guide.heights_m)
     values = np.atleast_1d(np.asarray(guide, dtype=np.float64))
     if values.ndim != 1 or not len(values) or not np.all(np.isfinite(values)) \
             or np.any(values <= 0):

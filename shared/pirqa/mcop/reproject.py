@@ -36,6 +36,14 @@ def reproject_arrays(image: McopImage, pixels: np.ndarray | None = None):
     return np.column_stack([xy, z]), rows, cols
 
 
+def camera_positions(image: McopImage, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """Local (x, y, z) of the slit camera that imaged each pixel ``(rows[k], cols[k])``."""
+    pos_u, pos_v, _, _ = replay(image.channels[ROT], image.start_u, image.pixel_size)
+    u, v = pos_u[rows, cols], pos_v[rows, cols]
+    xy = image.centers[cols] + u[:, None] * image.normals[cols]
+    return np.column_stack([xy, image.ground[cols] + v])
+
+
 def reproject(image: McopImage, pixels: np.ndarray | None = None) -> PointCloud:
     """Map an MCOP image back to a coloured cloud in the original coordinates.
 

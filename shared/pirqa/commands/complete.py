@@ -1,0 +1,81 @@
+"""``pirqa complete``: the whole pipeline on one machine: project, inpaint, reproject, mesh."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+
+def _guide(text: str):
+    """A height, comma-separated heights along the footprint, or a JSON guide object."""
+    text = text.strip()
+    if text.startswith("{"):
+        try:
+            return json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise argparse.ArgumentTypeError(f"the guide is not valid JSON: {exc}") from None
+    try:
+        values = [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"{text!r} is not a height, a list of heights or a JSON guide") from None
+    if not values:
+        raise argparse.ArgumentTypeError("give at least one height")
+    return values[0] if len(values) == 1 else values
+
+
+def register(sub) -> None:
+    p = sub.add_parser("complete", help="restore a structure: MCOP, inpaint, reproject, mesh")
+    p.add_argument("cloud", help="point cloud of the site or structure (.ply/.las/.laz/.xyz)")
+    p.add_argument("--footprint", required=True, help="GeoJSON footprint of the structure")
+    p.add_argument("--out-dir", required=True, help="folder for the artifacts")
+    p.add_argument("--model", default=None,
+                   help="generator checkpoint (default: the shipped tiny demo model)")
+    p.add_argument("--guide-height", type=_guide, default=None,
+                   help="target height in metres; or heights along the footprint "
+                        "'2.0,2.4,2.6'; or JSON {\"per_metre\": [...]} / "
+                        "{\"outline\": [[distance_m, height_m], ...]}")
+    p.add_argument("--pixel-size", type=float, default=0.02)
+    p.add_argument("--height-px", type=int, default=None)
+    p.add_argument("--tile", type=int, default=1024,
+                   help="columns per inference tile (0: whole image at once)")
+    p.add_argument("--device", default=None, help="cpu or cuda (default: cuda if present)")
+    p.add_argument("--no-mesh", action="store_true", help="skip the Poisson mesh")
+    p.add_argument("--mesh-depth", type=int, default=9, help="Poisson octree depth")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from pirqa.complete import complete_structure, default_model_path, write_artifacts
+    from pirqa.io import read_cloud
+    from pirqa.mcop import load_footprint
+    from pirqa.model import load_generator
+    from pirqa.progress import step
+
+    footprint = load_footprint(args.footprint)
+    model = args.model or str(default_model_path())
+    device = args.device
+    if device is None:
+        import torch
+
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    generator = load_generator(model, map_location=device)
+    with step(f"reading {args.cloud}"):
+        cloud = read_cloud(args.cloud)
+    tty = sys.stderr.isatty()
+
+    def progress(stage: str, fraction: float) -> None:
+        if tty:
+            print(f"  {stage:<10} done  [{fraction:>4.0%}]", file=sys.stderr, flush=True)
+
+    result = complete_structure(cloud, footprint, generator, guide=args.guide_height,
+                                pixel_size=args.pixel_size, height_px=args.height_px,
+                                tile=args.tile or None, device=device, mesh=not args.no_mesh,
+                                mesh_depth=args.mesh_depth, progress=progress)
+    paths = write_artifacts(result, args.out_dir, model=model)
+    s = result.stats
+    print(f"{args.out_dir}: {s['points_observed']:,} observed + {s['points_synthesised']:,} "
+          f"synthesised points (completed.ply/.laz, property 'synthesised'), "
+          f"{len(paths)} files in {s['seconds']:.0f} s")
+    return 0
