@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import logging
+import re
 from typing import Any
 
-from fastapi import FastAPI
+from fastapi import FastAPI, HTTPException
+from fastapi.responses import JSONResponse
 from sqlalchemy import Engine
 
 import pirqa
@@ -14,7 +16,7 @@ from pirqa.db import make_engine, make_sessionmaker
 from pirqa.storage import ObjectStore, store_from_settings
 from services.api import blobs, health
 from services.api.artifacts.routes import router as artifacts_router
-from services.api.errors import install_handlers
+from services.api.errors import error_body, install_handlers
 from services.api.jobs.routes import router as jobs_router
 from services.api.models.routes import router as models_router
 from services.api.sites.routes import router as sites_router
@@ -23,6 +25,43 @@ from services.api.teams.routes import router as teams_router
 from services.api.uploads.routes import router as uploads_router
 
 log = logging.getLogger("pirqa.api")
+
+# JSON bodies are parsed in memory: keep them small (a footprint is a few kB)
+MAX_JSON_BODY = 16 * 1024 * 1024
+# these stream raw bodies and check their length themselves
+RAW_BODY_ROUTES = re.compile(r"^/v1/(uploads/[^/]+/parts/\d+|blobs/.*)$")
+
+
+class JsonBodyLimit:
+    """Refuse request bodies over ``limit`` bytes with a JSON 413, except on raw-body routes."""
+
+    def __init__(self, app: Any, *, limit: int) -> None:
+        self.app = app
+        self.limit = limit
+
+    async def __call__(self, scope: Any, receive: Any, send: Any) -> None:
+        if scope["type"] != "http" or RAW_BODY_ROUTES.match(scope["path"]):
+            await self.app(scope, receive, send)
+            return
+        message = (f"the request body is larger than {self.limit} bytes; send files as "
+                   "uploads (POST /v1/uploads)")
+        declared = dict(scope.get("headers") or ()).get(b"content-length", b"")
+        if declared.isdigit() and int(declared) > self.limit:
+            await JSONResponse(error_body(413, message), status_code=413)(scope, receive, send)
+            return
+        seen = 0
+
+        async def limited() -> Any:
+            nonlocal seen
+            msg = await receive()
+            if msg.get("type") == "http.request":
+                seen += len(msg.get("body", b""))
+                if seen > self.limit:
+                    # an HTTPException passes through FastAPI's body parsing unchanged
+                    raise HTTPException(status_code=413, detail=message)
+            return msg
+
+        await self.app(scope, limited, send)
 
 
 def create_app(settings: Settings | None = None, *, store: ObjectStore | None = None,
@@ -41,6 +80,7 @@ def create_app(settings: Settings | None = None, *, store: ObjectStore | None = 
     for router in (teams_router, sites_router, structures_router, uploads_router, jobs_router,
                    artifacts_router, models_router, blobs.router, health.router):
         app.include_router(router)
+    app.add_middleware(JsonBodyLimit, limit=MAX_JSON_BODY)
     _connect_queue(settings)
     _instrument(app, settings)
     return app

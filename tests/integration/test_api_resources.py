@@ -272,3 +272,22 @@ def test_health_reports_a_store_that_is_down(api_settings, pg_engine, tmp_path) 
     assert r.status_code == 503
     assert r.json()["error"]["message"] == "not ready: store unreachable"
     assert r.json()["error"]["checks"] == {"database": "ok", "store": "unreachable"}
+
+
+def test_oversized_json_bodies_are_413(client, make_team) -> None:
+    from services.api.main import MAX_JSON_BODY
+
+    team = make_team(roles=("member",))
+    big = b'{"name": "' + b"x" * (MAX_JSON_BODY + 1) + b'", "crs": "EPSG:4326"}'
+    h = {**team.auth(), "content-type": "application/json"}
+
+    def chunks():
+        for i in range(0, len(big), 1 << 20):
+            yield big[i:i + (1 << 20)]
+
+    for body in (big, chunks()):  # with and without a Content-Length
+        r = client.post("/v1/sites", content=body, headers=h)
+        assert r.status_code == 413
+        assert r.json()["error"]["code"] == "too_large"
+        assert "POST /v1/uploads" in r.json()["error"]["message"]
+    assert client.get("/v1/sites", headers=team.auth()).json() == []
