@@ -195,13 +195,25 @@ def configure(settings: Settings) -> Celery:
         for folder in broker_folders(settings).values():
             folder.mkdir(parents=True, exist_ok=True)
     app.conf.update(conf)
-    # forget connections made for an earlier configuration
+    _forget_connections()
+    _resources.reset()
+    return app
+
+
+def _forget_connections() -> None:
+    """Drop the broker connections, producers and result backend of an earlier configuration.
+
+    Celery caches them on first use and has no public call to rebuild them for a new broker.
+    """
     if app._pool is not None:
         with contextlib.suppress(Exception):
             app._pool.force_close_all()
         app._pool = None
-    _resources.reset()
-    return app
+    amqp = app.__dict__.get("amqp")
+    if amqp is not None:
+        amqp._producer_pool = None
+    with contextlib.suppress(AttributeError):
+        del app._local.backend
 
 
 def current_settings() -> Settings:

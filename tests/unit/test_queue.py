@@ -516,3 +516,17 @@ def test_worker_command_line_names_the_queues_and_limits() -> None:
     assert argv[argv.index("--metrics-port") + 1] == "9101"
     beat = q.worker_argv([q.MAINTENANCE_QUEUE], beat=True, schedule="/x/beat-schedule")
     assert "--beat" in beat and beat[beat.index("--schedule") + 1] == "/x/beat-schedule"
+
+
+def test_reconfiguring_moves_sending_to_the_new_broker(tmp_path: Path) -> None:
+    first = Settings.from_env({}, data_dir=tmp_path / "a")
+    second = Settings.from_env({}, data_dir=tmp_path / "b")
+    q.configure(first)
+    q.enqueue_job(new_id(), "project")
+    q.configure(second)
+    q.enqueue_job(new_id(), "project")
+    q.enqueue_job(new_id(), "project")
+    assert q.queue_depths(first)["projection"] == 1
+    assert q.queue_depths(second)["projection"] == 2
+    assert "file://" in q.app.conf.result_backend and str(tmp_path / "b") in str(
+        q.app.backend.path)
