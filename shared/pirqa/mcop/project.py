@@ -304,7 +304,8 @@ def _check_cloud(cloud: PointCloud) -> None:
 
 def project_cloud(cloud: PointCloud, footprint: Footprint, *, pixel_size: float = 0.02,
                   height_px: int | None = None, guide=None, camera_distance: float = 0.25,
-                  corner_radius: float = 0.5, reference: bool = False) -> McopImage:
+                  corner_radius: float = 0.5, fill_holes: bool = True,
+                  reference: bool = False) -> McopImage:
     """Project a structure's points into an MCOP image.
 
     Parameters
@@ -323,6 +324,9 @@ def project_cloud(cloud: PointCloud, footprint: Footprint, *, pixel_size: float 
         either, the guide is estimated from the highest points.
     camera_distance : float
         Distance of the slit camera from the faces, metres.
+    fill_holes : bool
+        Fill single-pixel sampling gaps from their neighbours (see
+        :func:`fill_sampling_holes`); the count is kept in ``meta["pixels_gap_filled"]``.
     reference : bool
         Use the slow NumPy reference instead of the kernel (for tests).
 
@@ -336,7 +340,7 @@ def project_cloud(cloud: PointCloud, footprint: Footprint, *, pixel_size: float 
                       guide=guide, camera_distance=camera_distance, corner_radius=corner_radius)
     run = project_reference if reference else project_kernel
     depth, index = run(cloud.xyz, cam)
-    return assemble(cloud, footprint, cam, depth, index)
+    return assemble(cloud, footprint, cam, depth, index, fill_holes=fill_holes)
 
 
 def project_kernel(xyz: np.ndarray, cam: Camera) -> tuple[np.ndarray, np.ndarray]:
@@ -349,10 +353,53 @@ def project_kernel(xyz: np.ndarray, cam: Camera) -> tuple[np.ndarray, np.ndarray
         sh.arc_rows, sh.top_rows, sh.step, cam.height_px, max(1, numba.get_num_threads()))
 
 
+def fill_sampling_holes(depth: np.ndarray, index: np.ndarray, *, min_neighbours: int = 5
+                        ) -> int:
+    """Fill, in place, empty pixels that are sampling gaps rather than missing surface.
+
+    A scan about as dense as the pixel grid leaves a fifth or more of the pixels of an
+    intact face empty, because points and pixels do not line up. An empty pixel with at
+    least ``min_neighbours`` observed pixels among its 8 neighbours takes the nearest of
+    them (its depth and its point). Larger holes (erosion, gaps in the scan) stay empty.
+    Returns the number of pixels filled.
+    """
+    observed = index >= 0
+    count = ndimage.convolve(observed.astype(np.uint8), np.ones((3, 3), np.uint8),
+                             mode="constant")
+    holes = ~observed & (count >= min_neighbours)
+    if not holes.any():
+        return 0
+    best = np.full(depth.shape, np.inf, dtype=np.float32)
+    pick = np.full(depth.shape, -1, dtype=np.int64)
+    h, w = depth.shape
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            if dy == 0 and dx == 0:
+                continue
+            src_y = slice(max(0, dy), h + min(0, dy))
+            dst_y = slice(max(0, -dy), h + min(0, -dy))
+            src_x = slice(max(0, dx), w + min(0, dx))
+            dst_x = slice(max(0, -dx), w + min(0, -dx))
+            d = depth[src_y, src_x]
+            better = d < best[dst_y, dst_x]
+            best[dst_y, dst_x] = np.where(better, d, best[dst_y, dst_x])
+            pick[dst_y, dst_x] = np.where(better, index[src_y, src_x], pick[dst_y, dst_x])
+    depth[holes] = best[holes]
+    index[holes] = pick[holes]
+    return int(holes.sum())
+
+
 def assemble(cloud: PointCloud, footprint: Footprint, cam: Camera, depth: np.ndarray,
-             index: np.ndarray) -> McopImage:
+             index: np.ndarray, *, fill_holes: bool = True) -> McopImage:
     """Turn the kernel's depth and index buffers into an :class:`McopImage`."""
     height, width2 = depth.shape
+    filled = 0
+    if fill_holes:  # path by path: the paths' neighbouring columns are far apart in space
+        w = cam.curve.width
+        for cols in (slice(0, w), slice(w, 2 * w)):
+            d, i = depth[:, cols].copy(), index[:, cols].copy()
+            filled += fill_sampling_holes(d, i)
+            depth[:, cols], index[:, cols] = d, i
     mask = index >= 0
     channels = np.zeros((5, height, width2), dtype=np.float32)
     picked = index[mask]
@@ -380,6 +427,7 @@ def assemble(cloud: PointCloud, footprint: Footprint, cam: Camera, depth: np.nda
         start_u=cam.start_u.astype(np.float64), turn=cam.shape, paths=paths,
         origin=cloud.origin.copy(), crs=cloud.crs, footprint=footprint.geojson, shadow=shadow,
         meta={"points_in": int(len(cloud)), "pixels_observed": int(mask.sum()),
+              "pixels_gap_filled": filled,
               "face_offsets_m": list(cam.faces)},
     )
 
