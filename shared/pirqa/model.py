@@ -416,7 +416,11 @@ def inpaint(generator: Generator, channels: np.ndarray, mask: np.ndarray, *,
     tile : int, optional
         Process overlapping full-height tiles of this many columns (rounded to the
         generator's multiple) and blend them linearly, so memory stays bounded by the tile
-        size whatever the width. ``None`` runs the whole image at once.
+        size whatever the width. ``None`` runs the whole image at once. The FFC's global
+        branch then sees one tile instead of the whole image: for a network without it the
+        result equals whole-image inference exactly once ``overlap // 4`` exceeds its
+        receptive field; with it, tiles about the training crop width reproduce the
+        conditions the model was trained in (it never saw a 9353-column image).
     overlap : int, optional
         Columns shared by neighbouring tiles (default ``tile // 4``). The outer quarter of
         each overlap is discarded and the middle half is blended linearly.

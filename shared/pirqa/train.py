@@ -391,12 +391,19 @@ def _init_distributed() -> tuple[int, int, bool]:
 
 
 def _average_gradients(params: Sequence[torch.nn.Parameter], world: int) -> None:
+    """All-reduce the gradients as one flat buffer (one collective per step, not one per
+    tensor). Every parameter of G and D is used in every step, so all ranks agree on which
+    gradients exist."""
     if world == 1:
         return
-    for p in params:
-        if p.grad is not None:
-            dist.all_reduce(p.grad)
-            p.grad /= world
+    grads = [p.grad for p in params if p.grad is not None]
+    flat = torch.cat([g.reshape(-1) for g in grads])
+    dist.all_reduce(flat)
+    flat /= world
+    offset = 0
+    for g in grads:
+        g.copy_(flat[offset:offset + g.numel()].view_as(g))
+        offset += g.numel()
 
 
 def _broadcast_state(module: torch.nn.Module, world: int) -> None:

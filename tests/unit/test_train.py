@@ -157,7 +157,9 @@ def _ddp_worker(rank: int, world: int, port: int, out: str, walls) -> None:
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank),
                       WORLD_SIZE=str(world), LOCAL_RANK=str(rank))
     torch.set_num_threads(1)
-    result = train(replace(FAST, max_steps=2), walls, out_dir=os.path.join(out, "ckpt"))
+    # the from-scratch discriminator and no L_sim: no pretrained weights to load per process
+    config = replace(FAST, max_steps=2, discriminator="patch", use_sim=False)
+    result = train(config, walls, out_dir=os.path.join(out, "ckpt"))
     torch.save({"history": result.history, "generator": result.generator.state_dict()},
                os.path.join(out, f"rank{rank}.pt"))
 
