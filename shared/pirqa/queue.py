@@ -662,7 +662,8 @@ def _publish(job_id: str, kind: str, *, task_id: str) -> bool:
             f"task); use one of {', '.join(sorted(JOB_TASKS))}", source="kind")
     current_settings()
     try:
-        app.send_task(name, args=[job_id], task_id=task_id, retry=True,
+        # job results live in the database: never touch the result backend when sending
+        app.send_task(name, args=[job_id], task_id=task_id, ignore_result=True, retry=True,
                       retry_policy={"max_retries": 1, "interval_start": 0.1,
                                     "interval_step": 0.2, "interval_max": 0.5})
     except Exception as exc:  # noqa: BLE001 - any broker fault: the reconciler sends it again

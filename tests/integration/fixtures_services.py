@@ -52,6 +52,8 @@ def wait_for(check: Callable[[], Any], *, timeout: float, interval: float = 0.1,
     while time.monotonic() < deadline:
         try:
             value = check()
+        except RuntimeError:  # a process died: no point in waiting
+            raise
         except Exception as exc:  # the service may still be starting
             last_exc = exc
             value = None
@@ -274,6 +276,7 @@ class Stack:
     database_url: str
     broker_url: str
     procs: dict[str, Proc] = field(default_factory=dict)
+    metrics_ports: dict[str, int] = field(default_factory=dict)
     api_url: str | None = None
 
     def settings(self):
@@ -281,23 +284,34 @@ class Stack:
 
         return Settings.from_env(self.env)
 
-    def worker(self, queue: str, *, metrics_port: int = 0) -> Proc:
+    def worker(self, queue: str) -> Proc:
         """Start (or restart) the worker of ``queue`` and wait until it consumes."""
+        return self.workers([queue])[0]
+
+    def workers(self, queues: list[str]) -> list[Proc]:
+        """Start (or restart) several workers at once and wait until all consume.
+
+        Each keeps its ``/metrics`` port (``metrics_ports``) across restarts.
+        """
+        starts = {queue: self._launch(queue) for queue in queues}
+        for queue, start in starts.items():
+            wait_for(lambda q=queue, s=start: self._ready(q, s), timeout=90, interval=0.2,
+                     what=f"the {queue} worker to start")
+        return [self.procs[q] for q in queues]
+
+    def _launch(self, queue: str) -> int:
         old = self.procs.get(queue)
         if old is not None:
             old.stop()
+        port = self.metrics_ports.setdefault(queue, free_port())
         argv = [sys.executable, "-m", "pirqa.cli", "worker", "--queues", queue,
                 "--hostname", f"{queue}-{uuid.uuid4().hex[:6]}@test", "--loglevel", "INFO"]
-        if metrics_port:
-            argv += ["--metrics-port", str(metrics_port)]
         if queue == "maintenance":
             argv = [sys.executable, "-m", "pirqa.cli", "beat", "--loglevel", "INFO"]
-        proc = Proc(queue, argv, self.root / f"{queue}.log").start(self.env)
-        self.procs[queue] = proc
+        argv += ["--metrics-port", str(port)]
         start = self.log_size(queue)
-        wait_for(lambda: self._ready(queue, start), timeout=60, interval=0.2,
-                 what=f"the {queue} worker to start")
-        return proc
+        self.procs[queue] = Proc(queue, argv, self.root / f"{queue}.log").start(self.env)
+        return start
 
     def log_size(self, name: str) -> int:
         path = self.root / f"{name}.log"
@@ -312,8 +326,12 @@ class Stack:
             return b" ready." in f.read()
 
     def stop_all(self) -> None:
-        for proc in self.procs.values():
-            proc.stop()
+        running = [p.proc for p in self.procs.values() if p.alive()]
+        for proc in running:  # all at once: each warm shutdown takes a moment
+            with contextlib.suppress(ProcessLookupError):
+                proc.terminate()
+        for proc in running:
+            stop_process(proc, timeout=10)
 
 
 def run_env(root: Path, s3: S3Server, database_url: str, broker_url: str) -> dict[str, str]:
@@ -339,7 +357,7 @@ def seaweed(tmp_path_factory: pytest.TempPathFactory) -> Iterator[S3Server]:
     """A real SeaweedFS S3 server on loopback for the whole session."""
     server = start_seaweedfs(tmp_path_factory.mktemp("seaweed"))
     yield server
-    stop_process(server.proc, timeout=5)
+    stop_process(server.proc, timeout=2)  # it ignores SIGTERM for a long while
 
 
 @pytest.fixture(scope="session")
@@ -368,8 +386,7 @@ def stack(tmp_path_factory: pytest.TempPathFactory, seaweed: S3Server,
     s = Stack(root=root, env=run_env(root, seaweed, database_url, broker_url), s3=seaweed,
               database_url=database_url, broker_url=broker_url)
     try:
-        for queue in ("projection", "inference", "training", "maintenance"):
-            s.worker(queue)
+        s.workers(["projection", "inference", "training", "maintenance"])
         yield s
     finally:
         s.stop_all()

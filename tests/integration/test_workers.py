@@ -16,7 +16,6 @@ import pytest
 from fixtures_services import (
     Seeded,
     Stack,
-    free_port,
     restart_redis,
     seed_projection_input,
     wait_for,
@@ -227,13 +226,20 @@ def test_redis_restart_with_queued_jobs_loses_none(stack: Stack, engine,
     finished = [wait_finished(engine, job_id, timeout=120) for job_id in job_ids]
     assert [j.state for j in finished] == ["succeeded"] * 3, [j.error for j in finished]
     assert all(j.attempts == 1 for j in finished)
+    # the beat process counted what it resent
+    from pirqa.metrics import parse_exposition
+
+    text = urllib.request.urlopen(f"http://127.0.0.1:{stack.metrics_ports['maintenance']}"
+                                  "/metrics", timeout=10).read().decode()
+    actions = {lab["action"]: v for lab, v in
+               parse_exposition(text)["pirqa_reconciler_actions_total"]}
+    assert actions["requeued"] >= 3
 
 
 def test_worker_serves_job_metrics(stack: Stack, engine, wall_input: Seeded) -> None:
     from pirqa.metrics import parse_exposition
 
-    port = free_port()
-    stack.worker("projection", metrics_port=port)
+    port = stack.metrics_ports["projection"]
     job_id = submit(engine, wall_input)
     assert wait_finished(engine, job_id).state == "succeeded"
     text = urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=10).read().decode()

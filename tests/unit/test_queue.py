@@ -4,6 +4,7 @@ on the embedded default (SQLite, local store, filesystem broker)."""
 from __future__ import annotations
 
 import random
+import time
 from datetime import timedelta
 from pathlib import Path
 
@@ -424,8 +425,10 @@ def test_enqueue_survives_an_unreachable_broker(tmp_path: Path) -> None:
     s = Settings.from_env({}, data_dir=tmp_path, broker_url="redis://127.0.0.1:1/0")
     q.configure(s)
     try:
+        t0 = time.monotonic()
         task_id = q.enqueue_job(new_id(), "project")
         assert len(task_id) == 36
+        assert time.monotonic() - t0 < 5  # a submit must not hang while Redis is down
         with pytest.raises(PirqaInputError, match="cannot run on this installation"):
             q.enqueue_job(new_id(), "complete")
     finally:
