@@ -65,12 +65,13 @@ GPU_QUEUES = ("inference", "training")
 # the task that runs each job kind; a kind whose worker is not written yet is absent
 JOB_TASKS: dict[str, str] = {
     "project": "pirqa.projection.project",
+    "complete": "pirqa.inference.complete",
 }
 RECONCILE_TASK = "pirqa.maintenance.reconcile"
 PING_TASKS = {q: f"pirqa.{q}.ping" for q in ALL_QUEUES}
 
 TASK_MODULES = ("services.projector.tasks", "services.inferencer.tasks",
-                "services.trainer.tasks")
+                "services.inferencer.completion", "services.trainer.tasks")
 
 # Redis stores a message with priority n > 0 under "<queue>\x06\x16<n>"
 _REDIS_PRIORITY_SEP = "\x06\x16"
@@ -519,32 +520,23 @@ class PirqaTask(Task):
     job_body: Callable[[JobContext], Any] | None = None
 
     def run_job(self, job_id: str) -> dict[str, Any]:
-        from pirqa.jobs import get_job, start_attempt, succeed
+        from pirqa.jobs import succeed
 
         settings = current_settings()
         task_id = self.request.id
-        with db_session() as session:
-            job = get_job(session, job_id)
-            if job is None:
-                log.warning("job %s does not exist; message %s dropped", job_id, task_id)
-                return {"job_id": job_id, "outcome": "missing"}
-            # the same message delivered again means its earlier run died (worker lost, or
-            # the broker's visibility timeout): take the job over at once
-            redelivered = job.state == "running" and job.task_id == task_id
-            stale = 0.0 if redelivered else float(settings.job_lost_after_s)
-            before = job.state
-            if not start_attempt(session, job_id, task_id=task_id, stale_after_s=stale):
-                job = get_job(session, job_id)
-                if job is not None and job.state == "failed" and before != "failed":
-                    metrics.JOBS_FINISHED.labels(job.kind, "failed").inc()
-                log.info("job %s not started by %s (state %s)", job_id, task_id,
-                         job.state if job else "gone")
-                return {"job_id": job_id, "outcome": "skipped"}
-            job = get_job(session, job_id)
-            info = JobInfo(id=job.id, team_id=job.team_id, kind=job.kind,
-                           attempts=job.attempts, max_attempts=job.max_attempts,
-                           params=dict(job.params or {}), structure_id=job.structure_id,
-                           upload_id=job.upload_id, model_version_id=job.model_version_id)
+        try:
+            started = self._start(job_id, task_id=task_id, settings=settings)
+        except Exception as exc:
+            if not is_transient(exc):
+                raise
+            # the database is unreachable before anything happened: try the message again
+            metrics.TASK_RETRIES.labels(_kind_of_task(self.name), type(exc).__name__).inc()
+            raise self.retry(exc=exc, countdown=backoff_s(
+                self.request.retries, base=self.retry_backoff_base,
+                maximum=self.retry_backoff_max), max_retries=self.max_retries) from exc
+        if not isinstance(started, JobInfo):
+            return started
+        info = started
 
         # big inputs: under data_dir (a volume), not /tmp (often a small tmpfs)
         work_root = settings.data_dir / "work"
@@ -591,6 +583,33 @@ class PirqaTask(Task):
             metrics.job_ended(info.kind, status if status != "superseded" else "retried",
                               time.monotonic() - t0)
 
+    def _start(self, job_id: str, *, task_id: str, settings: Settings) -> JobInfo | dict:
+        """Start the attempt; return the job's info, or the outcome when it must not run."""
+        from pirqa.jobs import get_job, start_attempt
+
+        with db_session() as session:
+            job = get_job(session, job_id)
+            if job is None:
+                log.warning("job %s does not exist; message %s dropped", job_id, task_id)
+                return {"job_id": job_id, "outcome": "missing"}
+            # the same message delivered again means its earlier run died (worker lost, or
+            # the broker's visibility timeout): take the job over at once
+            redelivered = job.state == "running" and job.task_id == task_id
+            stale = 0.0 if redelivered else float(settings.job_lost_after_s)
+            before = job.state
+            if not start_attempt(session, job_id, task_id=task_id, stale_after_s=stale):
+                job = get_job(session, job_id)
+                if job is not None and job.state == "failed" and before != "failed":
+                    metrics.JOBS_FINISHED.labels(job.kind, "failed").inc()
+                log.info("job %s not started by %s (state %s)", job_id, task_id,
+                         job.state if job else "gone")
+                return {"job_id": job_id, "outcome": "skipped"}
+            job = get_job(session, job_id)
+            return JobInfo(id=job.id, team_id=job.team_id, kind=job.kind,
+                           attempts=job.attempts, max_attempts=job.max_attempts,
+                           params=dict(job.params or {}), structure_id=job.structure_id,
+                           upload_id=job.upload_id, model_version_id=job.model_version_id)
+
     def _fail(self, job_id: str, error: str) -> None:
         from pirqa.jobs import fail
 
@@ -620,6 +639,10 @@ class PirqaTask(Task):
         except Exception as db_exc:  # noqa: BLE001 - the database may be what is down
             log.warning("job %s: could not record the retry (%s)", info.id, db_exc)
         raise self.retry(exc=exc, countdown=delay, max_retries=self.max_retries)
+
+
+def _kind_of_task(name: str) -> str:
+    return next((kind for kind, task in JOB_TASKS.items() if task == name), "unknown")
 
 
 def _user_message(exc: PirqaInputError, workdir: Path) -> str:

@@ -1,0 +1,155 @@
+"""The ``complete`` job (queue ``inference``): project, inpaint, reproject, mesh, store.
+
+Thin, like every task here: ids in, one library call (:func:`pirqa.complete.complete_structure`),
+artifacts out under ``teams/<team>/jobs/<job>/``. The model is the job's own version if it
+names one, else the team's active version, else the institution's shared active version,
+else the tiny model shipped with Pirqa; each pool process keeps the models it has loaded
+(keyed by version, so promoting a new version makes the next job load it).
+"""
+
+from __future__ import annotations
+
+import math
+import shutil
+from dataclasses import dataclass
+from typing import Any
+
+from pirqa.errors import PirqaInputError
+from pirqa.queue import JobContext, db_session, job_task
+from services.inferencer.runtime import cached_model, device
+from services.projector.tasks import _suffix, load_input
+
+PARAMS = {"guide", "pixel_size", "height_px", "tile", "mesh", "mesh_depth", "crop_buffer_m"}
+_KEEP_MODELS = 2
+
+
+@dataclass(frozen=True)
+class ModelChoice:
+    key: str  # cache key: the version id, or "shipped"
+    name: str
+    checkpoint_key: str | None  # object-store key; None for the shipped model
+
+
+def completion_params(params: dict[str, Any]) -> dict[str, Any]:
+    """Validate a completion job's params; raise PirqaInputError naming the bad one."""
+    from pirqa.mcop.project import parse_guide
+
+    unknown = sorted(set(params) - PARAMS)
+    if unknown:
+        raise PirqaInputError(f"unknown parameter(s) {', '.join(unknown)} for a completion; "
+                              f"use {', '.join(sorted(PARAMS))}", source="params")
+
+    def number(name, default, lo, hi, kind=float):
+        value = params.get(name, default)
+        if value is None:
+            return None
+        if isinstance(value, bool) or not isinstance(value, int | float) \
+                or not math.isfinite(value) or not lo <= value <= hi:
+            raise PirqaInputError(f"must be a number between {lo} and {hi}, got {value!r}",
+                                  source=f"params.{name}")
+        return kind(value)
+
+    mesh = params.get("mesh", True)
+    if not isinstance(mesh, bool):
+        raise PirqaInputError("must be true or false", source="params.mesh")
+    return {"guide": parse_guide(params.get("guide")),
+            "pixel_size": number("pixel_size", 0.02, 0.002, 0.5),
+            "height_px": number("height_px", None, 32, 4096, int),
+            "tile": number("tile", 1024, 64, 1 << 20, int),
+            "mesh": mesh, "mesh_depth": number("mesh_depth", 9, 5, 11, int),
+            "crop_buffer_m": number("crop_buffer_m", 1.5, 0.0, 50.0)}
+
+
+def choose_model(team_id: str, version_id: str | None) -> ModelChoice:
+    """The model a completion for ``team_id`` uses (see the module docstring)."""
+    from sqlalchemy import select
+
+    from pirqa.db import ModelVersion
+
+    with db_session() as session:
+        if version_id is not None:
+            v = session.get(ModelVersion, version_id)
+            if v is None or v.team_id not in (team_id, None) or not v.checkpoint_key:
+                raise PirqaInputError("the job's model version is gone or has no checkpoint; "
+                                      "submit again without model_version_id",
+                                      source="model_version_id")
+            return ModelChoice(v.id, v.name, v.checkpoint_key)
+        for owner in (team_id, None):
+            v = session.scalars(
+                select(ModelVersion).where(ModelVersion.team_id.is_(owner) if owner is None
+                                           else ModelVersion.team_id == owner,
+                                           ModelVersion.state == "active",
+                                           ModelVersion.checkpoint_key.is_not(None))
+                .order_by(ModelVersion.promoted_at.desc())).first()
+            if v is not None:
+                return ModelChoice(v.id, v.name, v.checkpoint_key)
+    return ModelChoice("shipped", "pirqa-tiny-synth (shipped)", None)
+
+
+def load_model(ctx: JobContext, choice: ModelChoice):
+    """The generator for ``choice``, from this process's cache or the object store."""
+    from pirqa.complete import default_model_path
+    from pirqa.model import load_generator
+    from services.inferencer import runtime
+
+    def load(dev):
+        if choice.checkpoint_key is None:
+            return load_generator(default_model_path(), map_location=dev)
+        path = ctx.download(choice.checkpoint_key, "model.pt")
+        try:
+            return load_generator(path, map_location=dev)
+        finally:
+            path.unlink(missing_ok=True)
+
+    generator = cached_model(f"generator:{choice.key}", load)
+    models = runtime._state.get("models", {})
+    while len(models) > _KEEP_MODELS:  # drop the oldest versions (insertion order)
+        models.pop(next(iter(models)))
+    return generator.to(device())
+
+
+@job_task("pirqa.inference.complete")
+def complete(ctx: JobContext) -> None:
+    """Restore one structure and store its clouds, mesh, MCOP files and pictures."""
+    from pirqa.complete import ARTIFACTS, complete_structure, write_artifacts
+    from pirqa.io import read_cloud
+    from pirqa.mcop import parse_footprint
+    from pirqa.storage import ObjectNotFoundError
+
+    params = completion_params(ctx.job.params)
+    job = load_input(ctx.job.id, ctx.job.upload_id, ctx.job.structure_id)
+    footprint = parse_footprint(job.footprint, source="structure footprint")
+    with ctx.stage("model", until=0.05):
+        choice = choose_model(ctx.job.team_id, ctx.job.model_version_id)
+        generator = load_model(ctx, choice)
+    with ctx.stage("download", until=0.12):
+        try:
+            path = ctx.download(job.upload_key, "cloud" + _suffix(job.upload_filename))
+        except ObjectNotFoundError:
+            raise PirqaInputError("the uploaded cloud is no longer in the object store; upload "
+                                  "it again and submit a new job",
+                                  source=job.upload_filename) from None
+    with ctx.stage("read", until=0.2):
+        try:
+            cloud = read_cloud(path)
+        except PirqaInputError as exc:
+            raise type(exc)(exc.message, source=job.upload_filename) from None
+        ctx.count_points(len(cloud))
+        path.unlink(missing_ok=True)
+    guide = params["guide"] if params["guide"] is not None else job.expected_height_m
+    with ctx.stage("complete", until=0.85) as stage:
+        result = complete_structure(
+            cloud, footprint, generator, guide=guide, pixel_size=params["pixel_size"],
+            height_px=params["height_px"], crop_buffer=params["crop_buffer_m"],
+            tile=params["tile"], device=str(device()), mesh=params["mesh"],
+            mesh_depth=params["mesh_depth"],
+            progress=lambda name, fraction: stage.progress(fraction))
+    with ctx.stage("store", until=1.0):
+        out = ctx.workdir / "out"
+        paths = write_artifacts(result, out, model=choice.name)
+        for i, (name, p) in enumerate(sorted(paths.items()), start=1):
+            ctype = ARTIFACTS.get(name, "image/png" if name.endswith(".png") else
+                                  "application/octet-stream")
+            ctx.store_artifact(name.replace("/", "-"), p, ctype)
+            ctx.progress(i / len(paths))
+        shutil.rmtree(out, ignore_errors=True)
