@@ -335,9 +335,10 @@ class Stack:
 
 
 def run_env(root: Path, s3: S3Server, database_url: str, broker_url: str) -> dict[str, str]:
-    env = {k: v for k, v in os.environ.items() if not k.startswith("PIRQA_")}
-    metrics_dir = root / "metrics"
-    metrics_dir.mkdir(parents=True, exist_ok=True)
+    # each worker gets its own multiprocess metrics folder from `pirqa worker` (as in a
+    # container of its own), so each /metrics shows that worker only
+    env = {k: v for k, v in os.environ.items()
+           if not k.startswith("PIRQA_") and k != "PROMETHEUS_MULTIPROC_DIR"}
     env.update(s3.env())
     env.update(FAST_JOBS_ENV)
     env.update({
@@ -346,7 +347,6 @@ def run_env(root: Path, s3: S3Server, database_url: str, broker_url: str) -> dic
         "PIRQA_BROKER_URL": broker_url,
         "PIRQA_SECRET_KEY": "integration-secret",
         "PIRQA_PART_SIZE": str(5 * 1024 * 1024),
-        "PROMETHEUS_MULTIPROC_DIR": str(metrics_dir),
         "PYTHONUNBUFFERED": "1",
     })
     return env

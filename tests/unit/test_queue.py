@@ -533,3 +533,23 @@ def test_reconfiguring_moves_sending_to_the_new_broker(tmp_path: Path) -> None:
     assert q.queue_depths(second)["projection"] == 2
     assert "file://" in q.app.conf.result_backend and str(tmp_path / "b") in str(
         q.app.backend.path)
+
+
+def test_database_down_at_start_retries_the_message_with_backoff(tmp_path: Path,
+                                                                 monkeypatch) -> None:
+    import services.projector.tasks as pt
+
+    # a PostgreSQL URL where nothing listens: every connection attempt is refused
+    settings = Settings.from_env({}, data_dir=tmp_path, database_url="postgresql://"
+                                 "postgres@127.0.0.1:1/none")
+    q.configure(settings)
+    monkeypatch.setattr(pt.project, "max_retries", 2)
+    monkeypatch.setattr(pt.project, "retry_backoff_base", 0.01)
+    labels = {"kind": "project", "reason": "OperationalError"}
+    before = _sample("pirqa_task_retries_total", labels)
+    try:
+        result = pt.project.apply(args=[new_id()])  # eager: each retry runs at once
+        assert isinstance(result.result, sa_exc.OperationalError)
+        assert _sample("pirqa_task_retries_total", labels) == before + 3  # 2 retries + the last
+    finally:
+        q.configure(Settings.from_env({}, data_dir=tmp_path / "other"))
