@@ -15,7 +15,7 @@ from pirqa.errors import PirqaInputError
 
 # module names under pirqa.commands, in the order they appear in --help
 COMMAND_MODULES = ("synth", "project", "reproject", "preview", "complete", "inpaint", "eval",
-                   "train", "serve", "admin", "worker")
+                   "train", "serve", "admin", "worker", "beat", "demo")
 
 
 def build_parser() -> argparse.ArgumentParser:
