@@ -409,8 +409,10 @@ def test_reconciler_requeues_dead_workers_jobs_and_fails_exhausted_ones(embedded
     assert job.state == "failed" and "stopped answering" in job.error
 
 
-def test_reconciler_fails_a_kind_without_a_worker(embedded, tmp_path: Path) -> None:
+def test_reconciler_fails_a_kind_without_a_worker(embedded, tmp_path: Path,
+                                                  monkeypatch) -> None:
     settings, engine = embedded
+    monkeypatch.delitem(q.JOB_TASKS, "train", raising=False)  # an installation without it
     seeded = _seed(settings, engine, tmp_path / "wall.ply", _write_wall(tmp_path / "wall.ply"))
     with Session(engine) as session:
         job_id = create_job(session, kind="train", team_id=seeded["team_id"]).id
@@ -421,7 +423,8 @@ def test_reconciler_fails_a_kind_without_a_worker(embedded, tmp_path: Path) -> N
     assert "cannot run on this installation yet" in _state(engine, job_id).error
 
 
-def test_enqueue_survives_an_unreachable_broker(tmp_path: Path) -> None:
+def test_enqueue_survives_an_unreachable_broker(tmp_path: Path, monkeypatch) -> None:
+    monkeypatch.delitem(q.JOB_TASKS, "complete", raising=False)  # no inference worker yet
     s = Settings.from_env({}, data_dir=tmp_path, broker_url="redis://127.0.0.1:1/0")
     q.configure(s)
     try:
