@@ -23,6 +23,14 @@ import numpy as np
 
 from pirqa.errors import FootprintError
 
+# |x|, |y| beyond this is no map coordinate (Web Mercator stops at 2e7 m); refusing it keeps
+# shapely's buffer and the rasters finite
+MAX_COORDINATE = 1e8
+# columns per camera path: 4 km of wall at 2 cm, twenty times the paper's largest image; a
+# longer footprint would allocate gigabytes, so it is refused with what to do instead
+MAX_COLUMNS = 200_000
+# the crop raster coarsens its cells to stay under this many cells
+MAX_CROP_CELLS = 16_000_000
 
 @dataclass(frozen=True)
 class Footprint:
@@ -72,6 +80,9 @@ def _coords(raw, what: str) -> np.ndarray:
     arr = arr[:, :2]
     if not np.all(np.isfinite(arr)):
         raise FootprintError(f"{what} coordinates contain NaN or infinite values")
+    if np.abs(arr).max() > MAX_COORDINATE:
+        raise FootprintError(f"{what} coordinates must lie within ±{MAX_COORDINATE:.0e} of 0, "
+                             f"got {np.abs(arr).max():.3g}; use the cloud's projected CRS")
     # drop consecutive duplicates
     keep = np.ones(len(arr), dtype=bool)
     keep[1:] = np.any(np.abs(np.diff(arr, axis=0)) > 1e-9, axis=1)
@@ -296,6 +307,11 @@ def base_curve(footprint: Footprint, origin_xy: np.ndarray, *, pixel_size: float
     cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(poly, axis=0).T))])
     length = float(cum[-1])
     width = max(1, int(round(length / pixel_size)) if closed else int(math.ceil(length / pixel_size)))
+    if width > MAX_COLUMNS:
+        raise FootprintError(f"the footprint is {length:,.0f} m long: at a pixel size of "
+                             f"{pixel_size} m its image would have {width:,} columns, more than "
+                             f"{MAX_COLUMNS:,}; split the structure into parts or use a larger "
+                             "pixel size")
     spacing = length / width
     vertices = _interp_curve(poly, cum, np.arange(width + 1) * spacing)
     if closed:
@@ -341,6 +357,15 @@ def crop_mask(xy: np.ndarray, footprint: Footprint, *, buffer_m: float = 1.5,
     x1 -= origin_xy[0]
     y0 -= origin_xy[1]
     y1 -= origin_xy[1]
+    if len(xy):
+        # only the part of the zone where points are needs a raster
+        lo, hi = xy.min(axis=0), xy.max(axis=0)
+        x0, y0 = max(x0, float(lo[0]) - cell), max(y0, float(lo[1]) - cell)
+        x1, y1 = min(x1, float(hi[0]) + cell), min(y1, float(hi[1]) + cell)
+    if not (x0 < x1 and y0 < y1):
+        return np.zeros(len(xy), dtype=bool)
+    while math.ceil((x1 - x0) / cell) * math.ceil((y1 - y0) / cell) > MAX_CROP_CELLS:
+        cell *= 2
     nx = max(1, int(math.ceil((x1 - x0) / cell)))
     ny = max(1, int(math.ceil((y1 - y0) / cell)))
     gx = x0 + (np.arange(nx) + 0.5) * cell + origin_xy[0]
