@@ -11,7 +11,7 @@ from sqlalchemy.orm import Session
 
 from pirqa.config import Settings
 from pirqa.storage import ObjectStore
-from services.api.errors import Forbidden, Unauthorized
+from services.api.errors import ApiError, Forbidden, Unauthorized
 
 
 def get_session(request: Request) -> Iterator[Session]:
@@ -47,6 +47,12 @@ class Principal:
     role: str
     team_id: str
     team_name: str
+    client_addr: str | None = None
+
+    @property
+    def actor(self) -> str:
+        """How the audit log names this caller."""
+        return f"key:{self.prefix}"
 
     @property
     def can_write(self) -> bool:
@@ -57,19 +63,38 @@ class Principal:
         return self.role == "operator"
 
 
+def client_address(request: Request) -> str:
+    """The caller's address (uvicorn puts the proxy's X-Forwarded-For here when trusted)."""
+    return request.client.host if request.client is not None else "unknown"
+
+
 def current_key(request: Request, session: SessionDep) -> Principal:
+    from dataclasses import replace
+
     from services.api.auth import service as auth
 
     header = request.headers.get("authorization", "")
     scheme, _, token = header.partition(" ")
-    if scheme.lower() != "bearer" or not token.strip():
+    if not header.strip():
         raise Unauthorized("send an API key as 'Authorization: Bearer <key>'",
                            headers={"WWW-Authenticate": "Bearer"})
-    principal = auth.authenticate(session, token=token.strip())
+    addr = client_address(request)
+    limiter = request.app.state.auth_limiter
+    wait = limiter.blocked(addr)
+    if wait is not None:
+        raise ApiError(f"too many failed authentications from {addr}; try again in {wait} s",
+                       status_code=429, headers={"Retry-After": str(wait)})
+    principal = None
+    if scheme.lower() == "bearer" and token.strip():
+        principal = auth.authenticate(session, token=token.strip())
     if principal is None:
+        limiter.failed(addr)
+        if scheme.lower() != "bearer" or not token.strip():
+            raise Unauthorized("send an API key as 'Authorization: Bearer <key>'",
+                               headers={"WWW-Authenticate": "Bearer"})
         raise Unauthorized("the API key is unknown, revoked or expired; ask an operator for "
                            "a new one", headers={"WWW-Authenticate": "Bearer"})
-    return principal
+    return replace(principal, client_addr=addr)
 
 
 CurrentKey = Annotated[Principal, Depends(current_key)]

@@ -11,11 +11,13 @@ from fastapi.responses import JSONResponse
 from sqlalchemy import Engine
 
 import pirqa
+from pirqa import redact
 from pirqa.config import Settings, get_settings
 from pirqa.db import make_engine, make_sessionmaker
 from pirqa.storage import ObjectStore, store_from_settings
-from services.api import blobs, health
+from services.api import blobs, health, ratelimit
 from services.api.artifacts.routes import router as artifacts_router
+from services.api.audit.routes import router as audit_router
 from services.api.errors import error_body, install_handlers
 from services.api.jobs.routes import router as jobs_router
 from services.api.models.routes import router as models_router
@@ -76,9 +78,11 @@ def create_app(settings: Settings | None = None, *, store: ObjectStore | None = 
     app.state.engine = engine or make_engine(settings.database_url)
     app.state.sessionmaker = make_sessionmaker(app.state.engine)
     app.state.store = store or store_from_settings(settings)
+    app.state.auth_limiter = ratelimit.from_settings(settings)
+    redact.install()
     install_handlers(app)
     for router in (teams_router, sites_router, structures_router, uploads_router, jobs_router,
-                   artifacts_router, models_router, blobs.router, health.router):
+                   artifacts_router, models_router, audit_router, blobs.router, health.router):
         app.include_router(router)
     app.add_middleware(JsonBodyLimit, limit=MAX_JSON_BODY)
     _connect_queue(settings)

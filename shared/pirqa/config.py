@@ -24,6 +24,8 @@ ENV_PREFIX = "PIRQA_"
 
 GiB = 1024**3
 MiB = 1024**2
+# a presigned URL is a bearer credential for one object: it must expire within minutes
+MAX_PRESIGN_TTL_S = 3600
 
 
 @dataclass(frozen=True)
@@ -46,7 +48,11 @@ class Settings:
     # uploads
     max_upload_bytes: int = 50 * 10**9
     part_size: int = 64 * MiB
+    # presigned URLs open one object for this long (at most MAX_PRESIGN_TTL_S)
     presign_ttl_s: int = 300
+    # retention: an upload never committed is aborted and its parts deleted after this long
+    upload_retention_s: int = 7 * 24 * 3600
+    retention_interval_s: int = 3600
     # HMAC key for the local store's signed URLs; empty: made once and kept in data_dir
     secret_key: str = ""
     # jobs
@@ -59,6 +65,14 @@ class Settings:
     visibility_timeout_s: int = 12 * 3600
     task_soft_time_limit_s: int = 6 * 3600
     task_time_limit_s: int = 6 * 3600 + 600
+    # failed authentications per client address: a burst, then this many a minute (429 after)
+    auth_fail_burst: int = 20
+    auth_fail_per_minute: int = 10
+    # where the rate limiter keeps its buckets: a redis:// URL; empty: the broker's Redis when
+    # the broker is Redis, else in the API process (the embedded default)
+    ratelimit_url: str = ""
+    # Retry-After (seconds) of a 429 for a team over its job quota
+    quota_retry_after_s: int = 30
     # API
     host: str = "127.0.0.1"
     port: int = 8000
@@ -69,13 +83,25 @@ class Settings:
         if not self.database_url:
             object.__setattr__(self, "database_url", f"sqlite:///{self.data_dir / 'pirqa.db'}")
         for name in ("max_upload_bytes", "part_size", "presign_ttl_s", "job_max_attempts",
-                     "visibility_timeout_s", "task_soft_time_limit_s", "task_time_limit_s"):
+                     "visibility_timeout_s", "task_soft_time_limit_s", "task_time_limit_s",
+                     "upload_retention_s", "retention_interval_s", "auth_fail_burst",
+                     "auth_fail_per_minute", "quota_retry_after_s"):
             if getattr(self, name) <= 0:
                 raise PirqaInputError(f"must be positive, got {getattr(self, name)}",
                                       source=ENV_PREFIX + name.upper())
+        if self.presign_ttl_s > MAX_PRESIGN_TTL_S:
+            raise PirqaInputError(f"presigned URLs must expire within {MAX_PRESIGN_TTL_S} s, "
+                                  f"got {self.presign_ttl_s}", source=ENV_PREFIX + "PRESIGN_TTL_S")
         if self.task_soft_time_limit_s > self.task_time_limit_s:
             raise PirqaInputError("the soft time limit must not exceed the hard one",
                                   source=ENV_PREFIX + "TASK_SOFT_TIME_LIMIT_S")
+
+    @property
+    def ratelimit_redis_url(self) -> str:
+        """The Redis URL of the rate limiter's buckets, or '' to keep them in-process."""
+        if self.ratelimit_url:
+            return self.ratelimit_url
+        return self.broker_url if self.broker_url.startswith(("redis://", "rediss://")) else ""
 
     @property
     def embedded_store(self) -> bool:
@@ -135,5 +161,12 @@ def _parse(name: str, type_name: Any, raw: str) -> Any:
 
 @functools.lru_cache(maxsize=1)
 def get_settings() -> Settings:
-    """Return the process's settings, built from the environment on first use."""
+    """Return the process's settings, built from the environment on first use.
+
+    Every service calls this once at start-up, so it also installs the log redaction of
+    :mod:`pirqa.redact` (no API key or URL signature reaches a log line).
+    """
+    from pirqa import redact
+
+    redact.install()
     return Settings.from_env()

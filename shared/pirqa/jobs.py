@@ -23,11 +23,11 @@ from collections.abc import Sequence
 from datetime import datetime, timedelta
 from typing import Any
 
-from sqlalchemy import and_, or_, select, update
+from sqlalchemy import and_, func, or_, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from pirqa.db.models import JOB_FINISHED, JOB_KINDS, Artifact, Job, utcnow
+from pirqa.db.models import JOB_FINISHED, JOB_KINDS, Artifact, Job, Team, utcnow
 from pirqa.errors import PirqaInputError
 
 
@@ -124,7 +124,9 @@ def start_attempt(session: Session, job_id: str, *, task_id: str | None,
     False when the job is cancelled, finished, or already running elsewhere (a duplicate
     delivery). With ``stale_after_s``, a running job whose heartbeat is older than that is taken
     over (its worker died and the broker redelivered the message). A job that has used up its
-    attempts is failed here with a message saying so, and False is returned.
+    attempts is failed here with a message saying so, and False is returned. A job whose team
+    runs as many jobs as its ``quota_running_jobs`` stays queued (False), and the reconciler
+    sends it again at its next period.
     """
     now = now or utcnow()
     startable = Job.state == "queued"
@@ -140,10 +142,32 @@ def start_attempt(session: Session, job_id: str, *, task_id: str | None,
     })
     if exhausted:
         return False
+    if _over_running_quota(session, job_id):
+        # stays queued; with no enqueue time the reconciler sends it again next period
+        _transition(session, job_id, Job.state == "queued", {"enqueued_at": None,
+                                                             "task_id": None})
+        return False
     return _transition(session, job_id, and_(startable, Job.attempts < Job.max_attempts), {
         "state": "running", "attempts": Job.attempts + 1, "started_at": now,
         "heartbeat_at": now, "task_id": task_id, "finished_at": None, "error": None,
     })
+
+
+def _over_running_quota(session: Session, job_id: str) -> bool:
+    """True if the job's team already runs as many jobs as its quota allows.
+
+    The team's row stays locked (FOR UPDATE) until the caller's next commit, so that two
+    workers starting jobs of one team at once cannot both take the last slot.
+    """
+    team_id, quota = session.execute(
+        select(Team.id, Team.quota_running_jobs).join(Job, Job.team_id == Team.id)
+        .where(Job.id == job_id)).first() or (None, None)
+    if team_id is None or quota is None:
+        return False
+    session.execute(select(Team.id).where(Team.id == team_id).with_for_update())
+    running = session.scalar(select(func.count()).select_from(Job).where(
+        Job.team_id == team_id, Job.state == "running", Job.id != job_id)) or 0
+    return running >= quota
 
 
 def set_progress(session: Session, job_id: str, *, stage: str | None, progress: float,

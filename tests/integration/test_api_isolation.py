@@ -17,7 +17,7 @@ pytestmark = pytest.mark.integration
 
 PARAM = re.compile(r"\{(\w+)\}")
 # routes of the institution (operators manage every team); a non-operator gets 403 for any id
-INSTITUTION = ("/v1/teams",)
+INSTITUTION = ("/v1/teams", "/v1/audit")
 
 
 @pytest.fixture(scope="module")
@@ -44,7 +44,7 @@ def world(client, make_team, pg_engine, local_store):
         model = models.create(s, team_id=a.id, name="a-walls")
     ids = {"site_id": site["id"], "structure_id": st["id"], "upload_id": open_upload["id"],
            "n": "1", "job_id": job["id"], "name": "preview.png", "model_id": model.id,
-           "team_id": a.id}
+           "team_id": a.id, "key_id": client.get("/v1/me", headers=h).json()["key"]["id"]}
     return a, b, ids
 
 

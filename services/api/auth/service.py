@@ -1,10 +1,18 @@
-"""Keys are ``pq_<random>``; only their sha256 is stored, with a short prefix to recognise them."""
+"""Keys are ``pq_<random>``; only their sha256 is stored, with a short prefix to recognise them.
+
+Lifecycle: a key is created (shown once), optionally with an expiry; it can be listed (prefix
+only), revoked (the next request with it fails: every request reads the key's row, nothing is
+cached) and rotated. Rotation makes a new key of the same team, role and name, shown once,
+and ends the old one: at once by default, or after an overlap of up to
+:data:`MAX_ROTATION_OVERLAP_S` seconds (``overlap_s``), so that a fleet of clients can switch
+over without an outage. The new key records the one it replaced (``rotated_from_id``).
+"""
 
 from __future__ import annotations
 
 import hashlib
 import secrets
-from datetime import timedelta
+from datetime import datetime, timedelta
 
 from sqlalchemy import select
 from sqlalchemy.orm import Session
@@ -17,6 +25,8 @@ TOKEN_PREFIX = "pq_"
 PREFIX_LEN = 11  # "pq_" + 8 characters: enough to tell keys apart in a listing
 # writing last_used_at on every request would make every read a write; once a minute is enough
 LAST_USED_RESOLUTION = timedelta(seconds=60)
+MAX_ROTATION_OVERLAP_S = 24 * 3600
+MAX_KEY_LIFETIME = timedelta(days=3650)
 
 
 def hash_token(token: str) -> str:
@@ -25,18 +35,66 @@ def hash_token(token: str) -> str:
 
 
 def create(session: Session, *, team_id: str, role: str, name: str | None = None,
-           rotated_from_id: str | None = None) -> tuple[ApiKey, str]:
+           rotated_from_id: str | None = None, expires_at: datetime | None = None,
+           commit: bool = True) -> tuple[ApiKey, str]:
     """Create a key for the team; return the row and the key itself (shown once)."""
     if role not in ROLES:
         raise PirqaInputError(f"unknown role {role!r}; use one of {', '.join(ROLES)}",
                               source="role")
+    now = utcnow()
+    if expires_at is not None and not now < expires_at <= now + MAX_KEY_LIFETIME:
+        raise PirqaInputError("a key's expiry must lie in the future, within 10 years",
+                              source="expires_at")
     token = TOKEN_PREFIX + secrets.token_urlsafe(32)
     key = ApiKey(team_id=team_id, role=role, name=name, prefix=token[:PREFIX_LEN],
                  key_hash=hash_token(token), rotated_from_id=rotated_from_id,
-                 created_at=utcnow())
+                 expires_at=expires_at, created_at=now)
     session.add(key)
-    session.commit()
+    if commit:
+        session.commit()
     return key, token
+
+
+def get(session: Session, *, team_id: str, key_id: str) -> ApiKey | None:
+    """The team's key ``key_id`` (None for another team's: the API answers 404)."""
+    row = session.get(ApiKey, key_id)
+    return row if row is not None and row.team_id == team_id else None
+
+
+def is_active(key: ApiKey, *, now: datetime | None = None) -> bool:
+    now = now or utcnow()
+    return key.revoked_at is None and (key.expires_at is None or key.expires_at > now)
+
+
+def revoke(session: Session, *, key: ApiKey) -> ApiKey:
+    """Revoke the key now; revoking a revoked key changes nothing."""
+    if key.revoked_at is None:
+        key.revoked_at = utcnow()
+        session.commit()
+    return key
+
+
+def rotate(session: Session, *, key: ApiKey, overlap_s: int = 0) -> tuple[ApiKey, str]:
+    """Replace ``key`` by a new one (returned with its token); the old one ends after
+    ``overlap_s`` seconds (0: revoked at once). One transaction: both or neither."""
+    if not is_active(key):
+        raise PirqaInputError(f"key {key.prefix}… is revoked or expired; a revoked key cannot "
+                              "be rotated, ask an operator for a new key", source="key_id")
+    if not 0 <= overlap_s <= MAX_ROTATION_OVERLAP_S:
+        raise PirqaInputError(f"overlap_s must be 0 to {MAX_ROTATION_OVERLAP_S}, got "
+                              f"{overlap_s}", source="overlap_s")
+    now = utcnow()
+    new, token = create(session, team_id=key.team_id, role=key.role, name=key.name,
+                        rotated_from_id=key.id, expires_at=key.expires_at
+                        if key.expires_at is not None and key.expires_at > now else None,
+                        commit=False)
+    if overlap_s == 0:
+        key.revoked_at = now
+    else:
+        end = now + timedelta(seconds=overlap_s)
+        key.expires_at = min(key.expires_at, end) if key.expires_at is not None else end
+    session.commit()
+    return new, token
 
 
 def authenticate(session: Session, *, token: str) -> Principal | None:
@@ -50,7 +108,7 @@ def authenticate(session: Session, *, token: str) -> Principal | None:
         return None
     key, team_name = row
     now = utcnow()
-    if key.revoked_at is not None or (key.expires_at is not None and key.expires_at <= now):
+    if not is_active(key, now=now):
         return None
     if key.last_used_at is None or now - key.last_used_at > LAST_USED_RESOLUTION:
         key.last_used_at = now

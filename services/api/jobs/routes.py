@@ -5,6 +5,7 @@ from typing import Annotated, Literal
 from fastapi import APIRouter, Header, Query, Response
 
 from pirqa.db import Job
+from services.api.audit import service as audit
 from services.api.deps import CurrentKey, SessionDep, SettingsDep, WriterKey, require_writer
 from services.api.errors import error_responses, not_found
 from services.api.jobs import service
@@ -23,15 +24,23 @@ def _get(session, key, job_id: str) -> Job:
 @router.post("/v1/jobs", response_model=JobPublic, status_code=202,
              responses={200: {"description": "the job submitted earlier with this "
                                              "Idempotency-Key", "model": JobPublic},
-                        **error_responses(409, 422)})
+                        **error_responses(409, 422, 429)})
 def submit_job(body: JobCreate, key: WriterKey, session: SessionDep, settings: SettingsDep,
                response: Response,
                idempotency_key: Annotated[str | None, Header(alias="Idempotency-Key")] = None,
                ) -> Job:
-    """Submit a job; repeating the request with the same Idempotency-Key returns the same job."""
+    """Submit a job; repeating the request with the same Idempotency-Key returns the same job.
+
+    429 with Retry-After when the team has as many queued jobs as its quota allows.
+    """
     job, created = service.submit(session, team_id=key.team_id, body=body,
                                   idempotency_key=idempotency_key,
-                                  max_attempts=settings.job_max_attempts)
+                                  max_attempts=settings.job_max_attempts,
+                                  retry_after_s=settings.quota_retry_after_s)
+    if created:
+        audit.record(session, key=key, action="job.submit", target_type="job", target_id=job.id,
+                     details={"kind": job.kind, "structure_id": job.structure_id,
+                              "upload_id": job.upload_id})
     response.status_code = 202 if created else 200
     response.headers["Location"] = f"/v1/jobs/{job.id}"
     return job
@@ -61,7 +70,12 @@ def cancel_job(job_id: str, key: CurrentKey, session: SessionDep) -> Job:
     """Cancel a queued or running job (a running one stops at its next progress report)."""
     job = _get(session, key, job_id)
     require_writer(key)
-    return service.cancel(session, job=job)
+    was = job.state
+    job = service.cancel(session, job=job)
+    if was != job.state:
+        audit.record(session, key=key, action="job.cancel", target_type="job", target_id=job.id,
+                     details={"was": was})
+    return job
 
 
 @router.post("/v1/jobs/{job_id}/retry", response_model=JobPublic, status_code=202,
@@ -70,4 +84,8 @@ def retry_job(job_id: str, key: CurrentKey, session: SessionDep) -> Job:
     """Queue a failed or cancelled job again, with its attempts reset."""
     job = _get(session, key, job_id)
     require_writer(key)
-    return service.retry(session, job=job)
+    was = job.state
+    job = service.retry(session, job=job)
+    audit.record(session, key=key, action="job.retry", target_type="job", target_id=job.id,
+                 details={"was": was})
+    return job

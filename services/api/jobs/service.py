@@ -11,6 +11,7 @@ from pirqa.errors import PirqaInputError
 from services.api.errors import Conflict, Invalid, not_found
 from services.api.jobs.schemas import JobCreate
 from services.api.models import service as models
+from services.api.quotas import check_jobs
 from services.api.structures import service as structures
 from services.api.uploads import service as uploads
 
@@ -72,7 +73,7 @@ def _same_request(job: Job, body: JobCreate) -> bool:
 
 
 def submit(session: Session, *, team_id: str, body: JobCreate, idempotency_key: str | None,
-           max_attempts: int) -> tuple[Job, bool]:
+           max_attempts: int, retry_after_s: int = 30) -> tuple[Job, bool]:
     """Create and enqueue a job; return (job, created). A repeated key returns its job."""
     if idempotency_key is not None:
         idempotency_key = idempotency_key.strip()
@@ -86,6 +87,7 @@ def submit(session: Session, *, team_id: str, body: JobCreate, idempotency_key: 
                                f"different job ({existing.id}); use a new key for a new job")
             return existing, False
     _check_inputs(session, team_id=team_id, body=body)
+    check_jobs(session, team_id=team_id, retry_after_s=retry_after_s)  # locks the team row
     job = jobs.create_job(session, team_id=team_id, kind=body.kind,
                           structure_id=body.structure_id, upload_id=body.upload_id,
                           params=body.params, idempotency_key=idempotency_key,

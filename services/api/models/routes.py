@@ -5,6 +5,7 @@ from typing import Annotated, Literal
 from fastapi import APIRouter, Query
 
 from pirqa.db import ModelVersion
+from services.api.audit import service as audit
 from services.api.deps import CurrentKey, SessionDep, require_operator
 from services.api.errors import Conflict, error_responses, not_found
 from services.api.models import service
@@ -42,10 +43,16 @@ def promote_model(model_id: str, key: CurrentKey, session: SessionDep) -> ModelV
     """Make a version active (operators only); the active one of that name retires."""
     row = _get(session, key, model_id)
     require_operator(key)
+    was = row.state
     try:
-        return service.promote(session, model=row)
+        row = service.promote(session, model=row)
     except service.ModelStateError as exc:
         raise Conflict(exc.message) from None
+    if was != row.state:
+        audit.record(session, key=key, action="model.promote", target_type="model_version",
+                     target_id=row.id, team_id=row.team_id or key.team_id,
+                     details={"name": row.name, "was": was})
+    return row
 
 
 @router.post("/v1/models/{model_id}/retire", response_model=ModelVersionPublic)
@@ -53,4 +60,10 @@ def retire_model(model_id: str, key: CurrentKey, session: SessionDep) -> ModelVe
     """Retire a version (operators only)."""
     row = _get(session, key, model_id)
     require_operator(key)
-    return service.retire(session, model=row)
+    was = row.state
+    row = service.retire(session, model=row)
+    if was != row.state:
+        audit.record(session, key=key, action="model.retire", target_type="model_version",
+                     target_id=row.id, team_id=row.team_id or key.team_id,
+                     details={"name": row.name, "was": was})
+    return row

@@ -4,7 +4,8 @@ from typing import Annotated
 
 from fastapi import APIRouter, Query, Response
 
-from services.api.deps import CurrentKey, SessionDep, WriterKey, require_writer
+from services.api.audit import service as audit
+from services.api.deps import CurrentKey, SessionDep, StoreDep, WriterKey, require_writer
 from services.api.errors import error_responses, not_found
 from services.api.sites import service
 from services.api.sites.schemas import SiteCreate, SitePublic, SiteUpdate
@@ -23,7 +24,10 @@ def present(site) -> SitePublic:
              responses=error_responses(422))
 def create_site(body: SiteCreate, key: WriterKey, session: SessionDep) -> SitePublic:
     """Create a site; its CRS must be one pyproj knows."""
-    return present(service.create(session, team_id=key.team_id, body=body))
+    site = service.create(session, team_id=key.team_id, body=body)
+    audit.record(session, key=key, action="site.create", target_type="site", target_id=site.id,
+                 details={"name": site.name})
+    return present(site)
 
 
 @router.get("/v1/sites", response_model=list[SitePublic])
@@ -51,15 +55,21 @@ def update_site(site_id: str, body: SiteUpdate, key: CurrentKey,
     if site is None:
         raise not_found("site", site_id)
     require_writer(key)
-    return present(service.update(session, site=site, body=body))
+    site = service.update(session, site=site, body=body)
+    audit.record(session, key=key, action="site.update", target_type="site", target_id=site.id,
+                 details=body.model_dump(exclude_unset=True))
+    return present(site)
 
 
 @router.delete("/v1/sites/{site_id}", status_code=204)
-def delete_site(site_id: str, key: CurrentKey, session: SessionDep) -> Response:
-    """Delete a site and its structures."""
+def delete_site(site_id: str, key: CurrentKey, session: SessionDep,
+                store: StoreDep) -> Response:
+    """Delete a site, its structures, their jobs and every object those jobs stored."""
     site = service.get(session, team_id=key.team_id, site_id=site_id)
     if site is None:
         raise not_found("site", site_id)
     require_writer(key)
-    service.delete(session, site=site)
+    removed = service.delete(session, site=site, store=store)
+    audit.record(session, key=key, action="site.delete", target_type="site", target_id=site_id,
+                 details={"name": site.name, **removed})
     return Response(status_code=204)

@@ -3,8 +3,9 @@ from __future__ import annotations
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from pirqa.db import Site, utcnow
+from pirqa.db import Site, Structure, utcnow
 from pirqa.errors import PirqaInputError
+from pirqa.storage import ObjectStore
 from services.api.sites.schemas import SiteCreate, SiteUpdate
 
 
@@ -57,6 +58,13 @@ def update(session: Session, *, site: Site, body: SiteUpdate) -> Site:
     return site
 
 
-def delete(session: Session, *, site: Site) -> None:
+def delete(session: Session, *, site: Site, store: ObjectStore) -> dict[str, int]:
+    """Delete the site with its structures and their jobs; then their objects."""
+    from services.api.structures import service as structures
+
+    ids = list(session.scalars(select(Structure.id).where(Structure.site_id == site.id)))
+    prefixes = structures.delete_jobs_of(session, structure_ids=ids)
     session.delete(site)
     session.commit()
+    objects = structures.delete_objects(store, prefixes)
+    return {"structures": len(ids), "jobs": len(prefixes), "objects": objects}

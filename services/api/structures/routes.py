@@ -5,7 +5,8 @@ from typing import Annotated
 from fastapi import APIRouter, Query, Response
 
 from pirqa.db import Structure
-from services.api.deps import CurrentKey, SessionDep, require_writer
+from services.api.audit import service as audit
+from services.api.deps import CurrentKey, SessionDep, StoreDep, require_writer
 from services.api.errors import error_responses, not_found
 from services.api.sites import service as sites
 from services.api.structures import service
@@ -30,7 +31,10 @@ def create_structure(site_id: str, body: StructureCreate, key: CurrentKey,
     if site is None:
         raise not_found("site", site_id)
     require_writer(key)
-    return service.create(session, site=site, body=body)
+    row = service.create(session, site=site, body=body)
+    audit.record(session, key=key, action="structure.create", target_type="structure",
+                 target_id=row.id, details={"site_id": site.id, "name": row.name})
+    return row
 
 
 @router.get("/v1/sites/{site_id}/structures", response_model=list[StructurePublic])
@@ -57,13 +61,19 @@ def update_structure(structure_id: str, body: StructureUpdate, key: CurrentKey,
     """Change a structure's name, footprint, expected height or notes."""
     row = _structure(session, key, structure_id)
     require_writer(key)
-    return service.update(session, structure=row, body=body)
+    row = service.update(session, structure=row, body=body)
+    audit.record(session, key=key, action="structure.update", target_type="structure",
+                 target_id=row.id, details={"fields": sorted(body.model_dump(exclude_unset=True))})
+    return row
 
 
 @router.delete("/v1/structures/{structure_id}", status_code=204)
-def delete_structure(structure_id: str, key: CurrentKey, session: SessionDep) -> Response:
-    """Delete a structure (its jobs stay, without the link)."""
+def delete_structure(structure_id: str, key: CurrentKey, session: SessionDep,
+                     store: StoreDep) -> Response:
+    """Delete a structure with its jobs and every object they stored."""
     row = _structure(session, key, structure_id)
     require_writer(key)
-    service.delete(session, structure=row)
+    removed = service.delete(session, structure=row, store=store)
+    audit.record(session, key=key, action="structure.delete", target_type="structure",
+                 target_id=structure_id, details={"name": row.name, **removed})
     return Response(status_code=204)

@@ -2,10 +2,12 @@ from __future__ import annotations
 
 from typing import Any
 
+import sqlalchemy as sa
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from pirqa.db import Site, Structure, utcnow
+from pirqa.db import Job, Site, Structure, utcnow
+from pirqa.storage import ObjectStore
 from services.api.structures.schemas import StructureCreate, StructureUpdate
 
 
@@ -64,6 +66,31 @@ def update(session: Session, *, structure: Structure, body: StructureUpdate) -> 
     return structure
 
 
-def delete(session: Session, *, structure: Structure) -> None:
+def delete_jobs_of(session: Session, *, structure_ids: list[str]) -> list[str]:
+    """Delete (without committing) the jobs of these structures; return their object prefixes.
+
+    A running job's worker notices at its next heartbeat or progress report that its row is
+    gone and stops; anything it stores after this is swept by the retention task.
+    """
+    if not structure_ids:
+        return []
+    rows = session.execute(select(Job.id, Job.team_id).where(
+        Job.structure_id.in_(structure_ids))).all()
+    if rows:
+        session.execute(sa.delete(Job).where(Job.id.in_([r.id for r in rows]))
+                        .execution_options(synchronize_session=False))
+    return [f"teams/{team_id}/jobs/{job_id}/" for job_id, team_id in rows]
+
+
+def delete_objects(store: ObjectStore, prefixes: list[str]) -> int:
+    """Delete every object under the prefixes (after the rows are gone: at worst an object
+    outlives its row, and retention sweeps it, never the other way round)."""
+    return sum(store.delete_prefix(prefix) for prefix in prefixes)
+
+
+def delete(session: Session, *, structure: Structure, store: ObjectStore) -> dict[str, int]:
+    """Delete the structure and its jobs, then the jobs' objects."""
+    prefixes = delete_jobs_of(session, structure_ids=[structure.id])
     session.delete(structure)
     session.commit()
+    return {"jobs": len(prefixes), "objects": delete_objects(store, prefixes)}

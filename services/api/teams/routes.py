@@ -1,15 +1,62 @@
+"""Teams, their API keys (list, create, revoke, rotate), usage and quotas."""
 from __future__ import annotations
+
+from datetime import timedelta
 
 from fastapi import APIRouter
 
-from pirqa.db import ApiKey, Team
+from pirqa.db import ApiKey, Team, utcnow
+from services.api.audit import service as audit
 from services.api.auth import service as keys
-from services.api.deps import CurrentKey, OperatorKey, SessionDep
-from services.api.errors import Conflict, error_responses, not_found
+from services.api.deps import CurrentKey, OperatorKey, Principal, SessionDep, require_writer
+from services.api.errors import Conflict, Forbidden, error_responses, not_found
+from services.api.quotas import usage
 from services.api.teams import service
-from services.api.teams.schemas import KeyCreate, KeyCreated, KeyPublic, Me, TeamCreate, TeamPublic
+from services.api.teams.schemas import (
+    KeyCreate,
+    KeyCreated,
+    KeyPublic,
+    KeyRotate,
+    Me,
+    TeamCreate,
+    TeamPublic,
+    TeamUpdate,
+    UsagePublic,
+)
 
-router = APIRouter(tags=["teams"], responses=error_responses(401, 403))
+router = APIRouter(tags=["teams"], responses=error_responses(401, 403, 429))
+
+
+def _created(row: ApiKey, token: str) -> KeyCreated:
+    return KeyCreated(**KeyPublic.model_validate(row).model_dump(), key=token)
+
+
+def _usage(session, team: Team) -> UsagePublic:
+    u = usage(session, team_id=team.id)
+    return UsagePublic(team_id=team.id, storage_bytes=u.storage_bytes,
+                       upload_bytes=u.upload_bytes, artifact_bytes=u.artifact_bytes,
+                       queued_jobs=u.queued_jobs, running_jobs=u.running_jobs,
+                       quota_storage_bytes=team.quota_storage_bytes,
+                       quota_running_jobs=team.quota_running_jobs,
+                       quota_queued_jobs=team.quota_queued_jobs)
+
+
+def _team(session, team_id: str) -> Team:
+    team = service.get(session, team_id=team_id)
+    if team is None:
+        raise not_found("team", team_id)
+    return team
+
+
+def _own_key(session, key: Principal, key_id: str) -> ApiKey:
+    row = keys.get(session, team_id=key.team_id, key_id=key_id)
+    if row is None:
+        raise not_found("key", key_id)
+    require_writer(key)
+    return row
+
+
+# ------------------------------------------------------------------------- the caller's team
 
 
 @router.get("/v1/me", response_model=Me)
@@ -20,10 +67,55 @@ def read_me(key: CurrentKey, session: SessionDep) -> Me:
     return Me(team=TeamPublic.model_validate(team), key=KeyPublic.model_validate(row))
 
 
+@router.get("/v1/usage", response_model=UsagePublic)
+def read_usage(key: CurrentKey, session: SessionDep) -> UsagePublic:
+    """Return the caller's team's storage and jobs against its quotas."""
+    return _usage(session, _team(session, key.team_id))
+
+
 @router.get("/v1/keys", response_model=list[KeyPublic])
 def list_my_keys(key: CurrentKey, session: SessionDep) -> list[ApiKey]:
-    """List the keys of the caller's team (prefixes only)."""
+    """List the keys of the caller's team (prefixes only, never the keys)."""
     return keys.list_keys(session, team_id=key.team_id)
+
+
+@router.post("/v1/keys/{key_id}/revoke", response_model=KeyPublic,
+             responses=error_responses(404))
+def revoke_key(key_id: str, key: CurrentKey, session: SessionDep) -> ApiKey:
+    """Revoke a key of the team now: its next request fails. Members revoke member and
+    viewer keys (and their own); operators any key of their team."""
+    row = _own_key(session, key, key_id)
+    if row.role == "operator" and not key.is_operator and row.id != key.key_id:
+        raise Forbidden("only an operator can revoke an operator key")
+    was_active = row.revoked_at is None
+    keys.revoke(session, key=row)
+    if was_active:
+        audit.record(session, key=key, action="key.revoke", target_type="api_key",
+                     target_id=row.id, details={"prefix": row.prefix, "role": row.role})
+    return row
+
+
+@router.post("/v1/keys/{key_id}/rotate", response_model=KeyCreated, status_code=201,
+             responses=error_responses(404, 409, 422))
+def rotate_key(key_id: str, key: CurrentKey, session: SessionDep,
+               body: KeyRotate | None = None) -> KeyCreated:
+    """Replace a key by a new one (shown once); the old one is revoked at once, or keeps
+    working for ``overlap_s`` seconds. A key rotates itself; operators rotate any key of
+    their team."""
+    row = _own_key(session, key, key_id)
+    if row.id != key.key_id and not key.is_operator:
+        raise Forbidden("a key can rotate only itself; ask an operator to rotate another key")
+    if not keys.is_active(row):
+        raise Conflict(f"key {row.prefix}… is revoked or expired and cannot be rotated")
+    overlap = body.overlap_s if body is not None else 0
+    new, token = keys.rotate(session, key=row, overlap_s=overlap)
+    audit.record(session, key=key, action="key.rotate", target_type="api_key",
+                 target_id=row.id, details={"new_key_id": new.id, "new_prefix": new.prefix,
+                                            "overlap_s": overlap})
+    return _created(new, token)
+
+
+# ------------------------------------------------------------------------- the institution
 
 
 @router.get("/v1/teams", response_model=list[TeamPublic])
@@ -34,29 +126,81 @@ def list_teams(_key: OperatorKey, session: SessionDep) -> list[Team]:
 
 @router.post("/v1/teams", response_model=TeamPublic, status_code=201,
              responses=error_responses(409, 422))
-def create_team(body: TeamCreate, _key: OperatorKey, session: SessionDep) -> Team:
+def create_team(body: TeamCreate, key: OperatorKey, session: SessionDep) -> Team:
     """Create a team (operators only)."""
     try:
-        return service.create(session, name=body.name)
+        team = service.create(session, name=body.name)
     except service.TeamExistsError as exc:
         raise Conflict(exc.message) from None
+    audit.record(session, key=key, action="team.create", target_type="team",
+                 target_id=team.id, team_id=team.id, details={"name": team.name})
+    return team
 
 
 @router.get("/v1/teams/{team_id}", response_model=TeamPublic, responses=error_responses(404))
 def read_team(team_id: str, _key: OperatorKey, session: SessionDep) -> Team:
     """Return one team (operators only)."""
-    team = service.get(session, team_id=team_id)
-    if team is None:
-        raise not_found("team", team_id)
+    return _team(session, team_id)
+
+
+@router.patch("/v1/teams/{team_id}", response_model=TeamPublic,
+              responses=error_responses(404, 422))
+def update_team(team_id: str, body: TeamUpdate, key: OperatorKey, session: SessionDep) -> Team:
+    """Set a team's quotas (operators only); null removes a limit."""
+    team = _team(session, team_id)
+    changes = body.model_dump(exclude_unset=True)
+    for name, value in changes.items():
+        setattr(team, name, value)
+    session.commit()
+    audit.record(session, key=key, action="team.quota", target_type="team", target_id=team.id,
+                 team_id=team.id, details=changes)
     return team
+
+
+@router.get("/v1/teams/{team_id}/usage", response_model=UsagePublic,
+            responses=error_responses(404))
+def read_team_usage(team_id: str, _key: OperatorKey, session: SessionDep) -> UsagePublic:
+    """Return a team's storage and jobs against its quotas (operators only)."""
+    return _usage(session, _team(session, team_id))
+
+
+@router.get("/v1/teams/{team_id}/keys", response_model=list[KeyPublic],
+            responses=error_responses(404))
+def list_team_keys(team_id: str, _key: OperatorKey, session: SessionDep) -> list[ApiKey]:
+    """List a team's keys (operators only; prefixes only)."""
+    return keys.list_keys(session, team_id=_team(session, team_id).id)
 
 
 @router.post("/v1/teams/{team_id}/keys", response_model=KeyCreated, status_code=201,
              responses=error_responses(404, 422))
-def create_key(team_id: str, body: KeyCreate, _key: OperatorKey,
+def create_key(team_id: str, body: KeyCreate, key: OperatorKey,
                session: SessionDep) -> KeyCreated:
     """Create an API key for a team (operators only); the key is in the answer, once."""
-    if service.get(session, team_id=team_id) is None:
-        raise not_found("team", team_id)
-    row, token = keys.create(session, team_id=team_id, role=body.role, name=body.name)
-    return KeyCreated(**KeyPublic.model_validate(row).model_dump(), key=token)
+    team = _team(session, team_id)
+    expires = (utcnow() + timedelta(days=body.expires_in_days)
+               if body.expires_in_days is not None else None)
+    row, token = keys.create(session, team_id=team.id, role=body.role, name=body.name,
+                             expires_at=expires)
+    audit.record(session, key=key, action="key.create", target_type="api_key",
+                 target_id=row.id, team_id=team.id,
+                 details={"prefix": row.prefix, "role": row.role,
+                          "expires_at": expires.isoformat() if expires else None})
+    return _created(row, token)
+
+
+@router.post("/v1/teams/{team_id}/keys/{key_id}/revoke", response_model=KeyPublic,
+             responses=error_responses(404))
+def revoke_team_key(team_id: str, key_id: str, key: OperatorKey,
+                    session: SessionDep) -> ApiKey:
+    """Revoke any team's key (operators only)."""
+    team = _team(session, team_id)
+    row = keys.get(session, team_id=team.id, key_id=key_id)
+    if row is None:
+        raise not_found("key", key_id)
+    was_active = row.revoked_at is None
+    keys.revoke(session, key=row)
+    if was_active:
+        audit.record(session, key=key, action="key.revoke", target_type="api_key",
+                     target_id=row.id, team_id=team.id,
+                     details={"prefix": row.prefix, "role": row.role})
+    return row

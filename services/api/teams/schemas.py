@@ -16,12 +16,47 @@ class TeamPublic(BaseModel):
     id: str
     name: str
     created_at: datetime
+    quota_storage_bytes: int | None = Field(description="bytes of uploads and artifacts; "
+                                                        "null: no limit")
+    quota_running_jobs: int | None = Field(description="jobs running at once; null: no limit")
+    quota_queued_jobs: int | None = Field(description="jobs waiting at once; null: no limit")
+
+
+class TeamUpdate(BaseModel):
+    """Quotas an operator sets on a team; null removes a limit, an absent field keeps it."""
+
+    model_config = ConfigDict(extra="forbid")
+    quota_storage_bytes: int | None = Field(default=None, ge=0, le=2**62)
+    quota_running_jobs: int | None = Field(default=None, ge=0, le=1_000_000)
+    quota_queued_jobs: int | None = Field(default=None, ge=0, le=1_000_000)
+
+
+class UsagePublic(BaseModel):
+    team_id: str
+    storage_bytes: int = Field(description="uploads not aborted plus artifacts")
+    upload_bytes: int
+    artifact_bytes: int
+    queued_jobs: int
+    running_jobs: int
+    quota_storage_bytes: int | None
+    quota_running_jobs: int | None
+    quota_queued_jobs: int | None
 
 
 class KeyCreate(BaseModel):
     model_config = ConfigDict(extra="forbid")
     role: Literal["operator", "member", "viewer"]
     name: str | None = Field(default=None, max_length=100)
+    expires_in_days: int | None = Field(default=None, ge=1, le=3650,
+                                        description="the key stops working after this many "
+                                                    "days; null: it does not expire")
+
+
+class KeyRotate(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    overlap_s: int = Field(default=0, ge=0, le=86400,
+                           description="seconds the old key keeps working (0: it is revoked "
+                                       "at once)")
 
 
 class KeyPublic(BaseModel):
@@ -34,8 +69,10 @@ class KeyPublic(BaseModel):
     prefix: str
     role: str
     created_at: datetime
+    expires_at: datetime | None
     last_used_at: datetime | None
     revoked_at: datetime | None
+    rotated_from_id: str | None
 
 
 class KeyCreated(KeyPublic):

@@ -8,6 +8,7 @@ from fastapi import APIRouter, Path, Query, Request, Response
 from starlette.concurrency import run_in_threadpool
 
 from pirqa.db import Upload
+from services.api.audit import service as audit
 from services.api.deps import CurrentKey, SessionDep, SettingsDep, StoreDep, WriterKey
 from services.api.deps import require_writer as _require_writer
 from services.api.errors import Invalid, error_responses, not_found
@@ -64,10 +65,17 @@ async def spool_body(request: Request, *, limit: int, what: str) -> tuple[IO[byt
              responses=error_responses(413, 422))
 def create_upload(body: UploadCreate, key: WriterKey, session: SessionDep, store: StoreDep,
                   settings: SettingsDep) -> Upload:
-    """Start an upload; the answer says the part size and how many parts to send."""
-    return service.create(session, team_id=key.team_id, body=body, store=store,
-                          part_size=settings.part_size,
-                          max_upload_bytes=settings.max_upload_bytes)
+    """Start an upload; the answer says the part size and how many parts to send.
+
+    413 when the file is over the size limit or would take the team over its storage quota.
+    """
+    row = service.create(session, team_id=key.team_id, body=body, store=store,
+                         part_size=settings.part_size,
+                         max_upload_bytes=settings.max_upload_bytes)
+    audit.record(session, key=key, action="upload.create", target_type="upload",
+                 target_id=row.id, details={"filename": row.filename,
+                                            "size_bytes": row.size_bytes})
+    return row
 
 
 @router.get("/v1/uploads", response_model=list[UploadPublic])
@@ -123,7 +131,12 @@ def commit_upload(upload_id: str, key: CurrentKey, session: SessionDep,
                   store: StoreDep) -> Upload:
     """Join the parts and check the size and sha256; the upload is usable afterwards."""
     upload = _for_write(session, key, upload_id, lock=True)
-    return service.commit(session, upload=upload, store=store)
+    was = upload.state
+    upload = service.commit(session, upload=upload, store=store)
+    if was != "committed":
+        audit.record(session, key=key, action="upload.commit", target_type="upload",
+                     target_id=upload.id, details={"sha256": upload.sha256})
+    return upload
 
 
 @router.delete("/v1/uploads/{upload_id}", status_code=204)
@@ -131,5 +144,8 @@ def delete_upload(upload_id: str, key: CurrentKey, session: SessionDep,
                   store: StoreDep) -> Response:
     """Abort an upload or delete a committed file."""
     upload = _for_write(session, key, upload_id)
+    was = upload.state
     service.delete(session, upload=upload, store=store)
+    audit.record(session, key=key, action="upload.delete", target_type="upload",
+                 target_id=upload.id, details={"state": was, "filename": upload.filename})
     return Response(status_code=204)

@@ -12,6 +12,7 @@ from sqlalchemy.orm import Session
 from pirqa.db import Upload, UploadPart, new_id, utcnow
 from pirqa.storage import ObjectStore, PartInfo, upload_key
 from services.api.errors import Conflict, Invalid, TooLarge
+from services.api.quotas import check_storage
 from services.api.uploads.schemas import UploadCreate
 
 MAX_PARTS = 10000  # the S3 limit
@@ -63,6 +64,7 @@ def create(session: Session, *, team_id: str, body: UploadCreate, store: ObjectS
         raise TooLarge(f"the file has {body.size_bytes} bytes but uploads may have at most "
                        f"{max_upload_bytes} bytes; split the cloud or ask an operator to raise "
                        "the limit")
+    check_storage(session, team_id=team_id, adding=body.size_bytes)  # locks the team row
     upload_id = new_id()
     key = upload_key(team_id, upload_id, body.filename)
     ctype = mimetypes.guess_type(body.filename)[0] or "application/octet-stream"

@@ -1,0 +1,45 @@
+"""Record and read audit events. Every write route records one after its change commits."""
+
+from __future__ import annotations
+
+from datetime import UTC, datetime
+from typing import Any
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from pirqa.db import AuditEvent, utcnow
+from services.api.deps import Principal
+
+
+def record(session: Session, *, key: Principal | None, action: str,
+           target_type: str | None = None, target_id: str | None = None,
+           team_id: str | None = None, actor: str | None = None,
+           details: dict[str, Any] | None = None) -> AuditEvent:
+    """Add (and commit) one event; ``team_id`` defaults to the caller's team."""
+    event = AuditEvent(team_id=team_id or (key.team_id if key else None),
+                       api_key_id=key.key_id if key else None,
+                       actor=actor or (key.actor if key else None), action=action,
+                       target_type=target_type, target_id=target_id,
+                       client_addr=key.client_addr if key else None,
+                       details=dict(details or {}), created_at=utcnow())
+    session.add(event)
+    session.commit()
+    return event
+
+
+def list_events(session: Session, *, team_id: str | None, action: str | None,
+                target_id: str | None, since: datetime | None, limit: int,
+                offset: int) -> list[AuditEvent]:
+    stmt = select(AuditEvent)
+    if team_id:
+        stmt = stmt.where(AuditEvent.team_id == team_id)
+    if action:
+        stmt = stmt.where(AuditEvent.action == action)
+    if target_id:
+        stmt = stmt.where(AuditEvent.target_id == target_id)
+    if since is not None:
+        since = since if since.tzinfo is not None else since.replace(tzinfo=UTC)
+        stmt = stmt.where(AuditEvent.created_at >= since)
+    return list(session.scalars(stmt.order_by(AuditEvent.created_at.desc(), AuditEvent.id)
+                                .limit(limit).offset(offset)))
