@@ -199,6 +199,12 @@ class _Plan:
     def max_height(self) -> float:
         return float(self.knots_h.max())
 
+    @property
+    def max_slope(self) -> float:
+        """The steepest slope of the design top (gables), rise over run."""
+        run = np.maximum(np.diff(self.knots_S), 1e-9)
+        return float(np.max(np.abs(np.diff(self.knots_h)) / run))
+
 
 def _plan(kind: str, rng: np.random.Generator, size: float, height: float | None,
           thickness: float | None) -> _Plan:
@@ -370,9 +376,7 @@ def _top(plan: _Plan, rng, p: float) -> Iterator[_Samples]:
     """The top of the wall, row by row across the thickness (mitred at the corners)."""
     path, t = plan.path, plan.thickness
     # sloped tops (gables) get proportionally more samples, then thinned to the true area
-    cos_min = 1.0 / math.sqrt(1.0 + float(np.max(np.abs(np.diff(plan.knots_h) /
-                                                        np.maximum(np.diff(plan.knots_S),
-                                                                   1e-9)))) ** 2)
+    cos_min = 1.0 / math.sqrt(1.0 + plan.max_slope ** 2)
     pu = p * cos_min
     n_rows = int(math.ceil(t / p))
     for r in range(n_rows):
@@ -653,7 +657,7 @@ class _Erosion:
     def keep(self, s: _Samples, stone_v: np.ndarray, mortar: np.ndarray) -> np.ndarray:
         """Which samples survive erosion."""
         r = self.remaining_at(s.S)
-        if s.surface in (OUTER, INNER, NICHE):
+        if s.layout in (OUTER, INNER):  # the faces and niche backs, textured in (u, z)
             # whole stones go: a stone survives when its centre lies below the remaining top
             keep = np.where(mortar, s.z < r, stone_v < r)
         elif s.surface == TOP:
