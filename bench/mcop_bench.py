@@ -27,6 +27,11 @@ def _rss_mb() -> float:
 
 
 def _peak_mb() -> float:
+    """This process's peak resident memory (VmHWM: reset at exec, unlike ru_maxrss)."""
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
@@ -152,7 +157,10 @@ def main(argv=None) -> dict:
         results["reproject"] = run_stage("reproject", tmp, args.repeats)
     pr, o3 = results["project"], results["open3d"]
     results["ratio_project_vs_open3d"] = pr["median_s"] / o3["median_s"]
+    # peak of the projecting process (interpreter, libraries and the input arrays included),
+    # and the part above what it held before projecting, both over the input arrays' size
     results["project_peak_over_input"] = pr["peak_mb"] / pr["input_mb"]
+    results["project_added_peak_over_input"] = (pr["peak_mb"] - pr["base_mb"]) / pr["input_mb"]
     results["machine"] = f"{platform.node()} {platform.machine()} {os.cpu_count()} cores"
     results["python"] = sys.version.split()[0]
     if args.json:
