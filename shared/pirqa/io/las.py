@@ -44,7 +44,7 @@ log = logging.getLogger(__name__)
 # What laspy and lazrs raise on malformed bytes: the one place Pirqa turns a library's
 # exceptions into its own error, because the bytes come from users.
 _PARSE_ERRORS = (laspy.errors.LaspyException, lazrs.LazrsError, ValueError, EOFError, OSError,
-                 IndexError, KeyError, OverflowError, MemoryError, struct.error)
+                 IndexError, KeyError, ArithmeticError, MemoryError, struct.error)
 # A LAZ point takes at least this fraction of a byte (1 M identical points: 0.007 B each).
 _MIN_LAZ_BYTES_PER_POINT = 1e-3
 _COORDS = ("X", "Y", "Z")
@@ -64,14 +64,65 @@ _STANDARD = set().union(*_DIMS_BY_FORMAT.values()) - set(_COORDS) - set(_RGB)
 def read_las(path: str | os.PathLike, *, chunk_points: int = 1_000_000) -> PointCloud:
     """Read a LAS or LAZ file, keeping scale, offset, CRS, colours and other dimensions."""
     size = file_size(path)
+    read_evlrs = _check_layout(path, size)
     try:
-        with laspy.open(path, laz_backend=laspy.LazBackend.Lazrs) as reader:
+        with laspy.open(path, laz_backend=laspy.LazBackend.Lazrs,
+                        read_evlrs=read_evlrs) as reader:
             return _read(path, reader, size, max(int(chunk_points), 1))
     except CloudReadError:
         raise
     except _PARSE_ERRORS as exc:
         raise fail(path, f"not a readable LAS/LAZ file ({type(exc).__name__}: "
                          f"{_short(exc)})") from None
+
+
+def _check_layout(path, size: int) -> bool:
+    """Check the header's byte layout before laspy trusts it; return whether EVLRs are sane.
+
+    laspy loops over the declared number of VLRs (up to 2^32) and reads each EVLR's
+    declared length (up to 2^64) in one call, so a corrupt header could hang it or make it
+    allocate without bound. VLRs must fit between the header and the points; EVLRs that
+    do not fit the file are skipped (with a warning) rather than read.
+    """
+    with open(path, "rb") as f:
+        head = f.read(375)
+    if len(head) < 4 or head[:4] != b"LASF":
+        raise fail(path, "not a LAS/LAZ file (it does not start with 'LASF')")
+    if len(head) < 227:
+        raise fail(path, f"truncated: a LAS header takes at least 227 bytes, the file has "
+                         f"{size:,}")
+    minor = head[25]
+    header_size, points_at, n_vlrs = struct.unpack_from("<HII", head, 94)
+    if points_at > size:
+        raise fail(path, f"truncated: the header says the points start at byte {points_at:,} "
+                         f"but the file is {size:,} bytes")
+    if header_size > points_at:
+        raise fail(path, f"corrupt LAS header: its size ({header_size:,} bytes) runs past the "
+                         f"start of the points (byte {points_at:,})")
+    if n_vlrs * 54 > points_at - header_size:
+        raise fail(path, f"corrupt LAS header: it declares {n_vlrs:,} VLRs, which cannot fit "
+                         f"in the {points_at - header_size:,} bytes before the points")
+    if minor < 4 or header_size < 375 or len(head) < 375:
+        return True
+    first_evlr, n_evlrs = struct.unpack_from("<QI", head, 235)
+    if n_evlrs == 0:
+        return True
+    ok = points_at <= first_evlr and n_evlrs * 60 <= size - first_evlr
+    with open(path, "rb") as f:
+        pos = first_evlr
+        for _ in range(n_evlrs if ok else 0):
+            f.seek(pos)
+            record = f.read(60)
+            if len(record) < 60:
+                ok = False
+                break
+            pos += 60 + struct.unpack_from("<Q", record, 20)[0]
+            if pos > size:
+                ok = False
+                break
+    if not ok:
+        log.warning("%s: ignoring %d extended VLRs that do not fit in the file", path, n_evlrs)
+    return ok
 
 
 def _short(exc: BaseException, limit: int = 200) -> str:
@@ -98,16 +149,14 @@ def _read(path, reader: laspy.LasReader, size: int, chunk_points: int) -> PointC
     per_point = 12 + (12 if has_rgb else 0) + sum(_dim_bytes(header, d) for d in others)
     check_fits_memory(path, n, per_point)
 
-    ints = np.empty((n, 3), dtype=np.int32)  # becomes the float32 xyz, in place
-    colors = np.empty((n, 3), dtype=np.float32) if has_rgb else None
+    ints = colors = None
     extra: dict[str, np.ndarray] = {}
     done = 0
-    for chunk in reader.chunk_iterator(chunk_points):
+    for chunk in _chunks(reader, n, chunk_points):
         m = len(chunk)
-        if m == 0:
-            break
-        if done + m > n:
-            raise fail(path, f"the file holds more points than its header declares ({n:,})")
+        if ints is None:  # allocate only once the first chunk has decoded
+            ints = np.empty((n, 3), dtype=np.int32)  # becomes the float32 xyz, in place
+            colors = np.empty((n, 3), dtype=np.float32) if has_rgb else None
         for k, name in enumerate(_COORDS):
             ints[done:done + m, k] = np.asarray(chunk[name])
         if colors is not None:
@@ -141,6 +190,20 @@ def _read(path, reader: laspy.LasReader, size: int, chunk_points: int) -> PointC
         colors /= np.float32(255.0 if top <= 255.0 else 65535.0)
     return PointCloud(xyz=xyz, origin=origin, colors=colors, crs=_read_crs(path, header),
                       scale=scale, las_offset=offset, extra=restore_flags(extra))
+
+
+def _chunks(reader: laspy.LasReader, n: int, chunk_points: int):
+    """Yield the points in chunks; the first one small, so that a header whose count lies
+    fails on a little decoding rather than on a large allocation."""
+    size = min(chunk_points, 65_536)
+    done = 0
+    while done < n:
+        chunk = reader.read_points(min(size, n - done))
+        if len(chunk) == 0:
+            return
+        yield chunk
+        done += len(chunk)
+        size = chunk_points
 
 
 def _check_declared_count(path, header: laspy.LasHeader, n: int, size: int) -> None:

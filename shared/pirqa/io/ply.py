@@ -321,8 +321,9 @@ def _write_dtype(name: str, values: np.ndarray) -> np.dtype:
 
 def write_ply(path: str | os.PathLike, cloud: PointCloud, *, chunk_points: int = 1_000_000) -> None:
     """Write ``cloud`` as binary little-endian PLY (double xyz, uchar RGB, extras)."""
+    taken = {"x", "y", "z"} | ({"red", "green", "blue"} if cloud.colors is not None else set())
     for name in cloud.extra:
-        if not name or any(c.isspace() for c in name) or name in ("x", "y", "z"):
+        if not name or not name.isascii() or any(c.isspace() for c in name) or name in taken:
             raise PirqaInputError(f"per-point attribute name {name!r} cannot be a PLY property "
                                   f"name", source=name)
     fields = [("x", "<f8"), ("y", "<f8"), ("z", "<f8")]
