@@ -346,3 +346,17 @@ def test_vgg19_features_load_the_shipped_weights():
     feats = vgg(torch.rand(2, 3, 32, 32))
     assert [tuple(f.shape[1:]) for f in feats] == [(64, 32, 32), (128, 16, 16), (256, 8, 8)]
     assert all(not p.requires_grad for p in vgg.parameters())
+
+
+def test_generator_runs_under_bfloat16_autocast():
+    # the GPU path trains under bf16 autocast; the FFT must stay in float32 (checked on CPU)
+    g = Generator(GeneratorConfig.named("tiny")).train()
+    x = torch.randn(2, 5, 16, 40)
+    mask = torch.rand(2, 1, 16, 40) > 0.5
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        pred = g.predict(x, mask)
+        unit = g.blocks[0].conv1.g2g.fourier
+        fu = unit(torch.randn(1, unit.conv.in_channels // 2, 8, 10, dtype=torch.bfloat16))
+    assert fu.dtype == torch.bfloat16 and torch.isfinite(pred).all()
+    pred.float().mean().backward()
+    assert all(torch.isfinite(p.grad).all() for p in g.parameters() if p.grad is not None)
