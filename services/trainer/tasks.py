@@ -1,18 +1,373 @@
-"""Training tasks (queue ``training``). Patch-bank indexing and training come with their issue.
+"""Training tasks (queue ``training``) and the beat entry that schedules them.
+
+``pirqa.training.train`` is a thin job task (STYLE.md rule 4): ids and params in, the team's
+MCOP images from the object store, one call of :func:`pirqa.train.train`, the version recorded.
+Its stages:
+
+1. ``data``: the model version of this job is found (a re-delivered job) or created as a
+   ``candidate`` with its data manifest frozen in it (the images, their checksums, the split),
+   so every attempt trains on the same images; the parent is the scope's active version.
+2. ``patchbank``: the scope's patch bank is read from the object store, grown with the images it
+   does not hold yet and written back.
+3. ``train``: checkpoints go to ``teams/<team>/models/<version>/`` (``shared/models/<version>/``
+   for the institution's model) through :class:`StoreCheckpoints`; a job whose worker was killed
+   is delivered again (``acks_late`` on worker loss, or the reconciler once its heartbeat stops)
+   and resumes from ``last.pt`` at the step it reached. Progress is step / steps.
+4. ``evaluate``: candidate and parent complete the same held-out windows with the same synthetic
+   masks (:func:`pirqa.train.evaluate` on the held-out columns).
+5. ``record``: metrics, decision and both scores go into the version; it becomes ``active``
+   (the scope's previous active version of the same name retires) only if its score is not worse
+   than the parent's.
 
 Like the inferencer, the trainer holds a GPU per worker process and initialises it lazily in
-the pool child (:mod:`services.inferencer.runtime`).
+the pool child (:mod:`services.inferencer.runtime`): no torch import at module level.
 """
 
 from __future__ import annotations
 
+import io
+import logging
+import time
+from collections import Counter
+from dataclasses import dataclass
 from typing import Any
 
-from pirqa.queue import app
+from pirqa.errors import PirqaInputError
+from pirqa.queue import TRAIN_SCHEDULE_TASK, JobContext, app, db_session, job_task
 from services.inferencer.runtime import device_info
+from services.trainer.training import (
+    BANK_CONTENT_TYPE,
+    ImageSource,
+    StoreCheckpoints,
+    TrainerSettings,
+    TrainParams,
+    bank_key,
+    manifest_digest,
+    promotion_decision,
+    split_columns,
+    train_params,
+    update_bank,
+)
+
+log = logging.getLogger("pirqa.trainer")
+
+TRAIN_TASK = "pirqa.training.train"
+SCHEDULE_TASK = TRAIN_SCHEDULE_TASK
+GENERATOR_FILE = "generator.pt"
 
 
 @app.task(name="pirqa.training.device", bind=True, ignore_result=False, acks_late=False)
 def device(self: Any) -> dict[str, Any]:
     """Report the device this worker's child trains on (initialises it lazily)."""
     return device_info()
+
+
+# ---------------------------------------------------------------------------------------------
+# the version of a job, and its scope
+
+
+@dataclass(frozen=True)
+class VersionInfo:
+    """The rows a training needs, read once: plain values, no session attached."""
+
+    id: str
+    owner: str | None  # team id, or None for the institution's model
+    name: str
+    parent_id: str | None
+    parent_key: str | None
+    manifest: dict[str, Any]
+    metrics: dict[str, Any]
+    state: str
+
+    @property
+    def prefix(self) -> str:
+        scope = "shared/" if self.owner is None else f"teams/{self.owner}/"
+        return f"{scope}models/{self.id}/"
+
+
+def _scope_teams(job_team: str, params: TrainParams) -> tuple[str | None, list[str]]:
+    """(owner of the version, teams whose images it trains on)."""
+    if params.scope == "team":
+        return job_team, [job_team]
+    shared = list(TrainerSettings.from_env().shared_teams)
+    if job_team not in shared:
+        raise PirqaInputError("this team has not opted in to the institution's shared model "
+                              "(PIRQA_TRAIN_SHARED_TEAMS); train with scope 'team'",
+                              source="params.scope")
+    return None, shared
+
+
+def _choose_parent(session: Any, owner: str | None, params: TrainParams) -> Any:
+    from sqlalchemy import select
+
+    from pirqa.db import ModelVersion
+    from services.trainer.schedule import owner_filter
+
+    if params.init_from == "none":
+        return None
+    if params.init_from != "active":
+        parent = session.get(ModelVersion, params.init_from)
+        if parent is None or parent.team_id not in (owner, None) or not parent.checkpoint_key:
+            raise PirqaInputError("the model version to fine-tune from is not this team's or "
+                                  "has no checkpoint", source="params.init_from")
+        return parent
+    stmt = select(ModelVersion).where(owner_filter(owner), ModelVersion.state == "active",
+                                      ModelVersion.checkpoint_key.is_not(None))
+    if params.generator is not None:
+        stmt = stmt.where(ModelVersion.name == f"pirqa-{params.generator}")
+    return session.scalars(stmt.order_by(ModelVersion.promoted_at.desc())).first()
+
+
+def _resolve_images(session: Any, team_ids: list[str], params: TrainParams
+                    ) -> list[ImageSource]:
+    from services.trainer.schedule import current_images
+
+    images = current_images(session, team_ids)
+    if params.data is not None:
+        by_id = {i.id: i for i in images}
+        missing = [i for i in params.data if i not in by_id]
+        if missing:
+            raise PirqaInputError(f"{len(missing)} of the job's images are no longer the newest "
+                                  f"projection of a structure of this scope (first: "
+                                  f"{missing[0]}); submit the training again",
+                                  source="params.data")
+        images = [by_id[i] for i in sorted(set(params.data))]
+    if not images:
+        raise PirqaInputError("the team has no succeeded projection to train on; project its "
+                              "structures first", source="images")
+    return images
+
+
+def prepare_version(ctx: JobContext, params: TrainParams) -> VersionInfo:
+    """This job's model version: found (a re-delivery) or created with the frozen manifest."""
+    from sqlalchemy import select
+
+    from pirqa.db import ModelVersion, utcnow
+    from pirqa.model import GENERATOR_CONFIGS
+
+    owner, team_ids = _scope_teams(ctx.job.team_id, params)
+    with db_session() as session:
+        row = session.scalars(select(ModelVersion).where(ModelVersion.job_id == ctx.job.id)
+                              ).first()
+        if row is None:
+            parent = _choose_parent(session, owner, params)
+            generator = params.generator
+            if generator is None and parent is not None:
+                generator = parent.name.removeprefix("pirqa-")
+            if generator not in GENERATOR_CONFIGS:
+                generator = "tiny"
+            images = _resolve_images(session, team_ids, params)
+            manifest = {"images": [i.as_dict() for i in images],
+                        "digest": manifest_digest(images), "generator": generator,
+                        "held_out": {"fraction": params.held_out,
+                                     "split": "last columns of each image"},
+                        "scope": params.scope, "source_teams": team_ids}
+            row = ModelVersion(team_id=owner, name=f"pirqa-{generator}",
+                               parent_id=parent.id if parent is not None else None,
+                               state="candidate", metrics={"status": "training"},
+                               manifest=manifest, job_id=ctx.job.id, created_at=utcnow())
+            session.add(row)
+            session.commit()
+        parent_key = None
+        if row.parent_id is not None:
+            parent_row = session.get(ModelVersion, row.parent_id)
+            parent_key = parent_row.checkpoint_key if parent_row is not None else None
+        return VersionInfo(id=row.id, owner=row.team_id, name=row.name,
+                           parent_id=row.parent_id, parent_key=parent_key,
+                           manifest=dict(row.manifest or {}), metrics=dict(row.metrics or {}),
+                           state=row.state)
+
+
+def load_images(ctx: JobContext, manifest: dict[str, Any]) -> list[tuple[str, Any, Any]]:
+    """(id, channels, mask) of the manifest's images, checked against their checksums."""
+    import hashlib
+
+    from pirqa.mcop import load_mcop
+    from pirqa.storage import ObjectNotFoundError
+
+    out = []
+    entries = manifest["images"]
+    for n, entry in enumerate(entries, start=1):
+        try:
+            data = ctx.store.get_bytes(entry["key"])
+        except ObjectNotFoundError:
+            raise PirqaInputError(f"the MCOP image of projection {entry['id']} is no longer in "
+                                  "the object store; submit the training again",
+                                  source="images") from None
+        if entry["sha256"] and hashlib.sha256(data).hexdigest() != entry["sha256"]:
+            raise PirqaInputError(f"the MCOP image of projection {entry['id']} changed since "
+                                  "the training started; submit the training again",
+                                  source="images")
+        image = load_mcop(io.BytesIO(data))
+        out.append((entry["id"], image.channels, image.mask))
+        ctx.progress(n / len(entries))
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# the job
+
+
+@job_task(TRAIN_TASK)
+def train_job(ctx: JobContext) -> None:
+    """Train (or fine-tune) a completion model on the team's MCOP images; promote if better."""
+    from pirqa.model import load_generator, save_generator
+    from pirqa.patchbank import window_for_height
+    from pirqa.train import TrainConfig, evaluate, train
+    from services.inferencer.runtime import device as torch_device
+
+    params = train_params(ctx.job.params)
+    t0 = time.monotonic()
+    with ctx.stage("data", until=0.05):
+        version = prepare_version(ctx, params)
+        if version.metrics.get("decision"):  # recorded by an attempt that died just after
+            log.info("job %s: version %s was recorded already", ctx.job.id, version.id)
+            return
+        images = load_images(ctx, version.manifest)
+        heights = Counter(c.shape[1] for _, c, _ in images)
+        height = heights.most_common(1)[0][0]  # one model per image height
+        train_items, eval_items, skipped = [], [], []
+        for image_id, channels, mask in images:
+            if channels.shape[1] != height:
+                skipped.append(image_id)
+                continue
+            (tc, tm), (ec, em) = split_columns(channels, mask, params.held_out)
+            train_items.append((image_id, tc, tm))
+            eval_items.append((image_id, ec, em))
+
+    generator_name = version.manifest.get("generator", "tiny")
+    overrides: dict[str, Any] = {}
+    for name in ("discriminator", "use_sim", "use_reg"):
+        if getattr(params, name) is not None:
+            overrides[name] = getattr(params, name)
+    crop_width = min(params.crop_width, min(m.shape[1] for _, _, m in train_items))
+    config = TrainConfig.for_method(
+        params.method, generator=generator_name, crop_width=crop_width,
+        batch_size=params.batch_size, seed=params.seed, max_steps=params.steps,
+        checkpoint_every=params.checkpoint_interval, log_every=max(1, params.steps // 100),
+        eval_windows=params.eval_windows, device=str(torch_device()), **overrides)
+    window = config.window or window_for_height(height)
+
+    with ctx.stage("patchbank", until=0.1):
+        key = bank_key(version.prefix.split("models/")[0], height=height, window=window,
+                       min_known=config.min_known, held_out=params.held_out)
+        stored = ctx.store.get_bytes(key) if ctx.store.exists(key) else None
+        bank, scanned, rebuilt = update_bank(stored, train_items, window=window,
+                                             min_known=config.min_known)
+        if scanned or rebuilt:
+            ctx.store.put_bytes(key, bank.to_bytes(), content_type=BANK_CONTENT_TYPE)
+
+    parent_bytes = ctx.store.get_bytes(version.parent_key) if version.parent_key else None
+    checkpoints = StoreCheckpoints(ctx.store, version.prefix)
+    with ctx.stage("train", until=0.9) as stage:
+        def report(record: dict[str, Any]) -> None:
+            stage.progress(record["step"] / params.steps)
+
+        result = train(config, train_items, checkpoint_io=checkpoints, resume=True,
+                       log=report, bank=bank, init_from=parent_bytes)
+        if result.resumed_from:
+            log.info("job %s: resumed training from step %d of %d", ctx.job.id,
+                     result.resumed_from, params.steps)
+        generator = result.generator
+        assert generator is not None
+        generator_key = checkpoints.key(GENERATOR_FILE)
+        ctx.store.put_bytes(generator_key, save_generator(generator),
+                            content_type="application/x-pirqa-generator")
+
+    with ctx.stage("evaluate", until=0.97):
+        eval_window = _eval_window(eval_items, height, window)
+        candidate = evaluate(generator, eval_items, n_windows=params.eval_windows,
+                             window=eval_window, seed=params.seed, tile=crop_width)
+        parent_eval = None
+        if parent_bytes is not None:
+            parent = load_generator(parent_bytes, map_location=torch_device())
+            parent_eval = evaluate(parent, eval_items, n_windows=params.eval_windows,
+                                   window=eval_window, seed=params.seed, tile=crop_width)
+    decision = promotion_decision(candidate["score"],
+                                  parent_eval["score"] if parent_eval else None)
+    last = result.history[-1] if result.history else {}
+    metrics = {**decision.as_metrics(), "candidate": candidate, "parent": parent_eval,
+               "eval_window": eval_window,
+               "training": {"steps": result.step, "resumed_from": result.resumed_from,
+                            "attempt": ctx.job.attempts, "steps_this_attempt":
+                            len(result.history), "seconds_this_attempt":
+                            round(time.monotonic() - t0, 3),
+                            "config": {"method": params.method, "generator": generator_name,
+                                       "crop_width": crop_width,
+                                       "batch_size": params.batch_size, "seed": params.seed,
+                                       "discriminator": config.discriminator,
+                                       "use_sim": config.use_sim, "use_reg": config.use_reg},
+                            "final_losses": {k: v for k, v in last.items() if k != "step"}},
+               "bank": {"windows": len(bank), "window": window, "scanned": len(scanned),
+                        "rebuilt": rebuilt}}
+    with ctx.stage("record", until=1.0):
+        manifest = {**version.manifest, "height": height, "skipped_other_height": skipped,
+                    "checkpoint_prefix": version.prefix}
+        record_version(version, metrics=metrics, manifest=manifest,
+                       checkpoint_key=generator_key, promote=decision.promote)
+    log.info("job %s: version %s %s (%s)", ctx.job.id, version.id, metrics["decision"],
+             decision.reason)
+
+
+def _eval_window(items: list[tuple[str, Any, Any]], height: int, window: int) -> int:
+    """The evaluation window: 128 (or half the height), else the patch-bank window when the
+    held-out columns have no larger almost-complete window."""
+    from pirqa.patchbank import known_windows
+
+    for w in dict.fromkeys((min(128, height // 2), window)):
+        if any(len(known_windows(m, w)[0]) for _, _, m in items):
+            return w
+    raise PirqaInputError(f"the held-out columns hold no {window}x{window} window with 95% "
+                          "known pixels; project more structures or raise params.held_out",
+                          source="images")
+
+
+def record_version(version: VersionInfo, *, metrics: dict[str, Any], manifest: dict[str, Any],
+                   checkpoint_key: str, promote: bool) -> None:
+    """Write the version's results; promote it (retiring the scope's active one) in one
+    transaction, with the owning team's row locked so two promotions do not interleave."""
+    from sqlalchemy import select
+
+    from pirqa.db import ModelVersion, Team, utcnow
+    from services.trainer.schedule import owner_filter
+
+    with db_session() as session:
+        if version.owner is not None:
+            session.get(Team, version.owner, with_for_update=True)
+        row = session.get(ModelVersion, version.id, with_for_update=True)
+        if row is None:
+            raise PirqaInputError("the job's model version was deleted while it trained",
+                                  source="model_version")
+        now = utcnow()
+        if promote:
+            for old in session.scalars(select(ModelVersion).where(
+                    owner_filter(version.owner), ModelVersion.name == version.name,
+                    ModelVersion.state == "active", ModelVersion.id != row.id)
+                    .with_for_update()):
+                old.state, old.retired_at = "retired", now
+            row.state, row.promoted_at = "active", now
+        row.metrics = metrics
+        row.manifest = manifest
+        row.checkpoint_key = checkpoint_key
+        session.commit()
+
+
+# ---------------------------------------------------------------------------------------------
+# the beat entry
+
+
+@app.task(name=SCHEDULE_TASK, ignore_result=True, acks_late=False)
+def schedule_training() -> list[str]:
+    """Submit a fine-tuning job for each scope with enough new structures (see schedule.py)."""
+    from pirqa.queue import current_settings
+    from services.trainer.schedule import submit_due_trainings
+
+    trainer = TrainerSettings.from_env()
+    with db_session() as session:
+        return submit_due_trainings(session, min_new=trainer.min_new_structures,
+                                    shared_teams=trainer.shared_teams,
+                                    params=trainer.job_params(),
+                                    max_attempts=current_settings().job_max_attempts)
+
+
+__all__ = ["SCHEDULE_TASK", "TRAIN_TASK", "record_version", "schedule_training", "train_job"]

@@ -66,8 +66,11 @@ GPU_QUEUES = ("inference", "training")
 JOB_TASKS: dict[str, str] = {
     "project": "pirqa.projection.project",
     "complete": "pirqa.inference.complete",
+    "train": "pirqa.training.train",
 }
 RECONCILE_TASK = "pirqa.maintenance.reconcile"
+# services.trainer: submits a fine-tuning job per team with enough new structures
+TRAIN_SCHEDULE_TASK = "pirqa.maintenance.schedule_training"
 PING_TASKS = {q: f"pirqa.{q}.ping" for q in ALL_QUEUES}
 
 TASK_MODULES = ("services.projector.tasks", "services.inferencer.tasks",
@@ -121,6 +124,12 @@ def celery_config(settings: Settings) -> dict[str, Any]:
                 # a reconcile that waited longer than two periods is pointless: drop it
                 "options": {"queue": MAINTENANCE_QUEUE,
                             "expires": max(2.0, 2.0 * settings.reconcile_interval_s)},
+            },
+            "schedule-training": {
+                "task": TRAIN_SCHEDULE_TASK,
+                # PIRQA_TRAIN_* variables are the trainer's own (services.trainer.training)
+                "schedule": float(os.environ.get("PIRQA_TRAIN_SCHEDULE_INTERVAL_S") or 3600),
+                "options": {"queue": MAINTENANCE_QUEUE, "expires": 600.0},
             },
         },
         "beat_schedule_filename": str(settings.data_dir / "beat-schedule"),

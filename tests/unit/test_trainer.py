@@ -1,0 +1,189 @@
+"""The trainer service's decisions: params, manifest and idempotency key, promotion rule,
+incremental patch bank, held-out split, and resuming from checkpoints in an object store."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+from datetime import UTC, datetime, timedelta
+
+import numpy as np
+import pytest
+import torch
+from wall_arrays import wall_image
+
+from pirqa.errors import PirqaInputError
+from pirqa.patchbank import PatchBank
+from pirqa.storage import LocalStore
+from pirqa.train import LAST, TrainConfig, read_checkpoint, train
+from services.trainer.training import (
+    ImageSource,
+    StoreCheckpoints,
+    TrainerSettings,
+    bank_key,
+    idempotency_key,
+    latest_images,
+    manifest_digest,
+    new_structures,
+    promotion_decision,
+    split_columns,
+    train_params,
+    update_bank,
+)
+
+
+def _img(i: str, sha: str = "", structure: str | None = None) -> ImageSource:
+    return ImageSource(id=i, team_id="t", structure_id=structure or f"s-{i}", key=f"k/{i}",
+                       sha256=sha or f"sha-{i}")
+
+
+# ------------------------------------------------------------------------------- params
+
+
+def test_params_defaults_and_values() -> None:
+    p = train_params({})
+    assert (p.method, p.steps, p.init_from, p.scope, p.data) == ("ours", 2000, "active",
+                                                                  "team", None)
+    assert p.checkpoint_interval == 100  # about 20 checkpoints a run
+    p = train_params({"steps": 7, "discriminator": "patch", "use_sim": False,
+                      "generator": "tiny", "data": ["a", "b"], "held_out": 0.3})
+    assert (p.steps, p.discriminator, p.use_sim, p.generator, p.data, p.held_out) == (
+        7, "patch", False, "tiny", ("a", "b"), 0.3)
+    assert p.checkpoint_interval == 1
+
+
+@pytest.mark.parametrize(("params", "source"), [
+    ({"steps": 0}, "params.steps"), ({"steps": True}, "params.steps"),
+    ({"steps": 2.5}, "params.steps"), ({"method": "gan"}, "params.method"),
+    ({"generator": "huge"}, "params.generator"), ({"use_sim": "no"}, "params.use_sim"),
+    ({"held_out": 0.9}, "params.held_out"), ({"held_out": float("nan")}, "params.held_out"),
+    ({"data": []}, "params.data"), ({"data": "job"}, "params.data"),
+    ({"scope": "world"}, "params.scope"), ({"learning_rate": 1}, "params"),
+])
+def test_bad_params_are_named(params: dict, source: str) -> None:
+    with pytest.raises(PirqaInputError) as err:
+        train_params(params)
+    assert err.value.source == source
+
+
+def test_trainer_settings_from_env() -> None:
+    s = TrainerSettings.from_env({"PIRQA_TRAIN_MIN_NEW_STRUCTURES": "3",
+                                  "PIRQA_TRAIN_SHARED_TEAMS": " a, b ,,", "PIRQA_TRAIN_STEPS": "9"})
+    assert (s.min_new_structures, s.shared_teams, s.steps) == (3, ("a", "b"), 9)
+    assert s.job_params()["init_from"] == "active" and s.job_params()["steps"] == 9
+    assert TrainerSettings.from_env({}).min_new_structures == 20
+    with pytest.raises(PirqaInputError) as err:
+        TrainerSettings.from_env({"PIRQA_TRAIN_MIN_NEW_STRUCTURES": "0"})
+    assert err.value.source == "PIRQA_TRAIN_MIN_NEW_STRUCTURES"
+
+
+# ----------------------------------------------------------------- manifest, idempotency
+
+
+def test_manifest_digest_names_the_data_set() -> None:
+    a, b = _img("a"), _img("b")
+    assert manifest_digest([a, b]) == manifest_digest([b, a])  # order does not matter
+    assert manifest_digest([a, b]) == manifest_digest([a.as_dict(), b.as_dict()])
+    assert manifest_digest([a, b]) != manifest_digest([a])
+    assert manifest_digest([a, b]) != manifest_digest([a, replace(b, sha256="other")])
+    key = idempotency_key("team", [a, b])
+    assert key == idempotency_key("team", [b, a]) and key.startswith("train:team:")
+    assert key != idempotency_key("shared", [a, b]) and len(key) <= 255
+    assert key != idempotency_key("team", [a, b, _img("c")])
+
+
+def test_latest_projection_per_structure_is_the_image() -> None:
+    t0 = datetime(2024, 1, 1, tzinfo=UTC)
+    rows = [("j1", "t", "s1", t0, "k1", "h1"), ("j2", "t", "s1", t0 + timedelta(hours=1), "k2",
+                                                 "h2"),
+            ("j3", "t", "s2", t0, "k3", "h3"), ("j4", "t", None, t0, "k4", "h4")]
+    images = latest_images(rows)
+    assert [(i.id, i.structure_id, i.key) for i in images] == [("j2", "s1", "k2"),
+                                                               ("j3", "s2", "k3")]
+    # the last model saw j1 (s1's old projection) and j3: s1 was re-projected, so one is new
+    last = {"images": [_img("j1").as_dict(), _img("j3").as_dict()]}
+    assert [i.id for i in new_structures(images, last)] == ["j2"]
+    assert len(new_structures(images, None)) == 2
+
+
+# ---------------------------------------------------------------------------- promotion
+
+
+def test_promotion_rule() -> None:
+    first = promotion_decision(0.3, None)
+    assert first.promote and first.as_metrics()["decision"] == "promoted"
+    assert first.as_metrics()["parent_score"] is None
+    better, equal, worse = (promotion_decision(s, 0.3) for s in (0.2, 0.3, 0.31))
+    assert better.promote and equal.promote and not worse.promote  # not worse: promoted
+    assert worse.as_metrics() == {"decision": "kept_parent", "reason": worse.reason,
+                                 "score": 0.31, "parent_score": 0.3}
+    assert not promotion_decision(math.nan, 0.3).promote
+    assert not promotion_decision(math.inf, None).promote
+    assert promotion_decision(0.5, math.nan).promote  # a broken parent is no bar
+
+
+# --------------------------------------------------------------------- bank and split
+
+
+@pytest.fixture(scope="module")
+def walls() -> list[tuple[str, np.ndarray, np.ndarray]]:
+    return [(f"w{i}", *wall_image(32, 120 + 16 * i, seed=i)) for i in range(3)]
+
+
+def _windows(bank: PatchBank) -> set[tuple[str, int, int]]:
+    return {(bank.image_ids[k], int(y), int(x))
+            for k, y, x in zip(bank.image_index, bank.ys, bank.xs, strict=True)}
+
+
+def test_bank_grows_incrementally(walls) -> None:
+    first, scanned, rebuilt = update_bank(None, walls[:2], window=8, min_known=0.95)
+    assert scanned == ["w0", "w1"] and rebuilt and len(first) > 0
+    stored = first.to_bytes()
+    grown, scanned, rebuilt = update_bank(stored, walls, window=8, min_known=0.95)
+    assert scanned == ["w2"] and not rebuilt  # only the new image was scanned
+    fresh = PatchBank.build(walls, window=8, min_known=0.95)
+    assert _windows(grown) == _windows(fresh) and len(grown) > len(first)
+    # nothing new: nothing scanned
+    _, scanned, rebuilt = update_bank(grown.to_bytes(), walls, window=8, min_known=0.95)
+    assert scanned == [] and not rebuilt
+    # an image gone from the data (structure deleted), or another window: rebuilt
+    smaller, scanned, rebuilt = update_bank(grown.to_bytes(), walls[1:], window=8,
+                                            min_known=0.95)
+    assert rebuilt and scanned == ["w1", "w2"] and "w0" not in smaller.image_ids
+    _, scanned, rebuilt = update_bank(stored, walls[:2], window=4, min_known=0.95)
+    assert rebuilt and scanned == ["w0", "w1"]
+    # a corrupt stored bank is rebuilt rather than failing the training
+    _, _, rebuilt = update_bank(b"not a bank", walls[:1], window=8, min_known=0.95)
+    assert rebuilt
+    assert bank_key("teams/t/", height=256, window=64, min_known=0.95, held_out=0.25) == \
+        "teams/t/trainer/patchbank-h256-w64-k95-ho25.npz"
+
+
+def test_held_out_split_keeps_columns_apart(walls) -> None:
+    _, channels, mask = walls[0]
+    (tc, tm), (ec, em) = split_columns(channels, mask, 0.25)
+    assert tc.shape == (5, 32, 90) and ec.shape == (5, 32, 30)
+    assert np.array_equal(np.concatenate([tm, em], axis=1), mask)
+    assert np.array_equal(np.concatenate([tc, ec], axis=2), channels)
+    with pytest.raises(PirqaInputError):
+        split_columns(channels[:, :, :1], mask[:, :1], 0.25)
+
+
+# ---------------------------------------------------------------- checkpoints in a store
+
+
+def test_training_resumes_from_the_object_store(walls, tmp_path) -> None:
+    torch.set_num_threads(1)
+    store = LocalStore(tmp_path / "objects", secret_key="k")
+    config = TrainConfig(window=8, crop_width=48, batch_size=2, max_steps=4, log_every=1,
+                         checkpoint_every=2, discriminator="patch", use_sim=False, disc_ndf=8)
+    ckpt = StoreCheckpoints(store, "teams/t/models/v1/")
+    assert ckpt.read(LAST) is None
+    whole = train(config, walls, checkpoint_io=StoreCheckpoints(store, "teams/t/models/v0/"))
+    first = train(replace(config, max_steps=2), walls, checkpoint_io=ckpt)  # killed at step 2
+    assert first.step == 2 and store.exists("teams/t/models/v1/last.pt")
+    assert read_checkpoint(ckpt.read(LAST))["step"] == 2
+    again = train(config, walls, checkpoint_io=ckpt)  # the re-delivered job
+    assert again.resumed_from == 2 and [h["step"] for h in again.history] == [3, 4]
+    assert again.history == whole.history[2:]  # as if never interrupted
+    assert read_checkpoint(ckpt.read(LAST))["step"] == 4
