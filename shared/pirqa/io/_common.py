@@ -122,11 +122,6 @@ def check_colors(path, colors: np.ndarray) -> np.ndarray:
     return np.clip(colors, 0.0, 1.0, out=colors)
 
 
-def colors_from_integers(values: np.ndarray, full_scale: float) -> np.ndarray:
-    """Colours stored as integers 0..``full_scale`` -> float32 0..1."""
-    return (np.asarray(values, dtype=np.float32) / np.float32(full_scale)).astype(np.float32)
-
-
 def colors_to_uint8(colors: np.ndarray) -> np.ndarray:
     """Float colours 0..1 -> uint8 0..255, rounded."""
     return np.round(np.clip(colors, 0.0, 1.0) * 255.0).astype(np.uint8)
