@@ -5,7 +5,7 @@
 1. Training data: the eroded inputs of ``pirqa synth`` structures, seeds 100-105, one wall,
    one building and one tower per seed (18 structures), intact heights 1.6-3.0 m, projected
    at 2 cm into 256-row MCOP images. No truth is used: training is self-supervised.
-2. ``pirqa train --method ours --config tiny --crop-width 128 --seed 0`` (checkpoints in the
+2. ``pirqa train --method ours_no_sim --config tiny --crop-width 128 --seed 0`` (checkpoints in the
    work folder; re-running resumes).
 3. The generator of the last checkpoint is written to ``shared/pirqa/models/pirqa-tiny-synth.pt``.
 
@@ -57,7 +57,7 @@ def main() -> int:
     if not args.export_only:
         make_data(data)
         cmd = [sys.executable, "-m", "pirqa.cli", "train", "--data", str(data), "--out",
-               str(ckpt), "--method", "ours", "--config", "tiny", "--crop-width", "128",
+               str(ckpt), "--method", "ours_no_sim", "--config", "tiny", "--crop-width", "128",
                "--steps", str(args.steps), "--checkpoint-every", "10", "--log-every", "5",
                "--seed", "0"]
         if (ckpt / "last.pt").exists():

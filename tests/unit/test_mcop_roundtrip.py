@@ -24,12 +24,12 @@ ARC = np.stack([4 * np.cos(np.linspace(0, 2.0, 40)), 4 * np.sin(np.linspace(0, 2
 RING = np.array([[0.0, 0.0], [5.0, 0.0], [5.0, 3.5], [0.0, 3.5]])
 
 CASES = {
-    "straight": (STRAIGHT, False, dict(thickness=0.6, height=2.4)),
-    "sloped_top": (STRAIGHT, False, dict(thickness=0.6, height=lambda s: 1.5 + 0.2 * s)),
-    "stepped_top": (STRAIGHT, False, dict(thickness=0.5, height=lambda s: np.where(s < 2.5, 1.8,
-                                                                                   2.6))),
-    "curved": (ARC, False, dict(thickness=0.5, height=2.0)),
-    "closed_ring": (RING, True, dict(thickness=0.6, height=2.2)),
+    "straight": (STRAIGHT, False, {"thickness": 0.6, "height": 2.4}),
+    "sloped_top": (STRAIGHT, False, {"thickness": 0.6, "height": lambda s: 1.5 + 0.2 * s}),
+    "stepped_top": (STRAIGHT, False, {"thickness": 0.5, "height": lambda s: np.where(s < 2.5, 1.8,
+                                                                                   2.6)}),
+    "curved": (ARC, False, {"thickness": 0.5, "height": 2.0}),
+    "closed_ring": (RING, True, {"thickness": 0.6, "height": 2.2}),
 }
 
 

@@ -123,7 +123,7 @@ def run(args) -> int:
         _say("  before_after.png               MCOP colours: observed (missing in magenta), "
              "completed, and completed with restored pixels tinted cyan")
         _say("  input.mcop.npz / output.mcop.npz, previews-*.png   the MCOP images")
-        _say(f"  input/truth.ply                the intact synthetic structure, to compare")
+        _say("  input/truth.ply                the intact synthetic structure, to compare")
         return 0
     finally:
         server.terminate()

@@ -306,7 +306,8 @@ def base_curve(footprint: Footprint, origin_xy: np.ndarray, *, pixel_size: float
     poly = poly[keep]
     cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(poly, axis=0).T))])
     length = float(cum[-1])
-    width = max(1, int(round(length / pixel_size)) if closed else int(math.ceil(length / pixel_size)))
+    columns = round(length / pixel_size) if closed else math.ceil(length / pixel_size)
+    width = max(1, int(columns))
     if width > MAX_COLUMNS:
         raise FootprintError(f"the footprint is {length:,.0f} m long: at a pixel size of "
                              f"{pixel_size} m its image would have {width:,} columns, more than "
