@@ -140,6 +140,15 @@ ERROR_SCHEMA = {
 }
 
 
+# list routes page with limit/offset; an offset past this is refused (a 422, not a database
+# error: PostgreSQL's OFFSET is a bigint)
+MAX_OFFSET = 10**9
+
+# what any authenticated route can answer: a body that does not parse, no valid key, a client
+# over its failed-authentication limit
+COMMON_ERRORS = (400, 401, 429)
+
+
 def error_responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
     """OpenAPI ``responses=`` entries for the error statuses a route can answer."""
     return {s: {"description": CODES.get(s, "error"),

@@ -7,11 +7,11 @@ from pirqa.db import Artifact
 from services.api.artifacts import service
 from services.api.artifacts.schemas import ArtifactPublic
 from services.api.deps import CurrentKey, SessionDep, SettingsDep, StoreDep
-from services.api.errors import error_responses, not_found
+from services.api.errors import COMMON_ERRORS, error_responses, not_found
 from services.api.jobs import service as jobs
 from services.api.uploads.routes import absolute
 
-router = APIRouter(tags=["artifacts"], responses=error_responses(401, 404))
+router = APIRouter(tags=["artifacts"], responses=error_responses(*COMMON_ERRORS, 404))
 
 
 def _public(request: Request, art: Artifact, store, ttl_s: int) -> ArtifactPublic:

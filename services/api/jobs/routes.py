@@ -7,11 +7,11 @@ from fastapi import APIRouter, Header, Query, Response
 from pirqa.db import Job
 from services.api.audit import service as audit
 from services.api.deps import CurrentKey, SessionDep, SettingsDep, WriterKey, require_writer
-from services.api.errors import error_responses, not_found
+from services.api.errors import COMMON_ERRORS, MAX_OFFSET, error_responses, not_found
 from services.api.jobs import service
 from services.api.jobs.schemas import JobCreate, JobPublic
 
-router = APIRouter(tags=["jobs"], responses=error_responses(401, 403, 404))
+router = APIRouter(tags=["jobs"], responses=error_responses(*COMMON_ERRORS, 403, 404))
 
 
 def _get(session, key, job_id: str) -> Job:
@@ -52,7 +52,7 @@ def list_jobs(key: CurrentKey, session: SessionDep,
               | None = None,
               kind: Literal["project", "complete", "train"] | None = None,
               limit: Annotated[int, Query(ge=1, le=1000)] = 100,
-              offset: Annotated[int, Query(ge=0)] = 0) -> list[Job]:
+              offset: Annotated[int, Query(ge=0, le=MAX_OFFSET)] = 0) -> list[Job]:
     """List the team's jobs, newest first."""
     return service.list_jobs(session, team_id=key.team_id, state=state, kind=kind, limit=limit,
                              offset=offset)

@@ -7,11 +7,11 @@ from fastapi import APIRouter, Query
 from pirqa.db import ModelVersion
 from services.api.audit import service as audit
 from services.api.deps import CurrentKey, SessionDep, require_operator
-from services.api.errors import Conflict, error_responses, not_found
+from services.api.errors import COMMON_ERRORS, MAX_OFFSET, Conflict, error_responses, not_found
 from services.api.models import service
 from services.api.models.schemas import ModelVersionPublic
 
-router = APIRouter(tags=["models"], responses=error_responses(401, 403, 404))
+router = APIRouter(tags=["models"], responses=error_responses(*COMMON_ERRORS, 403, 404))
 
 
 def _get(session, key, model_id: str) -> ModelVersion:
@@ -25,7 +25,7 @@ def _get(session, key, model_id: str) -> ModelVersion:
 def list_models(key: CurrentKey, session: SessionDep,
                 state: Literal["candidate", "active", "retired"] | None = None,
                 limit: Annotated[int, Query(ge=1, le=1000)] = 100,
-                offset: Annotated[int, Query(ge=0)] = 0) -> list[ModelVersion]:
+                offset: Annotated[int, Query(ge=0, le=MAX_OFFSET)] = 0) -> list[ModelVersion]:
     """List the model versions the team can use (its own and the institution's)."""
     return service.list_models(session, team_id=key.team_id, state=state, limit=limit,
                                offset=offset)

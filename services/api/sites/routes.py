@@ -6,14 +6,14 @@ from fastapi import APIRouter, Query, Response
 
 from services.api.audit import service as audit
 from services.api.deps import CurrentKey, SessionDep, StoreDep, WriterKey, require_writer
-from services.api.errors import error_responses, not_found
+from services.api.errors import COMMON_ERRORS, MAX_OFFSET, error_responses, not_found
 from services.api.sites import service
 from services.api.sites.schemas import SiteCreate, SitePublic, SiteUpdate
 
-router = APIRouter(tags=["sites"], responses=error_responses(401, 403, 404))
+router = APIRouter(tags=["sites"], responses=error_responses(*COMMON_ERRORS, 403, 404))
 
 Limit = Annotated[int, Query(ge=1, le=1000)]
-Offset = Annotated[int, Query(ge=0)]
+Offset = Annotated[int, Query(ge=0, le=MAX_OFFSET)]
 
 
 def present(site) -> SitePublic:

@@ -7,12 +7,12 @@ from fastapi import APIRouter, Query, Response
 from pirqa.db import Structure
 from services.api.audit import service as audit
 from services.api.deps import CurrentKey, SessionDep, StoreDep, require_writer
-from services.api.errors import error_responses, not_found
+from services.api.errors import COMMON_ERRORS, MAX_OFFSET, error_responses, not_found
 from services.api.sites import service as sites
 from services.api.structures import service
 from services.api.structures.schemas import StructureCreate, StructurePublic, StructureUpdate
 
-router = APIRouter(tags=["structures"], responses=error_responses(401, 403, 404))
+router = APIRouter(tags=["structures"], responses=error_responses(*COMMON_ERRORS, 403, 404))
 
 
 def _structure(session, key, structure_id: str) -> Structure:
@@ -40,7 +40,7 @@ def create_structure(site_id: str, body: StructureCreate, key: CurrentKey,
 @router.get("/v1/sites/{site_id}/structures", response_model=list[StructurePublic])
 def list_structures(site_id: str, key: CurrentKey, session: SessionDep,
                     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
-                    offset: Annotated[int, Query(ge=0)] = 0) -> list[Structure]:
+                    offset: Annotated[int, Query(ge=0, le=MAX_OFFSET)] = 0) -> list[Structure]:
     """List a site's structures."""
     site = sites.get(session, team_id=key.team_id, site_id=site_id)
     if site is None:

@@ -9,7 +9,7 @@ from pirqa.db import ApiKey, Team, utcnow
 from services.api.audit import service as audit
 from services.api.auth import service as keys
 from services.api.deps import CurrentKey, OperatorKey, Principal, SessionDep, require_writer
-from services.api.errors import Conflict, Forbidden, error_responses, not_found
+from services.api.errors import COMMON_ERRORS, Conflict, Forbidden, error_responses, not_found
 from services.api.quotas import usage
 from services.api.teams import service
 from services.api.teams.schemas import (
@@ -24,7 +24,7 @@ from services.api.teams.schemas import (
     UsagePublic,
 )
 
-router = APIRouter(tags=["teams"], responses=error_responses(401, 403, 429))
+router = APIRouter(tags=["teams"], responses=error_responses(*COMMON_ERRORS, 403))
 
 
 def _created(row: ApiKey, token: str) -> KeyCreated:

@@ -11,11 +11,11 @@ from pirqa.db import Upload
 from services.api.audit import service as audit
 from services.api.deps import CurrentKey, SessionDep, SettingsDep, StoreDep, WriterKey
 from services.api.deps import require_writer as _require_writer
-from services.api.errors import Invalid, error_responses, not_found
+from services.api.errors import COMMON_ERRORS, MAX_OFFSET, Invalid, error_responses, not_found
 from services.api.uploads import service
 from services.api.uploads.schemas import PartPublic, PresignedPart, UploadCreate, UploadPublic
 
-router = APIRouter(tags=["uploads"], responses=error_responses(401, 403, 404))
+router = APIRouter(tags=["uploads"], responses=error_responses(*COMMON_ERRORS, 403, 404))
 
 PartNumber = Annotated[int, Path(ge=1, le=service.MAX_PARTS)]
 SPOOL_IN_MEMORY = 1024 * 1024
@@ -81,7 +81,7 @@ def create_upload(body: UploadCreate, key: WriterKey, session: SessionDep, store
 @router.get("/v1/uploads", response_model=list[UploadPublic])
 def list_uploads(key: CurrentKey, session: SessionDep,
                  limit: Annotated[int, Query(ge=1, le=1000)] = 100,
-                 offset: Annotated[int, Query(ge=0)] = 0) -> list[Upload]:
+                 offset: Annotated[int, Query(ge=0, le=MAX_OFFSET)] = 0) -> list[Upload]:
     """List the team's uploads, oldest first."""
     return service.list_uploads(session, team_id=key.team_id, limit=limit, offset=offset)
 
