@@ -17,7 +17,7 @@ from typing import Any
 from pirqa.errors import PirqaInputError
 from pirqa.queue import JobContext, db_session, job_task
 from services.inferencer.runtime import cached_model, device
-from services.projector.tasks import _suffix, load_input
+from services.projector.tasks import fetch_cloud, load_input
 
 PARAMS = {"guide", "pixel_size", "height_px", "tile", "mesh", "mesh_depth", "crop_buffer_m"}
 _KEEP_MODELS = 2
@@ -112,9 +112,7 @@ def load_model(ctx: JobContext, choice: ModelChoice):
 def complete(ctx: JobContext) -> None:
     """Restore one structure and store its clouds, mesh, MCOP files and pictures."""
     from pirqa.complete import ARTIFACTS, complete_structure, write_artifacts
-    from pirqa.io import read_cloud
     from pirqa.mcop import parse_footprint
-    from pirqa.storage import ObjectNotFoundError
 
     params = completion_params(ctx.job.params)
     job = load_input(ctx.job.id, ctx.job.upload_id, ctx.job.structure_id)
@@ -122,20 +120,7 @@ def complete(ctx: JobContext) -> None:
     with ctx.stage("model", until=0.05):
         choice = choose_model(ctx.job.team_id, ctx.job.model_version_id)
         generator = load_model(ctx, choice)
-    with ctx.stage("download", until=0.12):
-        try:
-            path = ctx.download(job.upload_key, "cloud" + _suffix(job.upload_filename))
-        except ObjectNotFoundError:
-            raise PirqaInputError("the uploaded cloud is no longer in the object store; upload "
-                                  "it again and submit a new job",
-                                  source=job.upload_filename) from None
-    with ctx.stage("read", until=0.2):
-        try:
-            cloud = read_cloud(path)
-        except PirqaInputError as exc:
-            raise type(exc)(exc.message, source=job.upload_filename) from None
-        ctx.count_points(len(cloud))
-        path.unlink(missing_ok=True)
+    cloud = fetch_cloud(ctx, job, downloaded=0.12, read=0.2)
     guide = params["guide"] if params["guide"] is not None else job.expected_height_m
     with ctx.stage("complete", until=0.85) as stage:
         result = complete_structure(

@@ -97,32 +97,43 @@ def _suffix(filename: str) -> str:
     return Path(name).suffix or ".bin"
 
 
-@job_task("pirqa.projection.project")
-def project(ctx: JobContext) -> None:
-    """Download the cloud, crop the structure, project it to MCOP, store file and previews."""
+def fetch_cloud(ctx: JobContext, job: ProjectionInput, *, downloaded: float, read: float):
+    """Stages ``download`` and ``read``: the job's committed upload as a PointCloud.
+
+    Errors name the uploaded file, never the worker's temporary path; the local copy is
+    deleted as soon as it is read (a cloud can be tens of GB).
+    """
     from pirqa.io import read_cloud
-    from pirqa.mcop import crop_to_footprint, parse_footprint, project_cloud, save_mcop
-    from pirqa.mcop.preview import write_previews
     from pirqa.storage import ObjectNotFoundError
 
-    params = projection_params(ctx.job.params)
-    job = load_input(ctx.job.id, ctx.job.upload_id, ctx.job.structure_id)
-    footprint = parse_footprint(job.footprint, source="structure footprint")
-
-    with ctx.stage("download", until=0.15):
+    with ctx.stage("download", until=downloaded):
         try:
             path = ctx.download(job.upload_key, "cloud" + _suffix(job.upload_filename))
         except ObjectNotFoundError:
             raise PirqaInputError("the uploaded cloud is no longer in the object store; upload "
                                   "it again and submit a new job",
                                   source=job.upload_filename) from None
-    with ctx.stage("read", until=0.35):
+    with ctx.stage("read", until=read):
         try:
             cloud = read_cloud(path)
         except PirqaInputError as exc:
             raise type(exc)(exc.message, source=job.upload_filename) from None
         ctx.count_points(len(cloud))
-        path.unlink(missing_ok=True)  # the cloud can be tens of GB: free the disk early
+        path.unlink(missing_ok=True)
+    return cloud
+
+
+@job_task("pirqa.projection.project")
+def project(ctx: JobContext) -> None:
+    """Download the cloud, crop the structure, project it to MCOP, store file and previews."""
+    from pirqa.mcop import crop_to_footprint, parse_footprint, project_cloud, save_mcop
+    from pirqa.mcop.preview import write_previews
+
+    params = projection_params(ctx.job.params)
+    job = load_input(ctx.job.id, ctx.job.upload_id, ctx.job.structure_id)
+    footprint = parse_footprint(job.footprint, source="structure footprint")
+
+    cloud = fetch_cloud(ctx, job, downloaded=0.15, read=0.35)
     with ctx.stage("crop", until=0.45):
         cloud = crop_to_footprint(cloud, footprint, buffer_m=params["crop_buffer_m"])
     with ctx.stage("project", until=0.8):

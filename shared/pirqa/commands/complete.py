@@ -2,27 +2,9 @@
 
 from __future__ import annotations
 
-import argparse
-import json
 import sys
 
-
-def _guide(text: str):
-    """A height, comma-separated heights along the footprint, or a JSON guide object."""
-    text = text.strip()
-    if text.startswith("{"):
-        try:
-            return json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise argparse.ArgumentTypeError(f"the guide is not valid JSON: {exc}") from None
-    try:
-        values = [float(x) for x in text.split(",") if x.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"{text!r} is not a height, a list of heights or a JSON guide") from None
-    if not values:
-        raise argparse.ArgumentTypeError("give at least one height")
-    return values[0] if len(values) == 1 else values
+from pirqa.commands._args import guide
 
 
 def register(sub) -> None:
@@ -32,7 +14,7 @@ def register(sub) -> None:
     p.add_argument("--out-dir", required=True, help="folder for the artifacts")
     p.add_argument("--model", default=None,
                    help="generator checkpoint (default: the shipped tiny demo model)")
-    p.add_argument("--guide-height", type=_guide, default=None,
+    p.add_argument("--guide-height", type=guide, default=None,
                    help="target height in metres; or heights along the footprint "
                         "'2.0,2.4,2.6'; or JSON {\"per_metre\": [...]} / "
                         "{\"outline\": [[distance_m, height_m], ...]}")

@@ -2,18 +2,7 @@
 
 from __future__ import annotations
 
-import argparse
-
-
-def _guide(text: str):
-    try:
-        values = [float(x) for x in text.split(",") if x.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"{text!r} is not a height in metres or a comma-separated list of heights") from None
-    if not values:
-        raise argparse.ArgumentTypeError("give at least one height")
-    return values[0] if len(values) == 1 else values
+from pirqa.commands._args import guide
 
 
 def register(sub) -> None:
@@ -24,10 +13,11 @@ def register(sub) -> None:
     p.add_argument("--pixel-size", type=float, default=0.02, help="metres per pixel (0.02)")
     p.add_argument("--height-px", type=int, default=None,
                    help="image height in pixels (default: 256 or 384, whichever fits)")
-    p.add_argument("--guide-height", type=_guide, default=None,
-                   help="expected height above ground in metres, or heights along the "
-                        "footprint separated by commas (default: the footprint's "
-                        "expected_height_m, else estimated from the highest points)")
+    p.add_argument("--guide-height", type=guide, default=None,
+                   help="expected height above ground in metres; heights along the "
+                        "footprint separated by commas; or JSON {\"per_metre\": [...]} / "
+                        "{\"outline\": [[distance_m, height_m], ...]} (default: the "
+                        "footprint's expected_height_m, else the highest points)")
     p.add_argument("--camera-distance", type=float, default=0.25,
                    help="distance of the slit camera from the faces, metres")
     p.add_argument("--crop-buffer", type=float, default=1.5,
@@ -43,6 +33,7 @@ def run(args) -> int:
     from pirqa.mcop import crop_to_footprint, load_footprint, project_cloud, save_mcop
     from pirqa.mcop.deshadow import deshadow
     from pirqa.mcop.preview import write_previews
+    from pirqa.mcop.project import parse_guide
     from pirqa.progress import step
 
     footprint = load_footprint(args.footprint)
@@ -52,7 +43,7 @@ def run(args) -> int:
         cloud = crop_to_footprint(cloud, footprint, buffer_m=args.crop_buffer)
     with step(f"projecting {len(cloud):,} points"):
         image = project_cloud(cloud, footprint, pixel_size=args.pixel_size,
-                              height_px=args.height_px, guide=args.guide_height,
+                              height_px=args.height_px, guide=parse_guide(args.guide_height),
                               camera_distance=args.camera_distance)
     if args.deshadow:
         image = deshadow(image, method=args.deshadow)
