@@ -57,6 +57,15 @@ class ObjectInfo:
 
 
 @dataclass(frozen=True)
+class MultipartInfo:
+    """A multipart upload in progress (started, neither completed nor aborted)."""
+
+    key: str
+    upload_id: str
+    initiated: datetime | None = None
+
+
+@dataclass(frozen=True)
 class PartInfo:
     n: int
     etag: str
@@ -235,6 +244,10 @@ class ObjectStore(ABC):
     def abort_multipart(self, key: str, upload_id: str) -> None:
         """Drop the multipart upload and its parts; aborting twice is not an error."""
 
+    @abstractmethod
+    def list_multipart(self, prefix: str = "") -> list[MultipartInfo]:
+        """Multipart uploads in progress whose key starts with ``prefix`` (for retention)."""
+
     # presigned URLs
     @abstractmethod
     def presign_get(self, key: str, ttl_s: int, *, filename: str | None = None) -> str:
@@ -407,6 +420,20 @@ class LocalStore(ObjectStore):
         with contextlib.suppress(ObjectNotFoundError):
             self._mp_info(key, upload_id)
             shutil.rmtree(self._mp_dir(upload_id), ignore_errors=True)
+
+    def list_multipart(self, prefix: str = "") -> list[MultipartInfo]:
+        out = []
+        with contextlib.suppress(FileNotFoundError):
+            for entry in os.scandir(self.root / "multipart"):
+                try:
+                    info = json.loads(Path(entry.path, "upload.json").read_text())
+                    started = datetime.fromtimestamp(entry.stat().st_mtime, UTC)
+                except (OSError, ValueError):
+                    continue
+                if info.get("key", "").startswith(prefix):
+                    out.append(MultipartInfo(key=info["key"], upload_id=entry.name,
+                                             initiated=started))
+        return sorted(out, key=lambda m: (m.key, m.upload_id))
 
     # signed URLs served by the API
     def _sign(self, method: str, key: str, expires: int, upload_id: str = "",
@@ -647,6 +674,23 @@ class S3Store(ObjectStore):
                 self.client._abort_multipart_upload(self.bucket, check_key(key), upload_id)
             except Exception as exc:
                 raise self._not_found(exc, f"multipart upload {upload_id!r}") from exc
+
+    def list_multipart(self, prefix: str = "") -> list[MultipartInfo]:
+        out: list[MultipartInfo] = []
+        key_marker: str | None = None
+        id_marker: str | None = None
+        while True:
+            res = self.client._list_multipart_uploads(self.bucket, prefix=prefix or None,
+                                                      key_marker=key_marker,
+                                                      upload_id_marker=id_marker,
+                                                      max_uploads=1000)
+            out += [MultipartInfo(key=u.object_name, upload_id=u.upload_id or "",
+                                  initiated=u.initiated_time) for u in res.uploads]
+            if not res.is_truncated or not res.uploads:
+                break
+            # the SDK mislays NextUploadIdMarker: continue after the last upload listed
+            key_marker, id_marker = res.uploads[-1].object_name, res.uploads[-1].upload_id
+        return sorted(out, key=lambda m: (m.key, m.upload_id))
 
     def presign_get(self, key: str, ttl_s: int, *, filename: str | None = None) -> str:
         headers = ({"response-content-disposition": f'attachment; filename="{filename}"'}
