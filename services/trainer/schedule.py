@@ -64,12 +64,16 @@ class DueTraining:
     idempotency_key: str
 
 
-def due_trainings(session: Session, *, min_new: int, shared_teams: Sequence[str] = ()
-                  ) -> list[DueTraining]:
-    """The scopes with at least ``min_new`` new structures since their last model."""
+def due_trainings(session: Session, *, min_new: int, shared_teams: Sequence[str] = (),
+                  teams: Sequence[str] | None = None) -> list[DueTraining]:
+    """The scopes with at least ``min_new`` new structures since their last model (of
+    ``teams`` only, when given)."""
     due: list[DueTraining] = []
+    stmt = select(Team.id).order_by(Team.id)
+    if teams is not None:
+        stmt = stmt.where(Team.id.in_(list(teams)))
     scopes: list[tuple[str, str, str | None, list[str]]] = [
-        ("team", t, t, [t]) for t in session.scalars(select(Team.id).order_by(Team.id))]
+        ("team", t, t, [t]) for t in session.scalars(stmt)]
     existing = set(session.scalars(select(Team.id).where(Team.id.in_(list(shared_teams)))))
     shared = [t for t in shared_teams if t in existing]
     if shared:
@@ -91,14 +95,15 @@ def _training_in_flight(session: Session, team_id: str, scope: str) -> bool:
 
 
 def submit_due_trainings(session: Session, *, min_new: int, shared_teams: Sequence[str] = (),
-                         params: dict[str, Any] | None = None,
-                         max_attempts: int = 3) -> list[str]:
+                         params: dict[str, Any] | None = None, max_attempts: int = 3,
+                         teams: Sequence[str] | None = None) -> list[str]:
     """Submit one ``train`` job per due scope; return the ids of the jobs sent now."""
     from pirqa.jobs import create_job, find_by_idempotency_key, mark_enqueued
     from pirqa.queue import enqueue_job
 
     sent: list[str] = []
-    for plan in due_trainings(session, min_new=min_new, shared_teams=shared_teams):
+    for plan in due_trainings(session, min_new=min_new, shared_teams=shared_teams,
+                              teams=teams):
         if find_by_idempotency_key(session, team_id=plan.team_id,
                                    idempotency_key=plan.idempotency_key) is not None:
             continue  # this data set was submitted already

@@ -237,7 +237,7 @@ def train_job(ctx: JobContext) -> None:
 
     generator_name = version.manifest.get("generator", "tiny")
     overrides: dict[str, Any] = {}
-    for name in ("discriminator", "use_sim", "use_reg"):
+    for name in ("discriminator", "disc_ndf", "use_sim", "use_reg"):
         if getattr(params, name) is not None:
             overrides[name] = getattr(params, name)
     crop_width = min(params.crop_width, min(m.shape[1] for _, _, m in train_items))

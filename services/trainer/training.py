@@ -120,6 +120,7 @@ class TrainParams:
     seed: int = 0
     generator: str | None = None  # None: the parent's configuration, else tiny
     discriminator: str | None = None  # projected | patch
+    disc_ndf: int | None = None  # discriminator width (None: the default 64)
     use_sim: bool | None = None
     use_reg: bool | None = None
     checkpoint_every: int | None = None  # None: about 20 checkpoints per run
@@ -136,7 +137,7 @@ class TrainParams:
 
 _INT_PARAMS = {"steps": (1, 1_000_000), "crop_width": (16, 1 << 16), "batch_size": (1, 256),
                "seed": (0, 2 ** 31 - 1), "checkpoint_every": (1, 1_000_000),
-               "eval_windows": (1, 1024)}
+               "eval_windows": (1, 1024), "disc_ndf": (4, 512)}
 
 
 def train_params(params: Mapping[str, Any]) -> TrainParams:

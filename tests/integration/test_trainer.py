@@ -1,0 +1,233 @@
+"""The trainer service on the real stack: PostgreSQL, SeaweedFS, Redis, Celery workers.
+
+A team projects two small walls (real ``project`` jobs, 64-row MCOP images); the beat's
+scheduling function submits one ``train`` job for it however often it runs; the job trains,
+records a version with its manifest, metrics and decision and promotes it, and the inference
+side then chooses it. A second job fine-tunes from it, its worker is killed with SIGKILL after
+the first checkpoint, and the job resumes from that checkpoint on the restarted worker.
+"""
+
+from __future__ import annotations
+
+import math
+import uuid
+
+import pytest
+from fixtures_services import Stack, seed_projection_input, wait_for, write_wall
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+import pirqa.queue as q
+from pirqa.db import Artifact, Job, ModelVersion, Structure, Upload, make_engine, new_id
+from pirqa.jobs import create_job, get_job, mark_enqueued
+from pirqa.storage import sha256_file, store_from_settings, upload_key
+
+pytestmark = pytest.mark.integration
+
+# tiny and fast: patch discriminator, no VGG, a few steps on 64-row images
+FAST = {"generator": "tiny", "method": "ours", "discriminator": "patch", "use_sim": False,
+        "disc_ndf": 16, "crop_width": 64, "batch_size": 2, "eval_windows": 4}
+PROJECTION = {"height_px": 64, "pixel_size": 0.04, "guide_height": 1.0}
+
+
+@pytest.fixture(scope="module")
+def engine(stack: Stack):
+    q.configure(stack.settings())
+    eng = make_engine(stack.database_url)
+    yield eng
+    eng.dispose()
+
+
+def _submit(engine, *, team_id: str, kind: str, params: dict, structure_id: str | None = None,
+            upload_id: str | None = None) -> str:
+    with Session(engine) as session:
+        job = create_job(session, team_id=team_id, kind=kind, structure_id=structure_id,
+                         upload_id=upload_id, params=params)
+        job_id = job.id
+        mark_enqueued(session, job_id, task_id=q.enqueue_job(job_id, kind))
+    return job_id
+
+
+def _job(engine, job_id: str) -> Job:
+    with Session(engine, expire_on_commit=False) as session:
+        job = get_job(session, job_id)
+        assert job is not None
+        session.expunge(job)
+        return job
+
+
+def _finished(engine, job_id: str, timeout: float) -> Job:
+    return wait_for(lambda: (j := _job(engine, job_id)).state in
+                    ("succeeded", "failed", "cancelled") and j,
+                    timeout=timeout, interval=0.25, what=f"job {job_id} to finish")
+
+
+def _version_of(engine, job_id: str) -> ModelVersion | None:
+    with Session(engine, expire_on_commit=False) as session:
+        row = session.scalars(select(ModelVersion).where(ModelVersion.job_id == job_id)).first()
+        if row is not None:
+            session.expunge(row)
+        return row
+
+
+@pytest.fixture(scope="module")
+def team(stack: Stack, engine, tmp_path_factory: pytest.TempPathFactory) -> dict:
+    """A team with two walls, each projected by a real ``project`` job."""
+    root = tmp_path_factory.mktemp("trainer-walls")
+    first = root / "wall0.ply"
+    seeded = seed_projection_input(stack, first, write_wall(first, length=4.0, height=1.0,
+                                                            step=0.04, seed=1))
+    second = root / "wall1.ply"
+    footprint = write_wall(second, length=5.0, height=1.0, step=0.04, seed=2,
+                           origin=(500010.0, 8600010.0, 3200.0))
+    store = store_from_settings(stack.settings())
+    with Session(engine) as session:
+        structure = Structure(team_id=seeded.team_id, site_id=seeded.site_id, name="wall 2",
+                              footprint=footprint)
+        session.add(structure)
+        upload_id = new_id()
+        key = upload_key(seeded.team_id, upload_id, second.name)
+        store.put_file(key, second)
+        size = second.stat().st_size
+        session.add(Upload(id=upload_id, team_id=seeded.team_id, filename=second.name,
+                           size_bytes=size, sha256=sha256_file(second), part_size=size,
+                           state="committed", object_key=key))
+        session.commit()
+        structures = [(seeded.structure_id, seeded.upload_id), (structure.id, upload_id)]
+    jobs = [_submit(engine, team_id=seeded.team_id, kind="project", params=PROJECTION,
+                    structure_id=s, upload_id=u) for s, u in structures]
+    for job_id in jobs:
+        job = _finished(engine, job_id, timeout=120)
+        assert job.state == "succeeded", job.error
+    return {"id": seeded.team_id, "projections": sorted(jobs)}
+
+
+def _choose(team_id: str):
+    from services.inferencer.completion import choose_model
+
+    return choose_model(team_id, None)
+
+
+def test_beat_submits_one_training_which_is_recorded_promoted_and_chosen(stack: Stack, engine,
+                                                                         team: dict) -> None:
+    from pirqa.model import load_generator
+    from services.trainer.schedule import submit_due_trainings
+    from services.trainer.training import idempotency_key
+
+    assert _choose(team["id"]).key == "shipped"  # no model of its own yet
+    params = {**FAST, "steps": 4, "checkpoint_every": 2}
+    with Session(engine) as session:
+        sent = submit_due_trainings(session, min_new=2, params=params, teams=[team["id"]])
+        again = submit_due_trainings(session, min_new=2, params=params, teams=[team["id"]])
+        # three new structures needed: none submitted
+        more = submit_due_trainings(session, min_new=3, params=params, teams=[team["id"]])
+        trains = session.scalars(select(Job).where(Job.team_id == team["id"],
+                                                   Job.kind == "train")).all()
+        assert len(sent) == 1 and again == [] and more == []
+        assert [j.id for j in trains] == sent  # two beats, one job
+        assert trains[0].params["data"] == team["projections"]
+        assert trains[0].params["init_from"] == "active"
+    job = _finished(engine, sent[0], timeout=240)
+    assert job.state == "succeeded", job.error
+    assert job.progress == 1.0 and job.attempts == 1
+    # run once more after the training: its data is the last model's, so nothing is due
+    with Session(engine) as session:
+        assert submit_due_trainings(session, min_new=1, params=params, teams=[team["id"]]) == []
+
+    version = _version_of(engine, job.id)
+    assert version is not None and version.team_id == team["id"]
+    assert version.state == "active" and version.promoted_at is not None
+    assert version.parent_id is None and version.name == "pirqa-tiny"
+    m = version.metrics
+    assert m["decision"] == "promoted" and m["parent_score"] is None
+    assert math.isfinite(m["score"]) and m["score"] == m["candidate"]["score"]
+    assert m["candidate"]["n_windows"] >= 1 and m["eval_window"] in (16, 32)
+    assert m["training"]["steps"] == 4 and m["training"]["resumed_from"] is None
+    assert m["bank"]["scanned"] == 2 and m["bank"]["windows"] > 0
+    # the manifest names the images and their checksums, as the artifacts recorded them
+    with Session(engine) as session:
+        arts = {a.job_id: a.sha256 for a in session.scalars(
+            select(Artifact).where(Artifact.job_id.in_(team["projections"]),
+                                   Artifact.name == "mcop.npz"))}
+    assert {i["id"]: i["sha256"] for i in version.manifest["images"]} == arts
+    assert version.manifest["held_out"]["fraction"] == 0.25
+    assert sent[0] == job.id and job.idempotency_key == idempotency_key(
+        "team", [_image(i) for i in version.manifest["images"]])
+    store = store_from_settings(stack.settings())
+    prefix = f"teams/{team['id']}/models/{version.id}/"
+    assert version.checkpoint_key == prefix + "generator.pt"
+    assert store.exists(prefix + "last.pt")
+    assert any(o.key.startswith(f"teams/{team['id']}/trainer/patchbank-h64-")
+               for o in store.list(f"teams/{team['id']}/trainer/"))
+    assert load_generator(store.get_bytes(version.checkpoint_key)) is not None
+    # the inference side now completes this team's structures with it
+    choice = _choose(team["id"])
+    assert (choice.key, choice.checkpoint_key) == (version.id, version.checkpoint_key)
+
+
+def _image(entry: dict):
+    from services.trainer.training import ImageSource
+
+    return ImageSource(**entry)
+
+
+def test_training_worker_killed_resumes_from_its_checkpoint(stack: Stack, engine,
+                                                            team: dict) -> None:
+    from pirqa.train import read_checkpoint
+
+    parent = _choose(team["id"])
+    assert parent.key != "shipped", "runs after the first training of the team"
+    store = store_from_settings(stack.settings())
+    steps = 12
+    job_id = _submit(engine, team_id=team["id"], kind="train",
+                     params={**FAST, "steps": steps, "checkpoint_every": 2,
+                             "init_from": "active", "seed": 3})
+
+    def checkpointed() -> int:
+        version = _version_of(engine, job_id)
+        if version is None:
+            return 0
+        data = store.get_bytes(f"teams/{team['id']}/models/{version.id}/last.pt")
+        return int(read_checkpoint(data)["step"])
+
+    step = wait_for(checkpointed, timeout=240, interval=0.2, what="the first checkpoint")
+    stack.procs["training"].kill9()  # the worker and its pool child, at once
+    assert 0 < step < steps, step
+    assert _job(engine, job_id).state == "running"
+    stack.worker("training")
+    # the reconciler sees the heartbeat stop and sends the job again
+    job = _finished(engine, job_id, timeout=300)
+    assert job.state == "succeeded", job.error
+    assert job.attempts == 2 and job.progress == 1.0
+
+    version = _version_of(engine, job_id)
+    assert version is not None
+    training = version.metrics["training"]
+    assert training["resumed_from"] >= step > 0  # not from step 0
+    assert training["steps"] == steps
+    assert training["steps_this_attempt"] == steps - training["resumed_from"]
+    assert training["attempt"] == 2
+    assert version.metrics["bank"]["scanned"] == 0  # the bank held both images already
+    # fine-tuned from the active version, compared on the same held-out windows
+    assert version.parent_id == parent.key
+    m = version.metrics
+    assert math.isfinite(m["parent_score"]) and m["parent"]["score"] == m["parent_score"]
+    assert m["candidate"]["n_windows"] == m["parent"]["n_windows"]
+    promoted = m["score"] <= m["parent_score"]
+    assert m["decision"] == ("promoted" if promoted else "kept_parent")
+    with Session(engine) as session:
+        old = session.get(ModelVersion, parent.key)
+        assert old is not None
+        assert (version.state, old.state) == (("active", "retired") if promoted
+                                              else ("candidate", "active"))
+    assert _choose(team["id"]).key == (version.id if promoted else parent.key)
+
+
+def test_bad_training_params_fail_the_job_naming_them(stack: Stack, engine, team: dict) -> None:
+    job_id = _submit(engine, team_id=team["id"], kind="train",
+                     params={**FAST, "steps": 0, "tag": str(uuid.uuid4())})
+    job = _finished(engine, job_id, timeout=60)
+    assert job.state == "failed" and "tag" in (job.error or "")
+    job_id = _submit(engine, team_id=team["id"], kind="train", params={**FAST, "steps": 0})
+    job = _finished(engine, job_id, timeout=60)
+    assert job.state == "failed" and job.error.startswith("params.steps:")
