@@ -21,7 +21,7 @@ from pirqa.cloud import PointCloud
 from pirqa.errors import PirqaInputError
 from pirqa.mcop import McopImage, crop_to_footprint, project_cloud, save_mcop
 from pirqa.mcop.footprint import Footprint
-from pirqa.mcop.image import DEPTH
+from pirqa.mcop.image import DEPTH, ROT
 from pirqa.mcop.preview import preview_arrays, write_previews
 from pirqa.mcop.project import parse_guide
 from pirqa.mcop.reproject import camera_positions, reproject_arrays
@@ -88,10 +88,7 @@ def complete_structure(cloud: PointCloud, footprint: Footprint, generator, *,
                              guide=parse_guide(guide))
     t = done("project", t)
     channels = inpaint(generator, image_in.channels, image_in.mask, tile=tile, device=device)
-    image_out = image_in.with_channels(channels, mask=np.ones_like(image_in.mask))
-    image_out = dataclasses.replace(image_out, meta={
-        **image_in.meta, "completed": True,
-        "observed_fraction": float(image_in.mask.mean())})
+    image_out = completed_image(image_in, channels)
     t = done("inpaint", t)
     synth_xyz, synth_rgb, synth_cam, stats = synthesised_points(image_in, image_out, observed)
     merged = merge(observed, synth_xyz, synth_rgb)
@@ -112,6 +109,23 @@ def complete_structure(cloud: PointCloud, footprint: Footprint, generator, *,
                      mesh_watertight=result_mesh.watertight_edges)
     return Completion(observed=observed, image_in=image_in, image_out=image_out, cloud=merged,
                       mesh=result_mesh, stats=stats)
+
+
+def completed_image(image_in: McopImage, channels: np.ndarray) -> McopImage:
+    """The completed MCOP image: the network's colours and depths everywhere, and the guide's
+    rotation channel.
+
+    The network predicts a rotation channel too (``L_reg`` trains it to turn by pi), but the
+    reprojection uses the guide's: that is the user's target height, and it must hold
+    exactly. How far the prediction strayed is kept in ``meta["rotation_sum_error_rad"]``.
+    """
+    channels = np.array(channels, dtype=np.float32, copy=True)
+    predicted = channels[ROT].astype(np.float64)
+    channels[ROT] = image_in.channels[ROT]
+    image = image_in.with_channels(channels, mask=np.ones_like(image_in.mask))
+    return dataclasses.replace(image, meta={
+        **image_in.meta, "completed": True, "observed_fraction": float(image_in.mask.mean()),
+        "rotation_sum_error_rad": float(np.abs(predicted.sum(axis=0) - np.pi).mean())})
 
 
 def synthesised_points(image_in: McopImage, image_out: McopImage, observed: PointCloud, *,

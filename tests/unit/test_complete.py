@@ -89,3 +89,21 @@ def test_before_after_picture_has_three_bands(completion):
     pic = Image.open(out / "before_after.png")
     assert pic.width == result.image_in.width
     assert pic.height == 3 * result.image_in.height + 12
+
+
+def test_target_height_sets_the_restored_height():
+    torch.manual_seed(0)
+    generator = Generator(GeneratorConfig.named("tiny"))
+    sample = make_structure("wall", seed=9102, n_points=40_000, height_m=2.0)
+    fp = parse_footprint(sample.footprint)
+    tops = {}
+    for target in (2.0, 2.8):
+        result = complete_structure(sample.input, fp, generator, guide=target, mesh=False,
+                                    tile=256)
+        assert np.allclose(result.image_out.guide, target)
+        assert np.array_equal(result.image_out.rotation, result.image_in.rotation)
+        flags = result.cloud.extra["synthesised"].astype(bool)
+        ground = float(np.median(result.image_in.ground))
+        tops[target] = float(np.quantile(result.cloud.xyz[flags, 2], 0.98)) - ground
+    assert tops[2.8] - tops[2.0] == pytest.approx(0.8, abs=0.15)
+    assert tops[2.0] == pytest.approx(2.0, abs=0.35)

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from pirqa.cloud import PointCloud
-from pirqa.complete import default_model_path, merge, synthesised_points
+from pirqa.complete import completed_image, default_model_path, merge, synthesised_points
 from pirqa.evaluation.baselines import opencv_inpaint
 from pirqa.evaluation.metrics import chamfer
 from pirqa.mcop import parse_footprint
@@ -47,7 +47,7 @@ def scores():
                 ("ours", inpaint(generator, image.channels, image.mask, tile=512)),
                 ("untrained", inpaint(untrained, image.channels, image.mask, tile=512)),
                 ("telea", opencv_inpaint(image.channels, image.mask))):
-            done = image.with_channels(channels, mask=np.ones_like(image.mask))
+            done = completed_image(image, channels)
             row[f"{name}_depth_mae"] = float(np.abs(done.depth[region]
                                                     - full.depth[region]).mean())
             xyz, rgb, _, _ = synthesised_points(image, done, observed)
