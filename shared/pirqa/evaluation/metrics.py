@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import functools
 import importlib.util
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -217,7 +218,9 @@ class InceptionFeatures:
     def model(self):
         import torch
 
-        model = torch.jit.load(str(inception_path()), map_location=self.device)
+        with warnings.catch_warnings():  # torch 2.13 deprecates TorchScript loading
+            warnings.simplefilter("ignore", DeprecationWarning)
+            model = torch.jit.load(str(inception_path()), map_location=self.device)
         return model.eval()
 
     def __call__(self, windows: np.ndarray) -> np.ndarray:
