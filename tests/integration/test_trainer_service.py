@@ -231,3 +231,22 @@ def test_bad_training_params_fail_the_job_naming_them(stack: Stack, engine, team
     job_id = _submit(engine, team_id=team["id"], kind="train", params={**FAST, "steps": 0})
     job = _finished(engine, job_id, timeout=60)
     assert job.state == "failed" and job.error.startswith("params.steps:")
+
+
+def test_shared_model_plan_takes_the_opted_in_teams_images(stack: Stack, engine,
+                                                          team: dict) -> None:
+    from services.trainer.schedule import due_trainings
+    from services.trainer.training import idempotency_key
+
+    with Session(engine) as session:
+        # no team opted in: no institution-wide training
+        assert due_trainings(session, min_new=1, teams=[]) == []
+        plans = due_trainings(session, min_new=2, shared_teams=[team["id"], str(uuid.uuid4())],
+                              teams=[])
+    assert len(plans) == 1
+    plan = plans[0]
+    # the shared scope has no model yet: every opted-in structure is new to it
+    assert (plan.scope, plan.team_id, plan.new) == ("shared", team["id"], 2)
+    assert [i.id for i in plan.images] == team["projections"]
+    assert plan.idempotency_key == idempotency_key("shared", plan.images)
+    assert plan.idempotency_key != idempotency_key("team", plan.images)
