@@ -183,3 +183,67 @@ def project_points(xyz, grid, gx0, gy0, cell, vertices, cum, closed, spacing, wi
                     depth[r, c] = d
                     index[r, c] = indices[t, r, c]
     return depth, index
+
+
+@nb.njit(cache=True)
+def fill_holes(depth, index, c0, c1, min_neighbours):
+    """Fill empty pixels of columns [c0, c1) that have >= ``min_neighbours`` observed pixels
+    among their 8 neighbours (within those columns) with the nearest neighbour's depth and
+    point. Decisions use the unfilled image only. Returns the number of pixels filled."""
+    h = depth.shape[0]
+    todo_r = np.empty(h * (c1 - c0) // 4 + 16, dtype=np.int64)
+    todo_c = np.empty_like(todo_r)
+    todo_d = np.empty(todo_r.shape[0], dtype=np.float32)
+    todo_i = np.empty_like(todo_r)
+    n = 0
+    for r in range(h):
+        for c in range(c0, c1):
+            if index[r, c] >= 0:
+                continue
+            count = 0
+            best = np.float32(np.inf)
+            pick = -1
+            for dr in range(-1, 2):
+                rr = r + dr
+                if rr < 0 or rr >= h:
+                    continue
+                for dc in range(-1, 2):
+                    cc = c + dc
+                    if (dr == 0 and dc == 0) or cc < c0 or cc >= c1:
+                        continue
+                    if index[rr, cc] >= 0:
+                        count += 1
+                        if depth[rr, cc] < best:
+                            best = depth[rr, cc]
+                            pick = index[rr, cc]
+            if count >= min_neighbours:
+                if n == todo_r.shape[0]:
+                    grow = 2 * n
+                    todo_r = np.concatenate((todo_r, np.empty(grow - n, np.int64)))
+                    todo_c = np.concatenate((todo_c, np.empty(grow - n, np.int64)))
+                    todo_d = np.concatenate((todo_d, np.empty(grow - n, np.float32)))
+                    todo_i = np.concatenate((todo_i, np.empty(grow - n, np.int64)))
+                todo_r[n] = r
+                todo_c[n] = c
+                todo_d[n] = best
+                todo_i[n] = pick
+                n += 1
+    for k in range(n):
+        depth[todo_r[k], todo_c[k]] = todo_d[k]
+        index[todo_r[k], todo_c[k]] = todo_i[k]
+    return n
+
+
+@nb.njit(parallel=True, cache=True)
+def gather_pixels(index, colors, has_colors, shadow, has_shadow, rgb_out, shadow_out):
+    """Colour (and shadow flag) of each pixel's point; grey where the cloud has no colour."""
+    h, w = index.shape
+    for r in nb.prange(h):
+        for c in range(w):
+            i = index[r, c]
+            if i < 0:
+                continue
+            for ch in range(3):
+                rgb_out[ch, r, c] = colors[i, ch] if has_colors else np.float32(0.5)
+            if has_shadow:
+                shadow_out[r, c] = shadow[i]

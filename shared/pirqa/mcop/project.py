@@ -353,40 +353,19 @@ def project_kernel(xyz: np.ndarray, cam: Camera) -> tuple[np.ndarray, np.ndarray
         sh.arc_rows, sh.top_rows, sh.step, cam.height_px, max(1, numba.get_num_threads()))
 
 
-def fill_sampling_holes(depth: np.ndarray, index: np.ndarray, *, min_neighbours: int = 5
-                        ) -> int:
+def fill_sampling_holes(depth: np.ndarray, index: np.ndarray, *, columns: slice | None = None,
+                        min_neighbours: int = 5) -> int:
     """Fill, in place, empty pixels that are sampling gaps rather than missing surface.
 
     A scan about as dense as the pixel grid leaves a fifth or more of the pixels of an
     intact face empty, because points and pixels do not line up. An empty pixel with at
-    least ``min_neighbours`` observed pixels among its 8 neighbours takes the nearest of
-    them (its depth and its point). Larger holes (erosion, gaps in the scan) stay empty.
-    Returns the number of pixels filled.
+    least ``min_neighbours`` observed pixels among its 8 neighbours (within ``columns``: one
+    camera path) takes the nearest of them (its depth and its point). Larger holes
+    (erosion, gaps in the scan) stay empty. Returns the number of pixels filled.
     """
-    observed = index >= 0
-    count = ndimage.convolve(observed.astype(np.uint8), np.ones((3, 3), np.uint8),
-                             mode="constant")
-    holes = ~observed & (count >= min_neighbours)
-    if not holes.any():
-        return 0
-    best = np.full(depth.shape, np.inf, dtype=np.float32)
-    pick = np.full(depth.shape, -1, dtype=np.int64)
-    h, w = depth.shape
-    for dy in (-1, 0, 1):
-        for dx in (-1, 0, 1):
-            if dy == 0 and dx == 0:
-                continue
-            src_y = slice(max(0, dy), h + min(0, dy))
-            dst_y = slice(max(0, -dy), h + min(0, -dy))
-            src_x = slice(max(0, dx), w + min(0, dx))
-            dst_x = slice(max(0, -dx), w + min(0, -dx))
-            d = depth[src_y, src_x]
-            better = d < best[dst_y, dst_x]
-            best[dst_y, dst_x] = np.where(better, d, best[dst_y, dst_x])
-            pick[dst_y, dst_x] = np.where(better, index[src_y, src_x], pick[dst_y, dst_x])
-    depth[holes] = best[holes]
-    index[holes] = pick[holes]
-    return int(holes.sum())
+    columns = columns or slice(0, depth.shape[1])
+    return int(_kernels.fill_holes(depth, index, columns.start, columns.stop,
+                                   min_neighbours))
 
 
 def assemble(cloud: PointCloud, footprint: Footprint, cam: Camera, depth: np.ndarray,
@@ -397,22 +376,18 @@ def assemble(cloud: PointCloud, footprint: Footprint, cam: Camera, depth: np.nda
     if fill_holes:  # path by path: the paths' neighbouring columns are far apart in space
         w = cam.curve.width
         for cols in (slice(0, w), slice(w, 2 * w)):
-            d, i = depth[:, cols].copy(), index[:, cols].copy()
-            filled += fill_sampling_holes(d, i)
-            depth[:, cols], index[:, cols] = d, i
+            filled += fill_sampling_holes(depth, index, columns=cols)
     mask = index >= 0
     channels = np.zeros((5, height, width2), dtype=np.float32)
-    picked = index[mask]
-    if cloud.colors is not None:
-        channels[0:3][:, mask] = cloud.colors[picked].T
-    else:
-        channels[0:3][:, mask] = 0.5
+    has_shadow = "shadow" in cloud.extra
+    shadow = np.zeros((height, width2), dtype=bool)
+    colors = cloud.colors if cloud.colors is not None else np.zeros((1, 3), np.float32)
+    flags = np.asarray(cloud.extra["shadow"], dtype=bool) if has_shadow else np.zeros(1, bool)
+    _kernels.gather_pixels(index, colors, cloud.colors is not None, flags, has_shadow,
+                           channels[0:3], shadow)
     channels[3] = depth
     channels[4] = rotation_channel(cam.turn_rows, height_px=height, shape=cam.shape)
-    shadow = None
-    if "shadow" in cloud.extra:
-        shadow = np.zeros((height, width2), dtype=bool)
-        shadow[mask] = np.asarray(cloud.extra["shadow"]).astype(bool)[picked]
+    shadow = shadow if has_shadow else None
     w = cam.curve.width
     centers = np.concatenate([cam.curve.centers, cam.curve.centers[::-1]])
     normals = np.concatenate([cam.curve.normals, -cam.curve.normals[::-1]])
