@@ -9,7 +9,7 @@ from pathlib import Path
 
 def register(sub) -> None:
     from pirqa.evaluation.baselines import METHODS
-    from pirqa.evaluation.harness import DEFAULT_STEPS, N_WINDOWS
+    from pirqa.evaluation.harness import DEFAULT_STEPS, N_WINDOWS, PAPER_WINDOWS
 
     p = sub.add_parser(
         "eval", help="score every method with the paper's protocol (results.md, results.json)",
@@ -29,7 +29,8 @@ def register(sub) -> None:
     p.add_argument("--model", type=Path,
                    help="also score this trained generator as 'Ours (given model)'")
     p.add_argument("--windows", type=int, default=N_WINDOWS,
-                   help=f"evaluation windows for FID (default: {N_WINDOWS}; 0: no FID)")
+                   help=f"evaluation windows for FID (default: {N_WINDOWS}; the paper: "
+                        f"{PAPER_WINDOWS}; 0: no FID)")
     p.add_argument("--window", type=int, default=None,
                    help="side of the stamped masks and windows (default: 128, or half the "
                         "image height for images under 256 rows)")

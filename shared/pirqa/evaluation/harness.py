@@ -59,8 +59,9 @@ from pirqa.evaluation.metrics import (
 )
 from pirqa.mcop.image import DEPTH, McopImage
 
-N_WINDOWS = 500  # the paper's 500 windows
-DEFAULT_STEPS = 60  # per learned method: the CLI default finishes in minutes on a CPU
+PAPER_WINDOWS = 500  # the paper's 500 windows (``--windows 500``)
+N_WINDOWS = 20  # default: Inception at 299 x 299 costs ~0.5 s a window per method on a CPU
+DEFAULT_STEPS = 30  # per learned method: the CLI default finishes in minutes on a CPU
 DEFAULT_METHODS = bl.METHODS
 RESULTS_JSON, RESULTS_MD = "results.json", "results.md"
 
@@ -312,6 +313,13 @@ def parse_methods(text: str | Sequence[str] | None) -> list[str]:
     return list(dict.fromkeys(names))
 
 
+def _feature_device(overrides: dict[str, Any] | None) -> str:
+    import torch
+
+    device = (overrides or {}).get("device")
+    return device or ("cuda" if torch.cuda.is_available() else "cpu")
+
+
 def machine_info() -> dict[str, Any]:
     import torch
 
@@ -355,7 +363,9 @@ def run_eval(images: Iterable[Any], methods: Sequence[str] | str | None = None, 
         Side of the stamped masks and the evaluation windows: 128 (the paper) when the
         images are at least 256 rows high, else half their height.
     n_windows : int
-        Evaluation windows for FID (the paper: 500); 0 skips FID.
+        Evaluation windows for FID (the paper: 500, the default here 20 to stay within
+        minutes on a CPU; FID from few windows is biased upwards, compare methods only
+        within one run); 0 skips FID.
     train_overrides : dict, optional
         TrainConfig fields for every learned method (e.g. ``generator``, ``batch_size``,
         ``crop_width``, ``device``).
@@ -397,7 +407,7 @@ def run_eval(images: Iterable[Any], methods: Sequence[str] | str | None = None, 
                               seed=seed)
     windows = evaluation_windows(inc, n_windows, size=window, seed=seed)
     truth = _truth(inc, windows, window)
-    features = InceptionFeatures() if windows else None
+    features = InceptionFeatures(device=_feature_device(train_overrides)) if windows else None
     overrides = dict(train_overrides or {})
     model_dir = out / "models" if save_models else None
 
@@ -487,7 +497,10 @@ def render_markdown(report: dict[str, Any]) -> str:
              f"torch {m['torch']}. Total {report['seconds']:.0f} s.", "",
              "Texture: RGB in 0..1. Geometry: depth normalised per image to 0..1 over the "
              "1st..99th percentile of its observed depths. All scores on the removed pixels "
-             "only.", ""]
+             "only: MAE, SSIM (Gaussian 11x11) and PSNR pooled over every removed pixel; FID "
+             f"over the evaluation windows (the paper uses {PAPER_WINDOWS}; with fewer, FID is "
+             "biased upwards: compare methods within one run only); Chamfer per image, "
+             "averaged.", ""]
     metrics = (("mae", "MAE↓", 3), ("ssim", "SSIM↑", 3), ("psnr", "PSNR↑", 2), ("fid", "FID↓", 2))
     lines += ["## Table 1: image-level metrics", "",
               "| Metric | Method | Texture | Geometry |", "|---|---|---|---|"]
@@ -539,6 +552,6 @@ def render_markdown(report: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-__all__ = ["DEFAULT_METHODS", "DEFAULT_STEPS", "N_WINDOWS", "MethodResult", "Prediction",
-           "evaluation_windows", "machine_info", "parse_methods", "render_markdown",
+__all__ = ["DEFAULT_METHODS", "DEFAULT_STEPS", "N_WINDOWS", "PAPER_WINDOWS", "MethodResult",
+           "Prediction", "evaluation_windows", "machine_info", "parse_methods", "render_markdown",
            "run_eval", "score"]
