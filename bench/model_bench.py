@@ -89,9 +89,15 @@ def _learning(steps: int, queue) -> None:
     held_out = [(f"held{i}", *wall_image(64, 512, seed=100 + i)) for i in range(2)]
     config = TrainConfig(generator="tiny", crop_width=128, batch_size=4, max_steps=steps,
                          lr=1e-3, log_every=max(steps // 10, 1), checkpoint_every=10**9)
-    log = []
+    log: list[dict] = []
+
+    def progress(record: dict) -> None:
+        log.append(record)
+        print(json.dumps(record), file=sys.stderr, flush=True)
+
+    torch.set_num_threads(1)  # a shared machine: more threads only spin
     t = time.perf_counter()
-    result = train(config, train_walls, log=log.append)
+    result = train(config, train_walls, log=progress)
     dt = time.perf_counter() - t
     kwargs = {"n_windows": 12, "window": 32, "seed": 0, "context": 48}
     trained = evaluate(result.generator, held_out, **kwargs)
