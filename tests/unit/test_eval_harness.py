@@ -18,6 +18,7 @@ from pirqa.errors import PirqaInputError
 from pirqa.evaluation import baselines as bl
 from pirqa.evaluation.harness import evaluation_windows, parse_methods, run_eval
 from pirqa.evaluation.masks import make_incomplete_set, mask_windows
+from pirqa.evaluation.metrics import chamfer
 from pirqa.mcop import parse_footprint, project_cloud
 from pirqa.mcop.reproject import reproject_arrays
 from pirqa.model import Generator, GeneratorConfig, save_generator
@@ -211,14 +212,19 @@ def test_every_method_is_scored_on_the_same_removed_pixels(quick_run, walls):
     out, report = quick_run
     rows = {m["key"]: m for m in report["methods"]}
     inc = make_incomplete_set(walls, window=32, seed=0)  # the harness's set, rebuilt
-    abs_err, n = 0.0, 0
+    abs_err, n, cd, counts = 0.0, 0, [], []
     for item in inc.items:
         filled = bl.opencv_inpaint(item.incomplete.channels, item.incomplete.mask,
                                    method="telea")
         abs_err += float(np.abs(filled[:3, item.removed]
                                 - item.original.rgb[:, item.removed]).sum()) / 3
         n += int(item.removed.sum())
+        pred = reproject_arrays(item.original.with_channels(filled), item.removed)[0]
+        truth = reproject_arrays(item.original, item.removed)[0]
+        cd.append(100 * chamfer(pred, truth)["CD"])  # centimetres
+        counts.append(len(truth))
     assert rows["telea"]["texture"]["mae"] == pytest.approx(abs_err / n, rel=1e-9)
+    assert rows["telea"]["chamfer_cm"]["CD"] == pytest.approx(np.average(cd, weights=counts))
     assert report["protocol"]["removed_pixels"] == n
 
 
@@ -236,6 +242,7 @@ def test_cli_eval_projects_synthetic_samples(tmp_path, capsys):
     assert rows["telea"]["status"] == rows["ns"]["status"] == "ok"
     assert rows["ours"]["status"] == "not run"
     assert rows["ours"]["reason"] == "not selected with --methods"
+    assert rows["given"]["status"] == "not run" and "--model" in rows["given"]["reason"]
     assert report["protocol"]["image_ids"] == ["wall0", "wall1"]
     assert report["command"].startswith("pirqa eval --data ")
     assert "--methods telea,ns" in report["command"]

@@ -23,7 +23,8 @@ What the scores are
   features of windows resized to 299 x 299 (standard); geometry FID on the normalised
   depth as three grey channels.
 - Chamfer P, C, CD in centimetres per image between the reprojected prediction at the removed
-  pixels and the reprojected removed truth, averaged over images.
+  pixels and the reprojected removed truth, averaged over images weighted by their removed
+  pixels (an image with a few removed pixels does not count as much as one with thousands).
 - A method that leaves removed pixels without a prediction (the point baseline: where no
   surface point lands) is scored there with the mean of the image's kept pixels, and its
   Chamfer P uses only the points it did predict; ``coverage`` reports the fraction.
@@ -226,9 +227,13 @@ def score(inc: IncompleteSet, predictions: Sequence[Prediction], truth: _Truth,
             out["fid"] = fid(truth.real_features[name], fake)
     else:
         texture["fid"] = geometry["fid"] = float("nan")
-    cd = {key: 100.0 * float(np.nanmean([c[key] for c in per_image]))
-          if any(np.isfinite(c[key]) for c in per_image) else float("nan")
-          for key in ("P", "C", "CD")}
+    weights = np.array([len(t) for t in truth.points], dtype=np.float64)
+    cd = {}
+    for key in ("P", "C", "CD"):  # weighted by each image's removed truth points
+        values = np.array([c[key] for c in per_image])
+        ok = np.isfinite(values) & (weights > 0)
+        cd[key] = 100.0 * float(np.average(values[ok], weights=weights[ok])) if ok.any() \
+            else float("nan")
     return {"texture": texture, "geometry": geometry, "chamfer_cm": cd,
             "coverage": covered / max(count, 1)}
 
@@ -429,9 +434,11 @@ def run_eval(images: Iterable[Any], methods: Sequence[str] | str | None = None, 
         log(f"  texture MAE {t['mae']:.4f}  geometry MAE {g['mae']:.4f} "
             f"({g['mae_m'] * 100:.2f} cm)  CD {scores['chamfer_cm']['CD']:.2f} cm")
     for key in bl.ROW_ORDER:
-        if key in results or (key == "given" and model is None):
+        if key in results:
             continue
         reason = bl.NOT_RUN.get(key, "not selected with --methods")
+        if key == "given":
+            reason = "no trained model given (--model CKPT)"
         results[key] = MethodResult(key, bl.LABELS[key], status="not run", reason=reason)
 
     protocol = {
@@ -443,7 +450,8 @@ def run_eval(images: Iterable[Any], methods: Sequence[str] | str | None = None, 
         "geometry": "depth normalised per image to 0..1 over the 1st..99th percentile of its "
                     "observed depths; mae_m in metres",
         "chamfer": "cm; per image between the reprojected prediction at the removed pixels "
-                   "and the reprojected removed truth, averaged over images",
+                   "and the reprojected removed truth, averaged over images weighted by "
+                   "their removed pixels",
         "given_model": None if model is None else str(model),
     }
     report = {
@@ -500,7 +508,7 @@ def render_markdown(report: dict[str, Any]) -> str:
              "only: MAE, SSIM (Gaussian 11x11) and PSNR pooled over every removed pixel; FID "
              f"over the evaluation windows (the paper uses {PAPER_WINDOWS}; with fewer, FID is "
              "biased upwards: compare methods within one run only); Chamfer per image, "
-             "averaged.", ""]
+             "averaged with the images' removed pixels as weights.", ""]
     metrics = (("mae", "MAE↓", 3), ("ssim", "SSIM↑", 3), ("psnr", "PSNR↑", 2), ("fid", "FID↓", 2))
     lines += ["## Table 1: image-level metrics", "",
               "| Metric | Method | Texture | Geometry |", "|---|---|---|---|"]
