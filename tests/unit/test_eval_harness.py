@@ -263,3 +263,12 @@ def test_cli_eval_exits_2_on_a_bad_data_folder(tmp_path, capsys):
     assert "broken.npz" in capsys.readouterr().err
     assert main(["eval", "--data", str(empty), "--out-dir", out, "--methods", "magic"]) == 2
     assert "unknown method" in capsys.readouterr().err
+
+
+def test_learned_methods_need_one_image_height(walls, tmp_path):
+    sample = make_structure("wall", 2, n_points=30_000)
+    taller = project_cloud(sample.input, parse_footprint(sample.footprint), pixel_size=0.06,
+                           height_px=96)
+    with pytest.raises(PirqaInputError, match="several heights"):
+        run_eval([*walls, ("tall", taller)], "ours", out_dir=tmp_path, log=lambda m: None)
+    assert not (tmp_path / "results.json").exists()

@@ -403,7 +403,8 @@ def run_eval(images: Iterable[Any], methods: Sequence[str] | str | None = None, 
     if len(heights) > 1 and any(m in bl.LEARNED for m in chosen):
         raise PirqaInputError(f"the images have several heights {sorted(heights)}: the "
                               "learned methods train one model per height; evaluate each "
-                              "height separately", source="images")
+                              "height separately (synthetic samples: pass --height-px)",
+                              source="images")
     height = min(heights)
     if window is None:
         window = WINDOW if height >= 2 * WINDOW else max(8, height // 2)
