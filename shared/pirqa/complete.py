@@ -128,6 +128,21 @@ def completed_image(image_in: McopImage, channels: np.ndarray) -> McopImage:
         "rotation_sum_error_rad": float(np.abs(predicted.sum(axis=0) - np.pi).mean())})
 
 
+def within_footprint(image: McopImage) -> np.ndarray:
+    """(W,) bool: the columns that lie along the drawn footprint. An open footprint (a
+    wall) is imaged a little past both ends, so that the wall's ends are seen; nothing is
+    restored there, or every wall would grow by that much."""
+    keep = np.ones(image.width, dtype=bool)
+    extension = float(image.meta.get("end_extension_m", 0.0))
+    for path in image.paths:
+        if path.closed or extension <= 0:
+            continue
+        s = (np.arange(path.width) + 0.5) * image.column_spacing
+        length = path.width * image.column_spacing
+        keep[path.columns] = (s >= extension) & (s <= length - extension)
+    return keep
+
+
 def synthesised_points(image_in: McopImage, image_out: McopImage, observed: PointCloud, *,
                        max_depth: float = 4.0):
     """Reproject the filled pixels and keep those that add something.
@@ -139,7 +154,7 @@ def synthesised_points(image_in: McopImage, image_out: McopImage, observed: Poin
     Returns local xyz (M, 3), colours (M, 3), camera positions (M, 3) and counts.
     """
     p = image_in.pixel_size
-    filled = ~image_in.mask
+    filled = ~image_in.mask & within_footprint(image_in)[None, :]
     depth = image_out.channels[DEPTH]
     filled &= np.isfinite(depth) & (depth > 0) & (depth < max_depth)
     xyz, rows, cols = reproject_arrays(image_out, filled)

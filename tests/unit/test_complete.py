@@ -107,3 +107,19 @@ def test_target_height_sets_the_restored_height():
         tops[target] = float(np.quantile(result.cloud.xyz[flags, 2], 0.98)) - ground
     assert tops[2.8] - tops[2.0] == pytest.approx(0.8, abs=0.15)
     assert tops[2.0] == pytest.approx(2.0, abs=0.35)
+
+
+def test_nothing_is_restored_past_the_ends_of_a_wall(completion):
+    import shapely
+
+    sample, result, _, _, _ = completion
+    fp = parse_footprint(sample.footprint)
+    line = shapely.LineString(fp.coords)
+    half = sample.footprint["features"][0]["properties"]["thickness_m"] / 2
+    flags = result.cloud.extra["synthesised"].astype(bool)
+    xy = result.cloud.world()[flags][:, :2]
+    dist = shapely.distance(line, shapely.points(xy))
+    # the columns run 1 m past each end of the wall; a restored point there would lie up
+    # to a metre from the centre line, while the faces and the top lie within about half
+    # the thickness of it
+    assert np.quantile(dist, 0.999) < half + 0.3

@@ -402,7 +402,7 @@ def assemble(cloud: PointCloud, footprint: Footprint, cam: Camera, depth: np.nda
         start_u=cam.start_u.astype(np.float64), turn=cam.shape, paths=paths,
         origin=cloud.origin.copy(), crs=cloud.crs, footprint=footprint.geojson, shadow=shadow,
         meta={"points_in": int(len(cloud)), "pixels_observed": int(mask.sum()),
-              "pixels_gap_filled": filled,
+              "pixels_gap_filled": filled, "end_extension_m": cam.curve.extension,
               "face_offsets_m": list(cam.faces)},
     )
 
