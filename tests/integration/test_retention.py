@@ -9,10 +9,20 @@ from datetime import timedelta
 import pytest
 from api_helpers import WALL_FOOTPRINT, make_app, sha256_hex, upload_bytes
 from fastapi.testclient import TestClient
+from fixtures_services import create_database, drop_database
 from sqlalchemy import select, update
 
 from pirqa import jobs
-from pirqa.db import Artifact, AuditEvent, Job, Upload, make_sessionmaker, utcnow
+from pirqa.db import (
+    Artifact,
+    AuditEvent,
+    Job,
+    Upload,
+    init_db,
+    make_engine,
+    make_sessionmaker,
+    utcnow,
+)
 from pirqa.retention import RETENTION_TASK, retention_task, run_retention
 from pirqa.storage import S3Store, artifact_key, team_prefix
 
@@ -28,14 +38,39 @@ def s3_store(seaweed):
 
 
 @pytest.fixture(scope="module")
-def s3_client(api_settings, s3_store, pg_engine):
-    with TestClient(make_app(api_settings, s3_store, pg_engine)) as c:
+def ret_url():
+    """A database of this module's own: retention sweeps every team, so no other test's
+    uploads may be in reach (nor be aborted by these tests)."""
+    url = create_database("pirqa_retention")
+    try:
+        init_db(url)
+        yield url
+    finally:
+        drop_database(url)
+
+
+@pytest.fixture(scope="module")
+def ret_engine(ret_url):
+    engine = make_engine(ret_url)
+    yield engine
+    engine.dispose()
+
+
+@pytest.fixture(scope="module")
+def s3_client(api_settings, s3_store, ret_url, ret_engine):
+    app = make_app(api_settings.replace(database_url=ret_url), s3_store, ret_engine)
+    with TestClient(app) as c:
         yield c
 
 
 @pytest.fixture
-def factory(pg_engine):
-    return make_sessionmaker(pg_engine)
+def factory(ret_engine):
+    return make_sessionmaker(ret_engine)
+
+
+@pytest.fixture
+def team(make_team, ret_url):
+    return make_team(roles=("member",), url=ret_url)
 
 
 def _referenced(session, team_id: str) -> set[str]:
@@ -61,8 +96,7 @@ def _job_with_artifacts(client, factory, store, team, structure_id, upload_id,
 
 
 def test_deleting_a_site_or_structure_leaves_no_orphaned_objects(s3_client, s3_store, factory,
-                                                                 make_team) -> None:
-    team = make_team(roles=("member",))
+                                                                 team) -> None:
     h = team.auth()
     prefix = team_prefix(team.id)
     up = upload_bytes(s3_client, h, b"ply\nformat ascii 1.0\n" * 40)
@@ -100,8 +134,7 @@ def test_deleting_a_site_or_structure_leaves_no_orphaned_objects(s3_client, s3_s
 
 
 def test_stale_uploads_and_their_parts_are_aborted(s3_client, s3_store, factory,
-                                                   make_team) -> None:
-    team = make_team(roles=("member",))
+                                                   team) -> None:
     h = team.auth()
     prefix = team_prefix(team.id)
     data = bytes(range(256)) * 40
@@ -153,8 +186,7 @@ def _key(factory, upload_id: str) -> str:
         return s.get(Upload, upload_id).object_key
 
 
-def test_objects_without_rows_are_swept(s3_store, factory, make_team) -> None:
-    team = make_team(roles=("member",))
+def test_objects_without_rows_are_swept(s3_store, factory, team) -> None:
     prefix = team_prefix(team.id)
     with factory() as s:
         job = jobs.create_job(s, team_id=team.id, kind="project")
