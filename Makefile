@@ -8,12 +8,14 @@ install: $(VENV)/.installed
 $(VENV)/.installed: pyproject.toml scripts/install.sh
 	bash scripts/install.sh
 
+# one BLAS/OpenMP thread per process: the tests run several processes (API, Celery workers)
+# on two cores, and PyTorch with two threads per process under contention runs ~10x slower
 test: install
 	bash scripts/services.sh
-	$(PY) -m pytest -q -ra
+	OMP_NUM_THREADS=1 $(PY) -m pytest -q -ra
 
 test-unit: install
-	$(PY) -m pytest -q -ra tests/unit
+	OMP_NUM_THREADS=1 $(PY) -m pytest -q -ra tests/unit
 
 demo: install
 	$(VENV)/bin/pirqa demo --out-dir demo-out

@@ -15,6 +15,7 @@ Seeds from 9000 up are never used for training: the demo and the held-out tests 
 from __future__ import annotations
 
 import argparse
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -62,7 +63,8 @@ def main() -> int:
                "--seed", "0"]
         if (ckpt / "last.pt").exists():
             cmd.append("--resume")
-        subprocess.run(cmd, check=True)
+        # one thread: on a shared 2-core machine two threads ran ~10x slower per step
+        subprocess.run(cmd, check=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
     from pirqa.model import load_generator, save_generator
 
     generator = load_generator(ckpt / "last.pt")
