@@ -74,7 +74,7 @@ TRAIN_SCHEDULE_TASK = "pirqa.maintenance.schedule_training"
 PING_TASKS = {q: f"pirqa.{q}.ping" for q in ALL_QUEUES}
 
 TASK_MODULES = ("services.projector.tasks", "services.inferencer.tasks",
-                "services.inferencer.completion", "services.trainer.tasks")
+                "services.inferencer.completion", "services.trainer.tasks", "pirqa.retention")
 
 # Redis stores a message with priority n > 0 under "<queue>\x06\x16<n>"
 _REDIS_PRIORITY_SEP = "\x06\x16"
@@ -129,6 +129,11 @@ def celery_config(settings: Settings) -> dict[str, Any]:
                 "task": TRAIN_SCHEDULE_TASK,
                 # PIRQA_TRAIN_* variables are the trainer's own (services.trainer.training)
                 "schedule": float(os.environ.get("PIRQA_TRAIN_SCHEDULE_INTERVAL_S") or 3600),
+                "options": {"queue": MAINTENANCE_QUEUE, "expires": 600.0},
+            },
+            "retention": {  # stale uploads, orphaned multipart uploads and objects
+                "task": "pirqa.maintenance.retention",
+                "schedule": float(settings.retention_interval_s),
                 "options": {"queue": MAINTENANCE_QUEUE, "expires": 600.0},
             },
         },
