@@ -10,9 +10,12 @@ $(VENV)/.installed: pyproject.toml scripts/install.sh
 
 # one BLAS/OpenMP thread per process: the tests run several processes (API, Celery workers)
 # on two cores, and PyTorch with two threads per process under contention runs ~10x slower
+# the outage tests (they stop and restart the shared PostgreSQL, Redis and S3 server) run in a
+# process of their own, after everything else, so no state of earlier tests leaks into them
 test: install
 	bash scripts/services.sh
-	OMP_NUM_THREADS=1 $(PY) -m pytest -q -ra
+	OMP_NUM_THREADS=1 $(PY) -m pytest -q -ra -m "not outage"
+	OMP_NUM_THREADS=1 $(PY) -m pytest -q -ra -m outage
 
 test-unit: install
 	OMP_NUM_THREADS=1 $(PY) -m pytest -q -ra tests/unit

@@ -87,7 +87,9 @@ def test_ping_is_routed_to_each_queue(stack: Stack, engine) -> None:
         assert result["routing_key"] == queue
         # the worker that answered consumes exactly that queue
         assert result["hostname"].startswith(f"{queue}-") or queue == "maintenance"
-    # GPU workers have not imported torch in their pool child just by starting
+    # GPU workers have not imported torch in their pool child just by starting (restart the
+    # worker first: an earlier test of the session may have run a model job on it)
+    stack.worker("inference")
     assert q.app.send_task(q.PING_TASKS["inference"]).get(timeout=30)["torch_loaded"] is False
 
 
