@@ -12,6 +12,9 @@ import math
 
 import numba as nb
 import numpy as np
+from llvmlite import ir
+from numba.core import types
+from numba.extending import intrinsic
 
 
 @nb.njit(inline="always", cache=True)
@@ -33,22 +36,81 @@ def _segment_d2(x, y, vertices, k):
     return dx * dx + dy * dy, t, bx * qy - by * qx
 
 
+# columns of the segment table that build_lookup makes (one row per curve segment)
+SEG_AX, SEG_AY, SEG_DX, SEG_DY, SEG_INV_L2, SEG_INV_LEN, SEG_STRAIGHT, SEG_RUN_LO, \
+    SEG_RUN_HI = range(9)
+SEG_COLUMNS = 9
+
+
+def segment_table(vertices: np.ndarray, closed: bool, tolerance: float = 1e-9) -> np.ndarray:
+    """Per segment: start, direction, 1/length², 1/length, whether both neighbours are
+    collinear with it (then a point whose foot falls inside it is nearest to it), and the
+    first and last segment of the run of such segments it belongs to (all on one line)."""
+    a = vertices[:-1]
+    d = vertices[1:] - a
+    l2 = np.maximum((d ** 2).sum(axis=1), 1e-300)
+    table = np.zeros((len(d), SEG_COLUMNS), dtype=np.float64)
+    table[:, SEG_AX], table[:, SEG_AY] = a[:, 0], a[:, 1]
+    table[:, SEG_DX], table[:, SEG_DY] = d[:, 0], d[:, 1]
+    table[:, SEG_INV_L2] = 1.0 / l2
+    table[:, SEG_INV_LEN] = 1.0 / np.sqrt(l2)
+    unit = d * table[:, SEG_INV_LEN, None]
+    cross_next = np.abs(unit[:-1, 0] * unit[1:, 1] - unit[:-1, 1] * unit[1:, 0])
+    dot_next = (unit[:-1] * unit[1:]).sum(axis=1)
+    joint = (cross_next < tolerance) & (dot_next > 0)  # segment k and k + 1 are collinear
+    if closed:  # a ring's last segment joins its first
+        wrap = np.abs(unit[-1, 0] * unit[0, 1] - unit[-1, 1] * unit[0, 0]) < tolerance \
+            and (unit[-1] * unit[0]).sum() > 0
+        joint = np.append(joint, wrap)
+        before, after = np.roll(joint, 1), joint
+    else:
+        before = np.concatenate([[False], joint])
+        after = np.concatenate([joint, [False]])
+    straight = before & after
+    table[:, SEG_STRAIGHT] = straight
+    run = np.cumsum(np.concatenate([[True], straight[1:] != straight[:-1]])) - 1
+    starts = np.flatnonzero(np.concatenate([[True], straight[1:] != straight[:-1]]))
+    ends = np.append(starts[1:], len(d)) - 1
+    table[:, SEG_RUN_LO] = starts[run]
+    table[:, SEG_RUN_HI] = ends[run]
+    return table
+
+
 @nb.njit(inline="always", cache=True)
-def _curve_position(x, y, grid, gx0, gy0, inv_cell, vertices, cum, closed, length):
+def _curve_position(x, y, grid, gx0, gy0, inv_cell, vertices, cum, closed, length, table):
     """Arc length s (-1 outside the lookup's reach) and signed offset u (left positive).
 
-    Starts at the lookup cell's segment and walks along the curve while the distance
-    drops (a few steps at most, more only deep inside a corner's fan).
+    Fast path: the lookup cell's segment lies on a straight run and the point's foot falls
+    inside it or a straight neighbour, which is then the nearest (one dot and one cross
+    product; the lookup cell's segment is often one off, a cell being a segment wide).
+    Otherwise walk along
+    the curve from that segment while the distance drops (a few steps at most, more only
+    deep inside a corner's fan).
     """
     ny, nx = grid.shape
-    cx = int(math.floor((x - gx0) * inv_cell))
-    cy = int(math.floor((y - gy0) * inv_cell))
-    if cx < 0 or cy < 0 or cx >= nx or cy >= ny:
+    fx = (x - gx0) * inv_cell
+    fy = (y - gy0) * inv_cell
+    if not (fx >= 0.0 and fy >= 0.0 and fx < nx and fy < ny):  # NaN fails too
         return -1.0, 0.0
-    k = grid[cy, cx]
+    k = grid[int(fy), int(fx)]
     if k < 0:
         return -1.0, 0.0
+    qx = x - table[k, SEG_AX]
+    qy = y - table[k, SEG_AY]
+    dx = table[k, SEG_DX]
+    dy = table[k, SEG_DY]
+    t = (qx * dx + qy * dy) * table[k, SEG_INV_L2]
     nseg = vertices.shape[0] - 1
+    if table[k, SEG_STRAIGHT] != 0.0:
+        # k lies on a straight run whose every segment has collinear neighbours: a foot
+        # falling in the run falls in its nearest segment (the lookup cell's segment may be
+        # a few off: cells are a segment wide and the raster is not aligned with the run)
+        j = math.floor(t)
+        k2 = k + j
+        if table[k, SEG_RUN_LO] <= k2 <= table[k, SEG_RUN_HI]:
+            kk = int(k2)
+            return cum[kk] + (t - j) * (cum[kk + 1] - cum[kk]), \
+                (dx * qy - dy * qx) * table[k, SEG_INV_LEN]
     best, t, side = _segment_d2(x, y, vertices, k)
     for direction in (-1, 1):
         for _ in range(nseg):
@@ -71,37 +133,44 @@ def _curve_position(x, y, grid, gx0, gy0, inv_cell, vertices, cum, closed, lengt
     return s, u
 
 
-@nb.njit(cache=True)
-def curve_coords(xyz, grid, gx0, gy0, cell, vertices, cum, closed):
+@nb.njit(parallel=True, cache=True)
+def curve_coords(xyz, grid, gx0, gy0, cell, vertices, cum, closed, table):
     """(s, u) of every point; s = -1 outside reach."""
     n = xyz.shape[0]
     s = np.empty(n, dtype=np.float64)
     u = np.empty(n, dtype=np.float32)
     length = cum[cum.shape[0] - 1]
     inv = 1.0 / cell
-    for i in range(n):
+    for i in nb.prange(n):
         si, ui = _curve_position(np.float64(xyz[i, 0]), np.float64(xyz[i, 1]), grid, gx0, gy0,
-                                 inv, vertices, cum, closed, length)
+                                 inv, vertices, cum, closed, length, table)
         s[i] = si
         u[i] = ui
     return s, u
 
 
+# columns of the per-image-column table that project_points makes from j0 and start_u
+COL_VC, COL_C1, COL_C2, COL_MID, COL_START_U, COL_J0 = range(6)
+
+
 @nb.njit(inline="always", cache=True)
-def _row_depth(u, v, j0, start_u, p, radius, arc_rows, top_rows, step):
-    """Row and depth of the in-plane point (u, v) for a turtle turning at row j0."""
-    vc = p * (j0 + 0.5)
-    c1 = start_u - radius
-    c2 = c1 - top_rows * p
+def _row_depth(u, v, cols, col, p, radius, band, arc_rows, top_rows, step):
+    """Row and depth of the in-plane point (u, v) in image column ``col`` (its turtle's
+    turn row, arc centres and start in ``cols``); row -1 where the column does not see it.
+    """
+    vc = cols[col, COL_VC]
+    c1 = cols[col, COL_C1]
+    c2 = cols[col, COL_C2]
+    j0 = int(cols[col, COL_J0])
     if v < vc:
-        if c2 + 2 * p < u < c1 - 2 * p and v >= vc - min(radius, 0.1):
+        if c2 + 2 * p < u < c1 - 2 * p and v >= vc - band:
             # a top surface just below the guide: seen from above, not edge-on from the side
             t = int(math.floor((c1 - u) / p + 0.5))
             return j0 + arc_rows + t, vc + radius - v
-        if u >= 0.5 * (c1 + c2):
+        if u >= cols[col, COL_MID]:
             if v < 0.0:
                 return -1, 0.0
-            return int(v / p), start_u - u
+            return int(v / p), cols[col, COL_START_U] - u
         m = int(math.floor((vc - v) / p + 0.5))
         return j0 + 2 * arc_rows + top_rows + m, u - (c2 - radius)
     dv = v - vc
@@ -117,14 +186,71 @@ def _row_depth(u, v, j0, start_u, p, radius, arc_rows, top_rows, step):
     return j0 + arc_rows + top_rows + m, radius - math.sqrt(du * du + dv * dv)
 
 
-@nb.njit(cache=True)
-def _project_chunk(xyz, lo, hi, depth, index, grid, gx0, gy0, inv_cell, vertices, cum, closed,
-                   length, spacing, width, ground, j0, start_u, p, radius, arc_rows, top_rows,
-                   step, height):
+def column_table(j0: np.ndarray, start_u: np.ndarray, p: float, radius: float,
+                 top_rows: int) -> np.ndarray:
+    """Per image column: the guide row's centre height, both arc centres' offsets, their
+    midpoint, the camera's start offset and the turn row, as ``_row_depth`` reads them."""
+    cols = np.empty((len(j0), 6), dtype=np.float64)
+    cols[:, COL_VC] = p * (np.asarray(j0, dtype=np.float64) + 0.5)
+    cols[:, COL_C1] = np.asarray(start_u, dtype=np.float64) - radius
+    cols[:, COL_C2] = cols[:, COL_C1] - top_rows * p
+    cols[:, COL_MID] = 0.5 * (cols[:, COL_C1] + cols[:, COL_C2])
+    cols[:, COL_START_U] = start_u
+    cols[:, COL_J0] = j0
+    return cols
+
+
+@intrinsic
+def _f32_bits(typingctx, x):
+    """The bit pattern of a float32 as a uint32 (ordered like the value for x >= 0)."""
+    if not (isinstance(x, types.Float) and x.bitwidth == 32):
+        return None
+
+    def codegen(context, builder, signature, args):
+        return builder.bitcast(args[0], ir.IntType(32))
+
+    return types.uint32(x), codegen
+
+
+@intrinsic
+def _bits_f32(typingctx, x):
+    """The float32 whose bit pattern is the uint32 x."""
+    if not (isinstance(x, types.Integer) and x.bitwidth == 32):
+        return None
+
+    def codegen(context, builder, signature, args):
+        return builder.bitcast(args[0], ir.FloatType())
+
+    return types.float32(x), codegen
+
+
+EMPTY = np.uint64(0xFFFF_FFFF_FFFF_FFFF)
+MAX_POINTS = 2 ** 32 - 1  # a point index must fit the key's low word
+
+
+@nb.njit(parallel=True, cache=True)
+def count_nonfinite(xyz):
+    """Number of rows of ``xyz`` with a NaN or infinite coordinate."""
+    n = 0
+    for i in nb.prange(xyz.shape[0]):
+        if not (np.isfinite(xyz[i, 0]) and np.isfinite(xyz[i, 1]) and np.isfinite(xyz[i, 2])):
+            n += 1
+    return n
+
+
+@nb.njit(inline="always", cache=True)
+def _project_chunk(xyz, lo, hi, keys, grid, gx0, gy0, inv_cell, vertices, cum, closed,
+                   length, table, spacing, width, ground, cols, p, radius, arc_rows,
+                   top_rows, step, height):
+    """Z-buffer points [lo, hi) into ``keys`` (column-major: a column's rows are adjacent in
+    memory, as a scan's neighbouring points mostly fall in one column): depth bits in the
+    high word, point index in the low word, so one unsigned minimum keeps the nearest point
+    (the lower index on a tie)."""
     w2 = 2 * width
+    band = min(radius, 0.1)
     for i in range(lo, hi):
         s, u = _curve_position(np.float64(xyz[i, 0]), np.float64(xyz[i, 1]), grid, gx0, gy0,
-                               inv_cell, vertices, cum, closed, length)
+                               inv_cell, vertices, cum, closed, length, table)
         if s < 0.0:
             continue
         c = int(s / spacing)
@@ -138,24 +264,23 @@ def _project_chunk(xyz, lo, hi, depth, index, grid, gx0, gy0, inv_cell, vertices
             else:
                 col = w2 - 1 - c
                 us = -u
-            row, d = _row_depth(us, v, j0[col], start_u[col], p, radius, arc_rows, top_rows,
+            row, d = _row_depth(us, v, cols, col, p, radius, band, arc_rows, top_rows,
                                 step)
             if row < 0 or row >= height or d <= 0.0:
                 continue
-            d32 = np.float32(d)
-            if d32 < depth[row, col]:
-                depth[row, col] = d32
-                index[row, col] = i
+            key = (np.uint64(_f32_bits(np.float32(d))) << np.uint64(32)) | np.uint64(i)
+            if key < keys[col, row]:
+                keys[col, row] = key
 
 
 @nb.njit(parallel=True, cache=True)
-def project_points(xyz, grid, gx0, gy0, cell, vertices, cum, closed, spacing, width,
-                   ground, j0, start_u, p, radius, arc_rows, top_rows, step, height, nchunks):
+def project_points(xyz, grid, gx0, gy0, cell, vertices, cum, closed, table, spacing, width,
+                   ground, cols, p, radius, arc_rows, top_rows, step, height, nchunks):
     """Z-buffer every point into both paths' columns.
 
-    ``ground`` is per base column; ``j0`` and ``start_u`` are per image column (2 * width:
+    ``ground`` is per base column; ``cols`` (``column_table``) per image column (2 * width:
     path a then path b, path b's column c imaging base column width - 1 - c). The points are
-    split into ``nchunks`` ranges, each z-buffered into its own buffers in parallel, then
+    split into ``nchunks`` ranges, each z-buffered into its own buffer in parallel, then
     merged; ties go to the lower point index, so the result does not depend on threading.
 
     Returns the (height, 2 * width) depth buffer (inf where empty) and the index of the
@@ -165,81 +290,93 @@ def project_points(xyz, grid, gx0, gy0, cell, vertices, cum, closed, spacing, wi
     w2 = 2 * width
     length = cum[cum.shape[0] - 1]
     inv = 1.0 / cell
-    depths = np.full((nchunks, height, w2), np.inf, dtype=np.float32)
-    indices = np.full((nchunks, height, w2), -1, dtype=np.int64)
+    keys = np.empty((nchunks, w2, height), dtype=np.uint64)
     for t in nb.prange(nchunks):
+        keys[t] = EMPTY
         lo = n * t // nchunks
         hi = n * (t + 1) // nchunks
-        _project_chunk(xyz, lo, hi, depths[t], indices[t], grid, gx0, gy0, inv, vertices, cum,
-                       closed, length, spacing, width, ground, j0, start_u, p, radius,
-                       arc_rows, top_rows, step, height)
-    depth = depths[0].copy()
-    index = indices[0].copy()
-    for t in range(1, nchunks):
-        for r in nb.prange(height):
-            for c in range(w2):
-                d = depths[t, r, c]
-                if d < depth[r, c]:  # chunks are in index order: equal depth keeps the first
-                    depth[r, c] = d
-                    index[r, c] = indices[t, r, c]
+        _project_chunk(xyz, lo, hi, keys[t], grid, gx0, gy0, inv, vertices, cum, closed,
+                       length, table, spacing, width, ground, cols, p, radius, arc_rows,
+                       top_rows, step, height)
+    depth = np.empty((height, w2), dtype=np.float32)
+    index = np.empty((height, w2), dtype=np.int64)
+    block = 64  # merge and transpose in square blocks
+    nbc = (w2 + block - 1) // block
+    for b in nb.prange(nbc):
+        for r0 in range(0, height, block):
+            for c in range(b * block, min(w2, (b + 1) * block)):
+                for r in range(r0, min(height, r0 + block)):
+                    key = keys[0, c, r]
+                    for t in range(1, nchunks):
+                        if keys[t, c, r] < key:
+                            key = keys[t, c, r]
+                    if key == EMPTY:
+                        depth[r, c] = np.inf
+                        index[r, c] = -1
+                    else:
+                        depth[r, c] = _bits_f32(np.uint32(key >> np.uint64(32)))
+                        index[r, c] = np.int64(key & np.uint64(0xFFFF_FFFF))
     return depth, index
 
 
-@nb.njit(cache=True)
-def fill_holes(depth, index, c0, c1, min_neighbours):
-    """Fill empty pixels of columns [c0, c1) that have >= ``min_neighbours`` observed pixels
-    among their 8 neighbours (within those columns) with the nearest neighbour's depth and
-    point. Decisions use the unfilled image only. Returns the number of pixels filled."""
+@nb.njit(inline="always", cache=True)
+def _fill_row(depth, index, out_depth, out_index, filled, r, c0, c1, min_neighbours):
+    """Row r of fill_holes, columns [c0, c1) (one path)."""
     h = depth.shape[0]
-    todo_r = np.empty(h * (c1 - c0) // 4 + 16, dtype=np.int64)
-    todo_c = np.empty_like(todo_r)
-    todo_d = np.empty(todo_r.shape[0], dtype=np.float32)
-    todo_i = np.empty_like(todo_r)
-    n = 0
-    for r in range(h):
-        for c in range(c0, c1):
-            if index[r, c] >= 0:
+    for c in range(c0, c1):
+        if index[r, c] >= 0:
+            continue
+        count = 0
+        best = np.float32(np.inf)
+        pick = -1
+        for dr in range(-1, 2):
+            rr = r + dr
+            if rr < 0 or rr >= h:
                 continue
-            count = 0
-            best = np.float32(np.inf)
-            pick = -1
-            for dr in range(-1, 2):
-                rr = r + dr
-                if rr < 0 or rr >= h:
+            for dc in range(-1, 2):
+                cc = c + dc
+                if (dr == 0 and dc == 0) or cc < c0 or cc >= c1:
                     continue
-                for dc in range(-1, 2):
-                    cc = c + dc
-                    if (dr == 0 and dc == 0) or cc < c0 or cc >= c1:
-                        continue
-                    if index[rr, cc] >= 0:
-                        count += 1
-                        if depth[rr, cc] < best:
-                            best = depth[rr, cc]
-                            pick = index[rr, cc]
-            if count >= min_neighbours:
-                if n == todo_r.shape[0]:
-                    grow = 2 * n
-                    todo_r = np.concatenate((todo_r, np.empty(grow - n, np.int64)))
-                    todo_c = np.concatenate((todo_c, np.empty(grow - n, np.int64)))
-                    todo_d = np.concatenate((todo_d, np.empty(grow - n, np.float32)))
-                    todo_i = np.concatenate((todo_i, np.empty(grow - n, np.int64)))
-                todo_r[n] = r
-                todo_c[n] = c
-                todo_d[n] = best
-                todo_i[n] = pick
-                n += 1
-    for k in range(n):
-        depth[todo_r[k], todo_c[k]] = todo_d[k]
-        index[todo_r[k], todo_c[k]] = todo_i[k]
-    return n
+                if index[rr, cc] >= 0:
+                    count += 1
+                    if depth[rr, cc] < best:
+                        best = depth[rr, cc]
+                        pick = index[rr, cc]
+        if count >= min_neighbours:
+            out_depth[r, c] = best
+            out_index[r, c] = pick
+            filled[r] += 1
+
+
+@nb.njit(parallel=True, cache=True)
+def fill_holes(depth, index, bounds, min_neighbours):
+    """Fill empty pixels that have >= ``min_neighbours`` observed pixels among their 8
+    neighbours with the nearest neighbour's depth and point. ``bounds`` splits the columns
+    into paths ([bounds[k], bounds[k + 1]) each); neighbours are looked for within a path.
+    Decisions use the unfilled image only (rows are read from the inputs and written to
+    copies, in parallel). Returns the filled depth and index and the number filled."""
+    h = depth.shape[0]
+    out_depth = depth.copy()
+    out_index = index.copy()
+    filled = np.zeros(h, dtype=np.int64)
+    for r in nb.prange(h):
+        for path in range(bounds.shape[0] - 1):
+            c0 = bounds[path]
+            c1 = bounds[path + 1]
+            _fill_row(depth, index, out_depth, out_index, filled, r, c0, c1, min_neighbours)
+    return out_depth, out_index, filled.sum()
 
 
 @nb.njit(parallel=True, cache=True)
 def gather_pixels(index, colors, has_colors, shadow, has_shadow, rgb_out, shadow_out):
-    """Colour (and shadow flag) of each pixel's point; grey where the cloud has no colour."""
+    """Colour (and shadow flag) of each pixel's point; grey where the cloud has no colour.
+
+    Column by column: a column's points lie close together in a scan's order, so the
+    colour reads stay in cache.
+    """
     h, w = index.shape
-    for r in nb.prange(h):
-        for c in range(w):
+    for c in nb.prange(w):
+        for r in range(h):
             i = index[r, c]
             if i < 0:
                 continue

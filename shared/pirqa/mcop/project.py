@@ -40,17 +40,23 @@ class Lookup:
     vertices: np.ndarray
     cum: np.ndarray
     closed: bool
+    table: np.ndarray  # per segment, for the kernels (``_kernels.segment_table``)
 
 
 def build_lookup(curve: BaseCurve, *, reach: float = _REACH, max_cells: int = 60_000_000
                  ) -> Lookup:
     """Rasterise the base curve's neighbourhood: each cell within ``reach`` gets the index of
-    the nearest segment (a Euclidean distance transform from the rasterised curve)."""
+    the nearest segment (a Euclidean distance transform from the rasterised curve).
+
+    Cells are two segments wide: the kernels start from the cell's segment and find the
+    point's own (along a straight run directly, round a corner by walking), so a finer
+    raster would only cost time.
+    """
     vertices = curve.vertices
     cum = np.arange(len(vertices), dtype=np.float64) * curve.spacing
     lo = vertices.min(axis=0) - reach
     hi = vertices.max(axis=0) + reach
-    cell = curve.spacing
+    cell = 2 * curve.spacing
     while math.prod(np.ceil((hi - lo) / cell)) > max_cells:
         cell *= 1.5
     nx, ny = (int(v) for v in np.ceil((hi - lo) / cell))
@@ -69,14 +75,15 @@ def build_lookup(curve: BaseCurve, *, reach: float = _REACH, max_cells: int = 60
     del near_y, near_x
     grid[dist * cell > reach] = -1
     return Lookup(grid=grid, x0=float(lo[0]), y0=float(lo[1]), cell=float(cell),
-                  vertices=vertices, cum=cum, closed=curve.closed)
+                  vertices=vertices, cum=cum, closed=curve.closed,
+                  table=_kernels.segment_table(vertices, curve.closed))
 
 
 def curve_coordinates(xyz: np.ndarray, lookup: Lookup) -> tuple[np.ndarray, np.ndarray]:
     """Arc length ``s`` (-1 out of reach) and signed offset ``u`` of each point, (N,) each."""
     return _kernels.curve_coords(np.ascontiguousarray(xyz, dtype=np.float32), lookup.grid,
                                  lookup.x0, lookup.y0, lookup.cell, lookup.vertices, lookup.cum,
-                                 lookup.closed)
+                                 lookup.closed, lookup.table)
 
 
 # --------------------------------------------------------------------------- estimation
@@ -296,9 +303,13 @@ def plan_camera(cloud: PointCloud, footprint: Footprint, *, pixel_size: float = 
 def _check_cloud(cloud: PointCloud) -> None:
     if len(cloud) == 0:
         raise PirqaInputError("the cloud has no points", source="cloud")
-    bad = ~np.isfinite(cloud.xyz).all(axis=1)
-    if bad.any():
-        raise PirqaInputError(f"{int(bad.sum())} points have NaN or infinite coordinates; "
+    if len(cloud) >= _kernels.MAX_POINTS:
+        raise PirqaInputError(f"{len(cloud)} points are more than one projection takes "
+                              f"({_kernels.MAX_POINTS - 1}); crop the structure or thin the "
+                              "cloud first", source="cloud")
+    bad = _kernels.count_nonfinite(np.ascontiguousarray(cloud.xyz))
+    if bad:
+        raise PirqaInputError(f"{bad} points have NaN or infinite coordinates; "
                               "remove them before projecting", source="cloud")
 
 
@@ -347,25 +358,29 @@ def project_kernel(xyz: np.ndarray, cam: Camera) -> tuple[np.ndarray, np.ndarray
     lk, sh = cam.lookup, cam.shape
     return _kernels.project_points(
         np.ascontiguousarray(xyz, dtype=np.float32), lk.grid, lk.x0, lk.y0, lk.cell,
-        lk.vertices, lk.cum, lk.closed, cam.curve.spacing, cam.curve.width,
-        np.ascontiguousarray(cam.ground, dtype=np.float64), cam.turn_rows,
-        np.ascontiguousarray(cam.start_u, dtype=np.float64), cam.pixel_size, sh.radius,
+        lk.vertices, lk.cum, lk.closed, lk.table, cam.curve.spacing, cam.curve.width,
+        np.ascontiguousarray(cam.ground, dtype=np.float64),
+        _kernels.column_table(cam.turn_rows, cam.start_u, cam.pixel_size, sh.radius,
+                              sh.top_rows), cam.pixel_size, sh.radius,
         sh.arc_rows, sh.top_rows, sh.step, cam.height_px, max(1, numba.get_num_threads()))
 
 
-def fill_sampling_holes(depth: np.ndarray, index: np.ndarray, *, columns: slice | None = None,
-                        min_neighbours: int = 5) -> int:
-    """Fill, in place, empty pixels that are sampling gaps rather than missing surface.
+def fill_sampling_holes(depth: np.ndarray, index: np.ndarray, *,
+                        path_bounds: Sequence[int] | None = None,
+                        min_neighbours: int = 5) -> tuple[np.ndarray, np.ndarray, int]:
+    """Fill empty pixels that are sampling gaps rather than missing surface.
 
     A scan about as dense as the pixel grid leaves a fifth or more of the pixels of an
     intact face empty, because points and pixels do not line up. An empty pixel with at
-    least ``min_neighbours`` observed pixels among its 8 neighbours (within ``columns``: one
-    camera path) takes the nearest of them (its depth and its point). Larger holes
-    (erosion, gaps in the scan) stay empty. Returns the number of pixels filled.
+    least ``min_neighbours`` observed pixels among its 8 neighbours (within its camera
+    path: ``path_bounds`` are the paths' first columns and the image width) takes the
+    nearest of them (its depth and its point). Larger holes (erosion, gaps in the scan)
+    stay empty. Returns the filled depth and index and the number of pixels filled.
     """
-    columns = columns or slice(0, depth.shape[1])
-    return int(_kernels.fill_holes(depth, index, columns.start, columns.stop,
-                                   min_neighbours))
+    bounds = np.asarray(path_bounds if path_bounds is not None else (0, depth.shape[1]),
+                        dtype=np.int64)
+    out_depth, out_index, n = _kernels.fill_holes(depth, index, bounds, min_neighbours)
+    return out_depth, out_index, int(n)
 
 
 def assemble(cloud: PointCloud, footprint: Footprint, cam: Camera, depth: np.ndarray,
@@ -375,8 +390,7 @@ def assemble(cloud: PointCloud, footprint: Footprint, cam: Camera, depth: np.nda
     filled = 0
     if fill_holes:  # path by path: the paths' neighbouring columns are far apart in space
         w = cam.curve.width
-        for cols in (slice(0, w), slice(w, 2 * w)):
-            filled += fill_sampling_holes(depth, index, columns=cols)
+        depth, index, filled = fill_sampling_holes(depth, index, path_bounds=(0, w, 2 * w))
     mask = index >= 0
     channels = np.zeros((5, height, width2), dtype=np.float32)
     has_shadow = "shadow" in cloud.extra
