@@ -135,7 +135,9 @@ services:
       <<: *app-build
       target: api
     image: pirqa/api:0.1.0
-    command: ["pirqa", "serve", "--host", "0.0.0.0", "--port", "8000", "--workers", "no"]
+    # one API process per core the container gets
+    command: ["pirqa", "serve", "--host", "0.0.0.0", "--port", "8000", "--workers", "no",
+              "--api-workers", "2"]
     ports:
       - "8000:8000"
     depends_on: *after-migrations

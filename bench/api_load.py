@@ -1,9 +1,16 @@
 """API load benchmark: 50 concurrent clients submitting and polling jobs on loopback.
 
-A live API (``pirqa serve`` in a subprocess, uvicorn) runs on a fresh PostgreSQL database with
-the machine's Redis as broker (the embedded filesystem broker if Redis does not answer) and no
-workers, so that the numbers are the API's own: each client submits a ``project`` job (with an
-Idempotency-Key) and polls its status a few times, over and over, for a bounded time.
+A live API (``pirqa serve`` in a subprocess, uvicorn, ``--api-workers`` processes) runs on a
+fresh PostgreSQL database with the machine's Redis as broker (the embedded filesystem broker if
+Redis does not answer) and no job workers, so that the numbers are the API's own: each client
+submits a ``project`` job (with an Idempotency-Key) and polls its status a few times, over and
+over, for a bounded time.
+
+Two runs: *paced*, where each client waits ``--poll-interval`` seconds between its requests
+(``pirqa.client.wait_job`` polls once a second; the default here, 0.5 s, is twice as eager),
+which is the load the target is about; and *saturated*, where the clients send their next
+request the moment the last one answers, which measures the API's capacity (latency there is
+queueing: 50 clients over N requests a second wait about 50 / N seconds each).
 
     python bench/api_load.py --out out/api_load.json [--clients 50] [--duration 20]
 
@@ -126,15 +133,27 @@ def _seed(base_url: str, key: str, root: Path) -> tuple[str, str]:
 # ------------------------------------------------------------------------------------- load
 
 
+def _server_time(response: httpx.Response) -> float:
+    """The API's own time for a request (its Server-Timing header), seconds; NaN if absent."""
+    head = response.headers.get("server-timing", "")
+    for part in head.split(";"):
+        if part.strip().startswith("dur="):
+            return float(part.strip()[4:]) / 1000
+    return float("nan")
+
+
 async def _client(http: httpx.AsyncClient, deadline: float, structure_id: str, upload_id: str,
-                  out: dict[str, list]) -> None:
+                  out: dict[str, list], pause: float, rng) -> None:
     body = {"kind": "project", "structure_id": structure_id, "upload_id": upload_id}
+    if pause:  # clients start out of step, as independent users do
+        await asyncio.sleep(rng.uniform(0, pause))
     while time.perf_counter() < deadline:
         t0 = time.perf_counter()
         try:
             r = await http.post("/v1/jobs", json=body,
                                 headers={"Idempotency-Key": uuid.uuid4().hex})
             out["submit"].append(time.perf_counter() - t0)
+            out["submit_server"].append(_server_time(r))
             if r.status_code != 202:
                 out["errors"].append(f"submit {r.status_code}: {r.text[:120]}")
                 continue
@@ -143,36 +162,49 @@ async def _client(http: httpx.AsyncClient, deadline: float, structure_id: str, u
             out["errors"].append(f"submit {type(exc).__name__}")
             continue
         for _ in range(POLLS_PER_SUBMIT):
+            if pause:
+                await asyncio.sleep(pause)
             if time.perf_counter() >= deadline:
                 break
             t0 = time.perf_counter()
             try:
                 r = await http.get(f"/v1/jobs/{job_id}")
                 out["status"].append(time.perf_counter() - t0)
+                out["status_server"].append(_server_time(r))
                 if r.status_code != 200:
                     out["errors"].append(f"status {r.status_code}")
             except httpx.HTTPError as exc:
                 out["errors"].append(f"status {type(exc).__name__}")
+        if pause:
+            await asyncio.sleep(pause)
 
 
 async def _load(base_url: str, key: str, structure_id: str, upload_id: str, *, clients: int,
-                duration_s: float, warmup_s: float) -> dict[str, list]:
+                duration_s: float, warmup_s: float, pause: float) -> dict[str, list]:
+    import random
+
+    rng = random.Random(7)
     limits = httpx.Limits(max_connections=clients, max_keepalive_connections=clients)
     async with httpx.AsyncClient(base_url=base_url, limits=limits, timeout=30,
                                  headers={"Authorization": f"Bearer {key}"}) as http:
-        warm: dict[str, list] = {"submit": [], "status": [], "errors": []}
+        warm: dict[str, list] = {"submit": [], "status": [], "errors": [], "submit_server": [],
+                                 "status_server": []}
         await asyncio.gather(*(_client(http, time.perf_counter() + warmup_s, structure_id,
-                                       upload_id, warm) for _ in range(clients)))
-        out: dict[str, list] = {"submit": [], "status": [], "errors": []}
+                                       upload_id, warm, pause, rng) for _ in range(clients)))
+        out: dict[str, list] = {"submit": [], "status": [], "errors": [], "submit_server": [],
+                                "status_server": []}
         t0 = time.perf_counter()
-        await asyncio.gather(*(_client(http, t0 + duration_s, structure_id, upload_id, out)
-                               for _ in range(clients)))
+        await asyncio.gather(*(_client(http, t0 + duration_s, structure_id, upload_id, out,
+                                       pause, rng) for _ in range(clients)))
         out["elapsed"] = [time.perf_counter() - t0]
         return out
 
 
-def run(*, clients: int = 50, duration_s: float = 20.0, warmup_s: float = 2.0) -> dict[str, Any]:
-    """Start the API, run the load, stop everything; return the measurements."""
+def run(*, clients: int = 50, duration_s: float = 20.0, warmup_s: float = 2.0,
+        poll_interval: float = 0.5, api_workers: int = 2) -> dict[str, Any]:
+    """Start the API, run the load, stop everything; return the measurements.
+
+    ``poll_interval`` 0 runs the clients flat out (saturation)."""
     from pirqa.commands.admin import create_key, create_team
     from pirqa.db import init_db
 
@@ -192,7 +224,8 @@ def run(*, clients: int = 50, duration_s: float = 20.0, warmup_s: float = 2.0) -
         env.pop("PROMETHEUS_MULTIPROC_DIR", None)
         log = open(root / "api.log", "wb")  # noqa: SIM115 - the child writes it
         proc = subprocess.Popen([sys.executable, "-m", "pirqa.cli", "serve", "--host",
-                                 "127.0.0.1", "--port", str(port), "--workers", "no"],
+                                 "127.0.0.1", "--port", str(port), "--workers", "no",
+                                 "--api-workers", str(api_workers)],
                                 env=env, stdout=log, stderr=subprocess.STDOUT,
                                 start_new_session=True)
         base = f"http://127.0.0.1:{port}"
@@ -207,7 +240,8 @@ def run(*, clients: int = 50, duration_s: float = 20.0, warmup_s: float = 2.0) -
             time.sleep(0.2)
         structure_id, upload_id = _seed(base, key, root)
         raw = asyncio.run(_load(base, key, structure_id, upload_id, clients=clients,
-                                duration_s=duration_s, warmup_s=warmup_s))
+                                duration_s=duration_s, warmup_s=warmup_s,
+                                pause=poll_interval))
     finally:
         if proc is not None:
             proc.terminate()
@@ -222,7 +256,8 @@ def run(*, clients: int = 50, duration_s: float = 20.0, warmup_s: float = 2.0) -
                 redis_client.flushdb()
     elapsed = raw["elapsed"][0]
     result: dict[str, Any] = {
-        "clients": clients, "duration_s": round(elapsed, 2),
+        "clients": clients, "duration_s": round(elapsed, 2), "poll_interval_s": poll_interval,
+        "api_workers": api_workers,
         "broker": "redis" if broker_url else "embedded filesystem",
         "database": "postgresql", "errors": len(raw["errors"]),
         "error_samples": sorted(set(raw["errors"]))[:5],
@@ -233,45 +268,67 @@ def run(*, clients: int = 50, duration_s: float = 20.0, warmup_s: float = 2.0) -
                       "p50_ms": round(_percentile(lat, 0.50) * 1000, 2),
                       "p99_ms": round(_percentile(lat, 0.99) * 1000, 2),
                       "max_ms": round(max(lat) * 1000, 2) if lat else None}
+        server = [t for t in raw[op + "_server"] if t == t]
+        result[op]["server_p50_ms"] = round(_percentile(server, 0.50) * 1000, 2)
+        result[op]["server_p99_ms"] = round(_percentile(server, 0.99) * 1000, 2)
     result["meets_target"] = (result["errors"] == 0 and all(
         result[op]["p99_ms"] < TARGET_P99_S * 1000 for op in ("submit", "status")))
     return result
 
 
-def markdown(result: dict[str, Any]) -> str:
-    """The result as a BENCHMARKS.md section."""
-    lines = [
-        f"### API load ({result['clients']} concurrent clients, {result['duration_s']} s, "
-        f"PostgreSQL, {result['broker']} broker, loopback)", "",
-        "| operation | requests | per second | p50 (ms) | p99 (ms) | max (ms) |",
-        "|---|---:|---:|---:|---:|---:|"]
-    for op, label in (("submit", "submit `POST /v1/jobs`"), ("status", "status "
-                                                                      "`GET /v1/jobs/{id}`")):
+def _table(result: dict[str, Any]) -> list[str]:
+    lines = ["| operation | requests | per second | p50 (ms) | p99 (ms) | max (ms) |",
+             "|---|---:|---:|---:|---:|---:|"]
+    for op, label in (("submit", "submit `POST /v1/jobs`"),
+                      ("status", "status `GET /v1/jobs/{id}`")):
         r = result[op]
         lines.append(f"| {label} | {r['requests']} | {r['per_s']} | {r['p50_ms']} | "
                      f"{r['p99_ms']} | {r['max_ms']} |")
-    lines += ["", f"Errors: {result['errors']}. Target (p99 < 100 ms, no errors): "
-                  f"{'met' if result['meets_target'] else 'NOT met'}."]
+    return lines
+
+
+def markdown(results: dict[str, Any]) -> str:
+    """Both runs as a BENCHMARKS.md section."""
+    paced, flat = results["paced"], results["saturated"]
+    lines = [f"### API load ({paced['clients']} concurrent clients, PostgreSQL, "
+             f"{paced['broker']} broker, {paced['api_workers']} API processes, loopback)", "",
+             f"**Paced** ({paced['duration_s']} s; each client waits "
+             f"{paced['poll_interval_s']} s between requests):", ""]
+    lines += _table(paced)
+    lines += ["", f"Errors: {paced['errors']}. Target (p99 < 100 ms for submit and status, no "
+                  f"errors): {'met' if paced['meets_target'] else 'NOT met'}.", "",
+              f"**Saturated** ({flat['duration_s']} s; each client sends its next request as "
+              "soon as the last one answers: capacity, and the queueing it costs):", ""]
+    lines += _table(flat)
+    lines += ["", f"Errors: {flat['errors']}. Capacity: "
+                  f"{flat['submit']['per_s'] + flat['status']['per_s']:.0f} requests/s."]
     return "\n".join(lines) + "\n"
 
 
 def main(out_path: str | os.PathLike | None = None, **kwargs: Any) -> dict[str, Any]:
-    """Run the benchmark; write the JSON result to ``out_path`` if given; return it."""
-    result = run(**kwargs)
-    result["markdown"] = markdown(result)
+    """Run the paced and the saturated load; write the JSON to ``out_path``; return it."""
+    pause = kwargs.pop("poll_interval", 0.5)
+    results: dict[str, Any] = {"paced": run(poll_interval=pause, **kwargs),
+                               "saturated": run(poll_interval=0.0, **kwargs)}
+    results["meets_target"] = results["paced"]["meets_target"]
+    results["errors"] = results["paced"]["errors"] + results["saturated"]["errors"]
+    results["markdown"] = markdown(results)
     if out_path is not None:
-        out = Path(out_path)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(result, indent=2) + "\n")
-    return result
+        Path(out_path).parent.mkdir(parents=True, exist_ok=True)
+        Path(out_path).write_text(json.dumps(results, indent=2) + "\n")
+    return results
 
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default=None, help="write the JSON result here")
     parser.add_argument("--clients", type=int, default=50)
-    parser.add_argument("--duration", type=float, default=20.0, help="seconds of load")
+    parser.add_argument("--duration", type=float, default=20.0, help="seconds of each load")
+    parser.add_argument("--poll-interval", type=float, default=0.5,
+                        help="seconds each client waits between requests in the paced run")
+    parser.add_argument("--api-workers", type=int, default=2, help="API processes")
     args = parser.parse_args()
-    res = main(args.out, clients=args.clients, duration_s=args.duration)
+    res = main(args.out, clients=args.clients, duration_s=args.duration,
+               poll_interval=args.poll_interval, api_workers=args.api_workers)
     print(res["markdown"])
     sys.exit(0 if res["errors"] == 0 else 1)

@@ -2,34 +2,41 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import AsyncIterator
 from dataclasses import dataclass
 from typing import Annotated
 
 from fastapi import Depends, Request
+from fastapi.concurrency import run_in_threadpool
 from sqlalchemy.orm import Session
 
 from pirqa.config import Settings
 from pirqa.storage import ObjectStore
 from services.api.errors import ApiError, Forbidden, Unauthorized
 
+# Dependencies that do no I/O are ``async def``: FastAPI runs a plain ``def`` dependency in
+# a worker thread, and every such hop costs a thread hand-over and a turn at the GIL, which
+# under load adds up to more than the work. Only what talks to the database runs in threads.
 
-def get_session(request: Request) -> Iterator[Session]:
+
+async def get_session(request: Request) -> AsyncIterator[Session]:
+    """A session for the request (made here without I/O; its connection is taken on first
+    use, in the route's thread), closed in a worker thread afterwards."""
     session = request.app.state.sessionmaker()
     try:
         yield session
     except BaseException:
-        session.rollback()
+        await run_in_threadpool(session.rollback)
         raise
     finally:
-        session.close()
+        await run_in_threadpool(session.close)
 
 
-def get_settings_dep(request: Request) -> Settings:
+async def get_settings_dep(request: Request) -> Settings:
     return request.app.state.settings
 
 
-def get_store(request: Request) -> ObjectStore:
+async def get_store(request: Request) -> ObjectStore:
     return request.app.state.store
 
 
@@ -112,12 +119,12 @@ def require_operator(key: Principal) -> None:
         raise Forbidden(f"this needs an operator key; this key has the role {key.role!r}")
 
 
-def writer_key(key: CurrentKey) -> Principal:
+async def writer_key(key: CurrentKey) -> Principal:
     require_writer(key)
     return key
 
 
-def operator_key(key: CurrentKey) -> Principal:
+async def operator_key(key: CurrentKey) -> Principal:
     require_operator(key)
     return key
 

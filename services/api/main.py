@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import logging
 import re
+from collections.abc import AsyncIterator
 from typing import Any
 
 from fastapi import FastAPI, HTTPException
@@ -66,16 +69,26 @@ class JsonBodyLimit:
         await self.app(scope, limited, send)
 
 
+@contextlib.asynccontextmanager
+async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
+    # everything built at start-up (modules, the app, its routes) lives as long as the
+    # process: move it out of the collector's sight, so that full collections under load
+    # walk only what requests made (shorter pauses in the latency tail)
+    gc.collect()
+    gc.freeze()
+    yield
+
+
 def create_app(settings: Settings | None = None, *, store: ObjectStore | None = None,
                engine: Engine | None = None) -> FastAPI:
     """Build the API for ``settings`` (default: the process's); ``store``/``engine`` override
     the ones the settings describe (tests pass their own)."""
     settings = settings or get_settings()
-    app = FastAPI(title="Pirqa", version=pirqa.__version__,
+    app = FastAPI(title="Pirqa", version=pirqa.__version__, lifespan=_lifespan,
                   description="Restore eroded archaeological structures in point clouds. "
                               "Authenticate with 'Authorization: Bearer <API key>'.")
     app.state.settings = settings
-    app.state.engine = engine or make_engine(settings.database_url)
+    app.state.engine = engine or make_engine(settings.database_url, **_pool(settings))
     app.state.sessionmaker = make_sessionmaker(app.state.engine)
     app.state.store = store or store_from_settings(settings)
     app.state.auth_limiter = ratelimit.from_settings(settings)
@@ -88,6 +101,14 @@ def create_app(settings: Settings | None = None, *, store: ObjectStore | None = 
     _connect_queue(settings)
     _instrument(app, settings)
     return app
+
+
+def _pool(settings: Settings) -> dict[str, Any]:
+    """Connection pool sizes for PostgreSQL (SQLite keeps SQLAlchemy's own)."""
+    if settings.database_url.startswith("sqlite"):
+        return {}
+    return {"pool_size": settings.db_pool_size,
+            "max_overflow": max(0, settings.db_max_overflow)}
 
 
 def _connect_queue(settings: Settings) -> None:

@@ -3,8 +3,9 @@
 Storage counts the declared size of every upload that is not aborted (an upload in progress
 reserves its size when it is created) plus the artifacts the team's jobs produced. The check
 and the new upload row happen under a lock on the team's row, so that concurrent creates
-cannot both slip under the limit. The running-jobs quota is enforced where jobs start
-(:func:`pirqa.jobs.start_attempt`): a job over it stays queued until a slot frees.
+cannot both slip under the limit; a team without that quota takes no lock. The running-jobs
+quota is enforced where jobs start (:func:`pirqa.jobs.start_attempt`): a job over it stays
+queued until a slot frees.
 """
 
 from __future__ import annotations
@@ -44,9 +45,17 @@ def lock_team(session: Session, *, team_id: str) -> Team | None:
     return session.scalars(select(Team).where(Team.id == team_id).with_for_update()).first()
 
 
+def _quota(session: Session, *, team_id: str, column) -> int | None:
+    """The team's quota in ``column`` (None: no limit), read without a lock: a team with no
+    limit has nothing to serialise, so its submissions and uploads never wait on each other."""
+    return session.scalar(select(column).where(Team.id == team_id))
+
+
 def check_storage(session: Session, *, team_id: str, adding: int) -> None:
     """Raise 413 if ``adding`` more bytes would take the team over its storage quota."""
-    team = lock_team(session, team_id=team_id)
+    if _quota(session, team_id=team_id, column=Team.quota_storage_bytes) is None:
+        return
+    team = lock_team(session, team_id=team_id)  # the quota is read again under the lock
     if team is None or team.quota_storage_bytes is None:
         return
     used = usage(session, team_id=team_id).storage_bytes
@@ -60,7 +69,9 @@ def check_storage(session: Session, *, team_id: str, adding: int) -> None:
 
 def check_jobs(session: Session, *, team_id: str, retry_after_s: int) -> None:
     """Raise 429 (with Retry-After) if the team has as many queued jobs as its quota allows."""
-    team = lock_team(session, team_id=team_id)
+    if _quota(session, team_id=team_id, column=Team.quota_queued_jobs) is None:
+        return
+    team = lock_team(session, team_id=team_id)  # the quota is read again under the lock
     if team is None or team.quota_queued_jobs is None:
         return
     queued = usage(session, team_id=team_id).queued_jobs

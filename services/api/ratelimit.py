@@ -90,13 +90,24 @@ class AuthRateLimiter:
             import redis
 
             try:
+                key = f"pirqa:authfail:{client}"
+                if not take:  # a look only: one read, no script, no write
+                    return self._peek(*self._redis.hmget(key, "tokens", "ts"))
                 allowed, wait = self._script(
-                    keys=[f"pirqa:authfail:{client}"],
-                    args=[time.time(), self.burst, self.per_minute / 60.0, take])
+                    keys=[key], args=[time.time(), self.burst, self.per_minute / 60.0, take])
                 return bool(int(allowed)), float(wait)
             except redis.RedisError as exc:
                 log.warning("rate limiter: Redis unreachable (%s); counting in-process", exc)
         return self._local.step(client, take=take)
+
+    def _peek(self, tokens: Any, ts: Any) -> tuple[bool, float]:
+        """The Lua script's answer for take = 0, from the bucket's stored fields."""
+        if tokens is None or ts is None:
+            return True, 0.0  # no failures on record
+        rate = self.per_minute / 60.0
+        tokens = min(float(self.burst),
+                     float(tokens) + max(0.0, time.time() - float(ts)) * rate)
+        return tokens >= 1, ((1 - tokens) / rate if tokens < 1 else 0.0)
 
     def blocked(self, client: str) -> int | None:
         """Seconds to wait when ``client`` has used up its failures, else None."""

@@ -76,6 +76,11 @@ class Settings:
     # API
     host: str = "127.0.0.1"
     port: int = 8000
+    api_workers: int = 1  # API processes (uvicorn workers) behind the one port
+    # database connections per API process: as many as its request threads (40), so that a
+    # burst of requests never waits for a connection (PostgreSQL's default limit is 100)
+    db_pool_size: int = 20
+    db_max_overflow: int = 20
     log_level: str = "info"
 
     def __post_init__(self) -> None:
@@ -85,7 +90,7 @@ class Settings:
         for name in ("max_upload_bytes", "part_size", "presign_ttl_s", "job_max_attempts",
                      "visibility_timeout_s", "task_soft_time_limit_s", "task_time_limit_s",
                      "upload_retention_s", "retention_interval_s", "auth_fail_burst",
-                     "auth_fail_per_minute", "quota_retry_after_s"):
+                     "auth_fail_per_minute", "quota_retry_after_s", "api_workers", "db_pool_size"):
             if getattr(self, name) <= 0:
                 raise PirqaInputError(f"must be positive, got {getattr(self, name)}",
                                       source=ENV_PREFIX + name.upper())

@@ -19,13 +19,15 @@ exists so that tests and the reconciler can pass their own.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from datetime import datetime, timedelta
 from typing import Any
 
 from sqlalchemy import and_, func, or_, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
+from sqlalchemy.orm.attributes import set_committed_value
+from sqlalchemy.orm.util import identity_key
 
 from pirqa.db.models import JOB_FINISHED, JOB_KINDS, Artifact, Job, Team, utcnow
 from pirqa.errors import PirqaInputError
@@ -50,12 +52,22 @@ def create_job(
     idempotency_key: str | None = None,
     max_attempts: int = 3,
     model_version_id: str | None = None,
+    check_existing: bool = True,
+    before_commit: Callable[[Job], None] | None = None,
+    task_id: str | None = None,
 ) -> Job:
-    """Create a queued job, or return the team's existing job with the same idempotency key."""
+    """Create a queued job, or return the team's existing job with the same idempotency key.
+
+    ``check_existing=False`` skips the look-up for a caller that has just made it (a
+    concurrent twin is still caught by the unique key). ``before_commit(job)`` runs after the
+    row is flushed and before the commit, so that whatever it adds (an audit event) commits
+    with the job or not at all. With ``task_id`` the job is written as already sent
+    (``enqueued_at`` now): the caller sends that message after the commit.
+    """
     if kind not in JOB_KINDS:
         raise PirqaInputError(f"unknown job kind {kind!r}; use one of {', '.join(JOB_KINDS)}",
                               source="kind")
-    if idempotency_key is not None:
+    if idempotency_key is not None and check_existing:
         existing = find_by_idempotency_key(session, team_id=team_id,
                                            idempotency_key=idempotency_key)
         if existing is not None:
@@ -64,8 +76,13 @@ def create_job(
               upload_id=upload_id, params=dict(params or {}), idempotency_key=idempotency_key,
               max_attempts=max_attempts, model_version_id=model_version_id, progress=0.0,
               attempts=0, created_at=utcnow())
+    if task_id is not None:
+        job.task_id, job.enqueued_at = task_id, job.created_at
     session.add(job)
     try:
+        if before_commit is not None:
+            session.flush()
+            before_commit(job)
         session.commit()
     except IntegrityError:
         # a concurrent request with the same key won the race: return its job
@@ -112,9 +129,16 @@ def _transition(session: Session, job_id: str, where: Any, values: dict[str, Any
 
 def mark_enqueued(session: Session, job_id: str, *, task_id: str | None,
                   now: datetime | None = None) -> bool:
-    """Record that a message for the queued job was sent to the broker."""
-    return _transition(session, job_id, Job.state == "queued",
-                       {"enqueued_at": now or utcnow(), "task_id": task_id})
+    """Record that a message for the queued job was sent to the broker.
+
+    A job object of ``session`` with that id gets the new values too (no re-read needed)."""
+    values = {"enqueued_at": now or utcnow(), "task_id": task_id}
+    done = _transition(session, job_id, Job.state == "queued", values)
+    job = session.identity_map.get(identity_key(Job, job_id)) if done else None
+    if job is not None:
+        for name, value in values.items():
+            set_committed_value(job, name, value)
+    return done
 
 
 def start_attempt(session: Session, job_id: str, *, task_id: str | None,

@@ -234,7 +234,8 @@ def _route_template(scope: dict[str, Any]) -> str:
 
 
 class PrometheusMiddleware:
-    """Pure ASGI middleware counting requests and timing them by route template."""
+    """Pure ASGI middleware counting requests and timing them by route template; every
+    answer carries ``Server-Timing: app;dur=<ms>``."""
 
     def __init__(self, app: Any) -> None:
         self.app = app
@@ -249,6 +250,11 @@ class PrometheusMiddleware:
         async def send_wrapper(message: dict[str, Any]) -> None:
             if message["type"] == "http.response.start":
                 status["code"] = message["status"]
+                # the time the API took up to its answer, for clients and load tests that
+                # want the server's share of what they see (W3C Server-Timing)
+                took = (time.perf_counter() - start) * 1000
+                message = {**message, "headers": [*message.get("headers", ()),
+                                                  (b"server-timing", b"app;dur=%.2f" % took)]}
             await send(message)
 
         try:

@@ -724,9 +724,16 @@ def enqueue_job(job_id: str, kind: str) -> str:
     no task. The caller records the id with :func:`pirqa.jobs.mark_enqueued`.
     """
     task_id = new_task_id()
-    _publish(job_id, kind, task_id=task_id)
-    metrics.JOBS_SUBMITTED.labels(kind).inc()
+    send_job(job_id, kind, task_id=task_id)
     return task_id
+
+
+def send_job(job_id: str, kind: str, *, task_id: str) -> bool:
+    """Send the message of a job already recorded as sent with ``task_id``; like
+    :func:`enqueue_job`, never fails on a broker fault (False, logged)."""
+    sent = _publish(job_id, kind, task_id=task_id)
+    metrics.JOBS_SUBMITTED.labels(kind).inc()
+    return sent
 
 
 # ---------------------------------------------------------------------------------------------

@@ -75,3 +75,60 @@ def test_serve_embedded_starts_and_stops_its_workers(tmp_path: Path) -> None:
     finally:
         if proc.poll() is None:
             stop_process(proc, timeout=10)
+
+
+def test_serve_runs_several_api_processes_on_postgres(tmp_path: Path, pg_url: str,
+                                                      make_team) -> None:
+    """``--api-workers 2``: two processes behind one port, one /metrics adding both up."""
+    data_dir = tmp_path / "var"
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PIRQA_")}
+    env.update({"PIRQA_DATA_DIR": str(data_dir), "PIRQA_DATABASE_URL": pg_url})
+    team = make_team(roles=("member",))
+    port = free_port()
+    proc = subprocess.Popen([sys.executable, "-m", "pirqa.cli", "serve", "--host", "127.0.0.1",
+                             "--port", str(port), "--workers", "no", "--api-workers", "2"],
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            start_new_session=True)
+    base = f"http://127.0.0.1:{port}"
+    try:
+        def healthy() -> bool:
+            if proc.poll() is not None:
+                raise AssertionError(proc.stdout.read().decode())
+            try:
+                return httpx.get(f"{base}/healthz", timeout=2).status_code == 200
+            except httpx.HTTPError:
+                return False
+
+        wait_for(healthy, timeout=90, interval=0.3, what="pirqa serve --api-workers 2")
+        children = [int(p) for p in Path(f"/proc/{proc.pid}/task/{proc.pid}/children")
+                    .read_text().split()
+                    if b"spawn_main" in Path(f"/proc/{p}/cmdline").read_bytes()]
+        assert len(children) == 2, children  # uvicorn's two worker processes
+        headers = {"Authorization": f"Bearer {team.keys['member']}"}
+        n = 30  # new connections each time: the kernel spreads them over both processes
+        for _ in range(n):
+            r = httpx.post(f"{base}/v1/sites", headers=headers,
+                           json={"name": "s", "crs": "EPSG:32718"})
+            assert r.status_code == 201, r.text
+            assert r.headers["server-timing"].startswith("app;dur=")
+        text = httpx.get(f"{base}/metrics").text
+        line = next(ln for ln in text.splitlines() if ln.startswith("pirqa_http_requests_total")
+                    and 'route="/v1/sites"' in ln and 'method="POST"' in ln)
+        assert float(line.rsplit(" ", 1)[1]) == n  # both processes' counts, added up
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=60) == 0
+        for pid in children:
+            assert not Path(f"/proc/{pid}").exists() or \
+                "zombie" in Path(f"/proc/{pid}/status").read_text()
+    finally:
+        if proc.poll() is None:
+            stop_process(proc, timeout=10)
+
+
+def test_serve_refuses_several_api_processes_on_sqlite(tmp_path: Path) -> None:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PIRQA_")}
+    env["PIRQA_DATA_DIR"] = str(tmp_path / "var")
+    done = subprocess.run([sys.executable, "-m", "pirqa.cli", "serve", "--api-workers", "2"],
+                          env=env, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2
+    assert "several API processes need PostgreSQL" in done.stderr

@@ -1,4 +1,5 @@
-"""Record and read audit events. Every write route records one after its change commits."""
+"""Record and read audit events. Every write route records one with its change or after it
+commits."""
 
 from __future__ import annotations
 
@@ -15,8 +16,11 @@ from services.api.deps import Principal
 def record(session: Session, *, key: Principal | None, action: str,
            target_type: str | None = None, target_id: str | None = None,
            team_id: str | None = None, actor: str | None = None,
-           details: dict[str, Any] | None = None) -> AuditEvent:
-    """Add (and commit) one event; ``team_id`` defaults to the caller's team."""
+           details: dict[str, Any] | None = None, commit: bool = True) -> AuditEvent:
+    """Add (and commit) one event; ``team_id`` defaults to the caller's team.
+
+    ``commit=False`` leaves it in the session's transaction, to commit with the change it
+    records."""
     event = AuditEvent(team_id=team_id or (key.team_id if key else None),
                        api_key_id=key.key_id if key else None,
                        actor=actor or (key.actor if key else None), action=action,
@@ -24,7 +28,8 @@ def record(session: Session, *, key: Principal | None, action: str,
                        client_addr=key.client_addr if key else None,
                        details=dict(details or {}), created_at=utcnow())
     session.add(event)
-    session.commit()
+    if commit:
+        session.commit()
     return event
 
 

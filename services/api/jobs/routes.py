@@ -33,14 +33,16 @@ def submit_job(body: JobCreate, key: WriterKey, session: SessionDep, settings: S
 
     429 with Retry-After when the team has as many queued jobs as its quota allows.
     """
+    def audited(job: Job) -> None:
+        audit.record(session, key=key, action="job.submit", target_type="job", target_id=job.id,
+                     details={"kind": job.kind, "structure_id": job.structure_id,
+                              "upload_id": job.upload_id}, commit=False)
+
     job, created = service.submit(session, team_id=key.team_id, body=body,
                                   idempotency_key=idempotency_key,
                                   max_attempts=settings.job_max_attempts,
-                                  retry_after_s=settings.quota_retry_after_s)
-    if created:
-        audit.record(session, key=key, action="job.submit", target_type="job", target_id=job.id,
-                     details={"kind": job.kind, "structure_id": job.structure_id,
-                              "upload_id": job.upload_id})
+                                  retry_after_s=settings.quota_retry_after_s,
+                                  on_create=audited)
     response.status_code = 202 if created else 200
     response.headers["Location"] = f"/v1/jobs/{job.id}"
     return job

@@ -1,19 +1,19 @@
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
+from dataclasses import dataclass
 
-from sqlalchemy import select
+from sqlalchemy import literal, select
 from sqlalchemy.orm import Session
 
 from pirqa import jobs
-from pirqa.db import Job
+from pirqa.db import Job, Structure, Team, Upload
 from pirqa.errors import PirqaInputError
 from services.api.errors import Conflict, Invalid, not_found
 from services.api.jobs.schemas import JobCreate
 from services.api.models import service as models
 from services.api.quotas import check_jobs
-from services.api.structures import service as structures
-from services.api.uploads import service as uploads
 
 log = logging.getLogger("pirqa.api.jobs")
 
@@ -42,20 +42,50 @@ def list_jobs(session: Session, *, team_id: str, state: str | None, kind: str | 
                                 .limit(limit).offset(offset)))
 
 
-def _check_inputs(session: Session, *, team_id: str, body: JobCreate) -> None:
+@dataclass(frozen=True)
+class _Preflight:
+    """What a submission must know before it writes, read in one round trip."""
+
+    existing_id: str | None  # the team's job with this Idempotency-Key
+    structure_found: bool
+    upload_state: str | None  # None: no such upload of the team
+    quota_queued_jobs: int | None
+
+
+def _preflight(session: Session, *, team_id: str, body: JobCreate,
+               idempotency_key: str | None) -> _Preflight:
+    def sub(stmt):
+        return stmt.limit(1).scalar_subquery()
+
+    none = literal(None)
+    row = session.execute(select(
+        sub(select(Job.id).where(Job.team_id == team_id,
+                                 Job.idempotency_key == idempotency_key))
+        if idempotency_key is not None else none,
+        sub(select(Structure.id).where(Structure.id == body.structure_id,
+                                       Structure.team_id == team_id))
+        if body.structure_id is not None else none,
+        sub(select(Upload.state).where(Upload.id == body.upload_id,
+                                       Upload.team_id == team_id))
+        if body.upload_id is not None else none,
+        sub(select(Team.quota_queued_jobs).where(Team.id == team_id)),
+    )).one()
+    return _Preflight(existing_id=row[0], structure_found=row[1] is not None,
+                      upload_state=row[2], quota_queued_jobs=row[3])
+
+
+def _check_inputs(session: Session, *, team_id: str, body: JobCreate, pre: _Preflight) -> None:
     if body.kind == "project" and (body.structure_id is None or body.upload_id is None):
         raise Invalid("a project job needs structure_id (what to cut out) and upload_id (the "
                       "committed cloud)")
-    if body.structure_id is not None and structures.get(
-            session, team_id=team_id, structure_id=body.structure_id) is None:
+    if body.structure_id is not None and not pre.structure_found:
         raise not_found("structure", body.structure_id)
     if body.upload_id is not None:
-        upload = uploads.get(session, team_id=team_id, upload_id=body.upload_id)
-        if upload is None:
+        if pre.upload_state is None:
             raise not_found("upload", body.upload_id)
-        if upload.state != "committed":
-            raise Conflict(f"upload {upload.id} is {upload.state}, not committed; send its "
-                           "parts and commit it before submitting a job")
+        if pre.upload_state != "committed":
+            raise Conflict(f"upload {body.upload_id} is {pre.upload_state}, not committed; "
+                           "send its parts and commit it before submitting a job")
     if body.model_version_id is not None and models.get(
             session, team_id=team_id, model_id=body.model_version_id) is None:
         raise not_found("model version", body.model_version_id)
@@ -72,29 +102,60 @@ def _same_request(job: Job, body: JobCreate) -> bool:
                                   body.model_version_id, body.params or {})
 
 
+def _twin(job: Job, body: JobCreate, idempotency_key: str | None) -> tuple[Job, bool]:
+    if not _same_request(job, body):
+        raise Conflict(f"the Idempotency-Key {idempotency_key!r} was used for a different job "
+                       f"({job.id}); use a new key for a new job")
+    return job, False
+
+
 def submit(session: Session, *, team_id: str, body: JobCreate, idempotency_key: str | None,
-           max_attempts: int, retry_after_s: int = 30) -> tuple[Job, bool]:
-    """Create and enqueue a job; return (job, created). A repeated key returns its job."""
+           max_attempts: int, retry_after_s: int = 30,
+           on_create: Callable[[Job], None] | None = None) -> tuple[Job, bool]:
+    """Create and enqueue a job; return (job, created). A repeated key returns its job.
+
+    ``on_create(job)`` runs in the job's own transaction (the audit event commits with it).
+    The row is written already marked as sent, with the message's task id, and the message
+    goes out after the commit: if it is lost (broker down, process killed in between), the
+    reconciler sends it again, as for any message lost after it was sent.
+    """
     if idempotency_key is not None:
         idempotency_key = idempotency_key.strip()
         if not 1 <= len(idempotency_key) <= 255 or not idempotency_key.isprintable():
             raise Invalid("the Idempotency-Key header must be 1 to 255 printable characters")
-        existing = jobs.find_by_idempotency_key(session, team_id=team_id,
-                                                idempotency_key=idempotency_key)
+    pre = _preflight(session, team_id=team_id, body=body, idempotency_key=idempotency_key)
+    if pre.existing_id is not None:
+        existing = jobs.get_job(session, pre.existing_id)
         if existing is not None:
-            if not _same_request(existing, body):
-                raise Conflict(f"the Idempotency-Key {idempotency_key!r} was used for a "
-                               f"different job ({existing.id}); use a new key for a new job")
-            return existing, False
-    _check_inputs(session, team_id=team_id, body=body)
-    check_jobs(session, team_id=team_id, retry_after_s=retry_after_s)  # locks the team row
+            return _twin(existing, body, idempotency_key)
+    _check_inputs(session, team_id=team_id, body=body, pre=pre)
+    if pre.quota_queued_jobs is not None:  # locks the team row, reads the quota again
+        check_jobs(session, team_id=team_id, retry_after_s=retry_after_s)
+    queue = _queue()
+    task_id = queue.new_task_id() if queue is not None else None
+    ours: list[str] = []
+
+    def created(job: Job) -> None:
+        ours.append(job.id)
+        if on_create is not None:
+            on_create(job)
+
     job = jobs.create_job(session, team_id=team_id, kind=body.kind,
                           structure_id=body.structure_id, upload_id=body.upload_id,
                           params=body.params, idempotency_key=idempotency_key,
-                          max_attempts=max_attempts, model_version_id=body.model_version_id)
-    if job.state == "queued" and job.enqueued_at is None:
-        enqueue(session, job=job)
-    return jobs.get_job(session, job.id) or job, True
+                          max_attempts=max_attempts, model_version_id=body.model_version_id,
+                          check_existing=False, before_commit=created, task_id=task_id)
+    if job.id not in ours:  # a concurrent request with the same key made it first
+        return _twin(job, body, idempotency_key)
+    if task_id is not None:
+        try:
+            queue.send_job(job.id, job.kind, task_id=task_id)
+        except PirqaInputError as exc:
+            jobs.fail(session, job.id, error=exc.message)
+            return jobs.get_job(session, job.id) or job, True
+    else:
+        log.warning("pirqa.queue is not installed: job %s stays queued", job.id)
+    return job, True
 
 
 def enqueue(session: Session, *, job: Job) -> None:

@@ -16,6 +16,11 @@ from pathlib import Path
 
 log = logging.getLogger("pirqa.serve")
 
+# idle keep-alive connections stay open this long (uvicorn's default, 5 s, is shorter than
+# a polling client's pause plus a proxy's: a client reusing a connection the server is just
+# closing sees a reset)
+KEEP_ALIVE_S = 75
+
 
 def register(sub) -> None:
     p = sub.add_parser("serve", help="run the HTTP API (and, on the embedded default, workers)")
@@ -24,6 +29,9 @@ def register(sub) -> None:
     p.add_argument("--port", type=int, default=None, help="port (default PIRQA_PORT or 8000)")
     p.add_argument("--workers", choices=("auto", "yes", "no"), default="auto",
                    help="start embedded job workers: auto = when no broker is configured")
+    p.add_argument("--api-workers", type=int, default=None, metavar="N",
+                   help="API processes sharing the port (default PIRQA_API_WORKERS or 1; "
+                        "about one per core on a PostgreSQL installation)")
     p.set_defaults(func=run)
 
 
@@ -57,11 +65,19 @@ def run(args: argparse.Namespace) -> int:
     from services.api.main import create_app
 
     settings = get_settings()
+    api_workers = args.api_workers if args.api_workers is not None else settings.api_workers
+    if api_workers < 1:
+        print("pirqa: error: --api-workers must be at least 1", file=sys.stderr)
+        return 2
+    if api_workers > 1 and settings.database_url.startswith("sqlite"):
+        print("pirqa: error: several API processes need PostgreSQL (PIRQA_DATABASE_URL); the "
+              "embedded SQLite database takes one", file=sys.stderr)
+        return 2
     metrics_dir = _share_metrics(settings)
     logging.basicConfig(level=settings.log_level.upper(),
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     init_db(settings.database_url)
-    app = create_app(settings)
+    app = create_app(settings) if api_workers == 1 else None
     want_workers = args.workers == "yes" or (args.workers == "auto" and settings.embedded_broker)
     workers = start_workers(settings) if want_workers else None
     host = args.host or settings.host
@@ -71,8 +87,17 @@ def run(args: argparse.Namespace) -> int:
         print(f"pirqa API on http://{host}:{port} (database {_redact(settings.database_url)}, "
               f"{'local' if settings.embedded_store else 'S3'} object store, "
               f"{'embedded workers' if workers else 'no embedded workers'})", flush=True)
-        uvicorn.Server(uvicorn.Config(app, host=host, port=port,
-                                      log_level=settings.log_level.lower())).run()
+        if api_workers == 1:
+            uvicorn.Server(uvicorn.Config(app, host=host, port=port,
+                                          timeout_keep_alive=KEEP_ALIVE_S,
+                                          log_level=settings.log_level.lower())).run()
+        else:
+            # each process builds its own app from the environment (engines, pools and
+            # Redis clients cannot cross a fork); /metrics adds all of them up through
+            # the shared PROMETHEUS_MULTIPROC_DIR
+            uvicorn.run("services.api.main:create_app", factory=True, host=host, port=port,
+                        workers=api_workers, timeout_keep_alive=KEEP_ALIVE_S,
+                        log_level=settings.log_level.lower())
     except _Terminated:
         log.info("stopping on SIGTERM")
     finally:
