@@ -21,8 +21,11 @@ from services.api.errors import ApiError, Forbidden, Unauthorized
 
 async def get_session(request: Request) -> AsyncIterator[Session]:
     """A session for the request (made here without I/O; its connection is taken on first
-    use, in the route's thread), closed in a worker thread afterwards."""
-    session = request.app.state.sessionmaker()
+    use, in the route's thread), closed in a worker thread afterwards. GET and HEAD get
+    the reading session (autocommit on PostgreSQL)."""
+    state = request.app.state
+    reads = request.method in ("GET", "HEAD") and hasattr(state, "read_sessionmaker")
+    session = (state.read_sessionmaker if reads else state.sessionmaker)()
     try:
         yield session
     except BaseException:

@@ -90,6 +90,7 @@ def create_app(settings: Settings | None = None, *, store: ObjectStore | None = 
     app.state.settings = settings
     app.state.engine = engine or make_engine(settings.database_url, **_pool(settings))
     app.state.sessionmaker = make_sessionmaker(app.state.engine)
+    app.state.read_sessionmaker = make_sessionmaker(_reading(app.state.engine))
     app.state.store = store or store_from_settings(settings)
     app.state.auth_limiter = ratelimit.from_settings(settings)
     redact.install()
@@ -101,6 +102,15 @@ def create_app(settings: Settings | None = None, *, store: ObjectStore | None = 
     _connect_queue(settings)
     _instrument(app, settings)
     return app
+
+
+def _reading(engine: Engine) -> Engine:
+    """The engine that GET requests use: on PostgreSQL the same pool in autocommit mode, so
+    that a read costs its queries and nothing else (no BEGIN and ROLLBACK round trips; a
+    rare write there, such as a key's last-used time, commits by itself)."""
+    if engine.dialect.name != "postgresql":
+        return engine
+    return engine.execution_options(isolation_level="AUTOCOMMIT")
 
 
 def _pool(settings: Settings) -> dict[str, Any]:

@@ -2,7 +2,7 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
-from fastapi import APIRouter, Header, Query, Response
+from fastapi import APIRouter, BackgroundTasks, Header, Query, Response
 
 from pirqa.db import Job
 from services.api.audit import service as audit
@@ -26,7 +26,7 @@ def _get(session, key, job_id: str) -> Job:
                                              "Idempotency-Key", "model": JobPublic},
                         **error_responses(409, 422, 429)})
 def submit_job(body: JobCreate, key: WriterKey, session: SessionDep, settings: SettingsDep,
-               response: Response,
+               response: Response, background: BackgroundTasks,
                idempotency_key: Annotated[str | None, Header(alias="Idempotency-Key")] = None,
                ) -> Job:
     """Submit a job; repeating the request with the same Idempotency-Key returns the same job.
@@ -42,7 +42,7 @@ def submit_job(body: JobCreate, key: WriterKey, session: SessionDep, settings: S
                                   idempotency_key=idempotency_key,
                                   max_attempts=settings.job_max_attempts,
                                   retry_after_s=settings.quota_retry_after_s,
-                                  on_create=audited)
+                                  on_create=audited, send_later=background.add_task)
     response.status_code = 202 if created else 200
     response.headers["Location"] = f"/v1/jobs/{job.id}"
     return job

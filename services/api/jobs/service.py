@@ -111,13 +111,16 @@ def _twin(job: Job, body: JobCreate, idempotency_key: str | None) -> tuple[Job, 
 
 def submit(session: Session, *, team_id: str, body: JobCreate, idempotency_key: str | None,
            max_attempts: int, retry_after_s: int = 30,
-           on_create: Callable[[Job], None] | None = None) -> tuple[Job, bool]:
+           on_create: Callable[[Job], None] | None = None,
+           send_later: Callable[..., None] | None = None) -> tuple[Job, bool]:
     """Create and enqueue a job; return (job, created). A repeated key returns its job.
 
     ``on_create(job)`` runs in the job's own transaction (the audit event commits with it).
     The row is written already marked as sent, with the message's task id, and the message
     goes out after the commit: if it is lost (broker down, process killed in between), the
-    reconciler sends it again, as for any message lost after it was sent.
+    reconciler sends it again, as for any message lost after it was sent. With
+    ``send_later(fn, *args, **kwargs)`` (a route's background tasks) it goes out after the
+    answer, so the client does not wait for the broker.
     """
     if idempotency_key is not None:
         idempotency_key = idempotency_key.strip()
@@ -147,7 +150,9 @@ def submit(session: Session, *, team_id: str, body: JobCreate, idempotency_key: 
                           check_existing=False, before_commit=created, task_id=task_id)
     if job.id not in ours:  # a concurrent request with the same key made it first
         return _twin(job, body, idempotency_key)
-    if task_id is not None:
+    if task_id is not None and send_later is not None:
+        send_later(queue.send_job, job.id, job.kind, task_id=task_id)  # kind checked above
+    elif task_id is not None:
         try:
             queue.send_job(job.id, job.kind, task_id=task_id)
         except PirqaInputError as exc:
