@@ -225,7 +225,7 @@ def _bits_f32(typingctx, x):
 
 
 EMPTY = np.uint64(0xFFFF_FFFF_FFFF_FFFF)
-MAX_POINTS = 2 ** 32 - 1  # a point index must fit the key's low word
+MAX_POINTS = 2 ** 31 - 1  # a point index must fit the int32 index buffer (and the key)
 
 
 @nb.njit(parallel=True, cache=True)
@@ -257,20 +257,22 @@ def _project_chunk(xyz, lo, hi, keys, grid, gx0, gy0, inv_cell, vertices, cum, c
         if c >= width:
             c = width - 1
         v = np.float64(xyz[i, 2]) - ground[c]
-        for side in range(2):
-            if side == 0:
-                col = c
-                us = u
-            else:
-                col = w2 - 1 - c
-                us = -u
-            row, d = _row_depth(us, v, cols, col, p, radius, band, arc_rows, top_rows,
-                                step)
-            if row < 0 or row >= height or d <= 0.0:
-                continue
-            key = (np.uint64(_f32_bits(np.float32(d))) << np.uint64(32)) | np.uint64(i)
-            if key < keys[col, row]:
-                keys[col, row] = key
+        # path a sees the point at +u in column c, path b at -u in its mirrored column
+        row, d = _row_depth(u, v, cols, c, p, radius, band, arc_rows, top_rows, step)
+        _zbuffer(keys, c, row, d, i, height)
+        col = w2 - 1 - c
+        row, d = _row_depth(-u, v, cols, col, p, radius, band, arc_rows, top_rows, step)
+        _zbuffer(keys, col, row, d, i, height)
+
+
+@nb.njit(inline="always", cache=True)
+def _zbuffer(keys, col, row, d, i, height):
+    """Keep point i at (row, col) if it is nearer than what is there (or ties, lower)."""
+    if row < 0 or row >= height or d <= 0.0:
+        return
+    key = (np.uint64(_f32_bits(np.float32(d))) << np.uint64(32)) | np.uint64(i)
+    if key < keys[col, row]:
+        keys[col, row] = key
 
 
 @nb.njit(parallel=True, cache=True)
@@ -299,7 +301,7 @@ def project_points(xyz, grid, gx0, gy0, cell, vertices, cum, closed, table, spac
                        length, table, spacing, width, ground, cols, p, radius, arc_rows,
                        top_rows, step, height)
     depth = np.empty((height, w2), dtype=np.float32)
-    index = np.empty((height, w2), dtype=np.int64)
+    index = np.empty((height, w2), dtype=np.int32)
     block = 64  # merge and transpose in square blocks
     nbc = (w2 + block - 1) // block
     for b in nb.prange(nbc):
@@ -315,16 +317,16 @@ def project_points(xyz, grid, gx0, gy0, cell, vertices, cum, closed, table, spac
                         index[r, c] = -1
                     else:
                         depth[r, c] = _bits_f32(np.uint32(key >> np.uint64(32)))
-                        index[r, c] = np.int64(key & np.uint64(0xFFFF_FFFF))
+                        index[r, c] = np.int32(key & np.uint64(0x7FFF_FFFF))
     return depth, index
 
 
 @nb.njit(inline="always", cache=True)
-def _fill_row(depth, index, out_depth, out_index, filled, r, c0, c1, min_neighbours):
+def _fill_row(depth, index, observed, filled, r, c0, c1, min_neighbours):
     """Row r of fill_holes, columns [c0, c1) (one path)."""
     h = depth.shape[0]
     for c in range(c0, c1):
-        if index[r, c] >= 0:
+        if observed[r, c]:
             continue
         count = 0
         best = np.float32(np.inf)
@@ -337,34 +339,36 @@ def _fill_row(depth, index, out_depth, out_index, filled, r, c0, c1, min_neighbo
                 cc = c + dc
                 if (dr == 0 and dc == 0) or cc < c0 or cc >= c1:
                     continue
-                if index[rr, cc] >= 0:
+                if observed[rr, cc]:
                     count += 1
                     if depth[rr, cc] < best:
                         best = depth[rr, cc]
                         pick = index[rr, cc]
         if count >= min_neighbours:
-            out_depth[r, c] = best
-            out_index[r, c] = pick
+            depth[r, c] = best
+            index[r, c] = pick
             filled[r] += 1
 
 
 @nb.njit(parallel=True, cache=True)
 def fill_holes(depth, index, bounds, min_neighbours):
-    """Fill empty pixels that have >= ``min_neighbours`` observed pixels among their 8
-    neighbours with the nearest neighbour's depth and point. ``bounds`` splits the columns
-    into paths ([bounds[k], bounds[k + 1]) each); neighbours are looked for within a path.
-    Decisions use the unfilled image only (rows are read from the inputs and written to
-    copies, in parallel). Returns the filled depth and index and the number filled."""
-    h = depth.shape[0]
-    out_depth = depth.copy()
-    out_index = index.copy()
+    """Fill, in place, empty pixels that have >= ``min_neighbours`` observed pixels among
+    their 8 neighbours with the nearest neighbour's depth and point. ``bounds`` splits the
+    columns into paths ([bounds[k], bounds[k + 1]) each); neighbours are looked for within a
+    path. Decisions use the unfilled image only: a pixel reads only neighbours observed
+    before filling, which filling never changes, so rows run in parallel without copies.
+    Returns the number of pixels filled."""
+    h, w = depth.shape
+    observed = np.empty((h, w), dtype=np.bool_)
+    for r in nb.prange(h):
+        for c in range(w):
+            observed[r, c] = index[r, c] >= 0
     filled = np.zeros(h, dtype=np.int64)
     for r in nb.prange(h):
         for path in range(bounds.shape[0] - 1):
-            c0 = bounds[path]
-            c1 = bounds[path + 1]
-            _fill_row(depth, index, out_depth, out_index, filled, r, c0, c1, min_neighbours)
-    return out_depth, out_index, filled.sum()
+            _fill_row(depth, index, observed, filled, r, bounds[path], bounds[path + 1],
+                      min_neighbours)
+    return filled.sum()
 
 
 @nb.njit(parallel=True, cache=True)

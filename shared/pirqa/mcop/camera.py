@@ -22,6 +22,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numba as nb
 import numpy as np
 
 from pirqa.errors import PirqaInputError
@@ -80,19 +81,31 @@ def turn_rows_for_heights(heights: np.ndarray, *, pixel_size: float, height_px: 
     return np.clip(np.nan_to_num(rows, nan=0.0), 0, last).astype(np.int64)
 
 
-def rotation_channel(turn_rows: np.ndarray, *, height_px: int, shape: TurnShape) -> np.ndarray:
-    """Return the (H, W) float32 rotation channel for columns turning at ``turn_rows``.
+def rotation_channel(turn_rows: np.ndarray, *, height_px: int, shape: TurnShape,
+                     out: np.ndarray | None = None) -> np.ndarray:
+    """Return the (H, W) float32 rotation channel for columns turning at ``turn_rows``
+    (written into ``out``, an (H, W) float32 array, when given).
 
     Every column sums to pi (to float32 rounding).
     """
-    turn_rows = np.asarray(turn_rows, dtype=np.int64)
-    j = np.arange(height_px)[:, None]
-    j0 = turn_rows[None, :]
-    k, top = shape.arc_rows, shape.top_rows
-    first = (j >= j0) & (j < j0 + k)
-    second = (j >= j0 + k + top) & (j < j0 + 2 * k + top)
-    rot = np.where(first | second, shape.step, 0.0)
-    return rot.astype(np.float32)
+    turn_rows = np.ascontiguousarray(turn_rows, dtype=np.int64)
+    if out is None:
+        out = np.zeros((height_px, len(turn_rows)), dtype=np.float32)
+    else:
+        out[...] = 0.0
+    _fill_turns(out, turn_rows, shape.arc_rows, shape.top_rows, np.float32(shape.step))
+    return out
+
+
+@nb.njit(cache=True)
+def _fill_turns(out, turn_rows, k, top, step):
+    h = out.shape[0]
+    for c in range(turn_rows.shape[0]):
+        j0 = turn_rows[c]
+        for j in range(max(j0, 0), min(j0 + k, h)):
+            out[j, c] = step
+        for j in range(max(j0 + k + top, 0), min(j0 + 2 * k + top, h)):
+            out[j, c] = step
 
 
 def replay(rot: np.ndarray, start_u: np.ndarray, pixel_size: float) -> tuple[np.ndarray, ...]:

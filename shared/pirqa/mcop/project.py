@@ -26,7 +26,7 @@ from pirqa.mcop.image import McopImage, PathLayout
 
 STANDARD_HEIGHTS = (256, 384)
 _REACH = 3.0  # metres from the base curve that the lookup grid covers
-_ESTIMATE_POINTS = 1_000_000
+_ESTIMATE_POINTS = 400_000  # points the estimates (ground, faces, guide) look at, at most
 
 
 @dataclass(frozen=True)
@@ -367,20 +367,19 @@ def project_kernel(xyz: np.ndarray, cam: Camera) -> tuple[np.ndarray, np.ndarray
 
 def fill_sampling_holes(depth: np.ndarray, index: np.ndarray, *,
                         path_bounds: Sequence[int] | None = None,
-                        min_neighbours: int = 5) -> tuple[np.ndarray, np.ndarray, int]:
-    """Fill empty pixels that are sampling gaps rather than missing surface.
+                        min_neighbours: int = 5) -> int:
+    """Fill, in place, empty pixels that are sampling gaps rather than missing surface.
 
     A scan about as dense as the pixel grid leaves a fifth or more of the pixels of an
     intact face empty, because points and pixels do not line up. An empty pixel with at
     least ``min_neighbours`` observed pixels among its 8 neighbours (within its camera
     path: ``path_bounds`` are the paths' first columns and the image width) takes the
     nearest of them (its depth and its point). Larger holes (erosion, gaps in the scan)
-    stay empty. Returns the filled depth and index and the number of pixels filled.
+    stay empty. Returns the number of pixels filled.
     """
     bounds = np.asarray(path_bounds if path_bounds is not None else (0, depth.shape[1]),
                         dtype=np.int64)
-    out_depth, out_index, n = _kernels.fill_holes(depth, index, bounds, min_neighbours)
-    return out_depth, out_index, int(n)
+    return int(_kernels.fill_holes(depth, index, bounds, min_neighbours))
 
 
 def assemble(cloud: PointCloud, footprint: Footprint, cam: Camera, depth: np.ndarray,
@@ -390,7 +389,7 @@ def assemble(cloud: PointCloud, footprint: Footprint, cam: Camera, depth: np.nda
     filled = 0
     if fill_holes:  # path by path: the paths' neighbouring columns are far apart in space
         w = cam.curve.width
-        depth, index, filled = fill_sampling_holes(depth, index, path_bounds=(0, w, 2 * w))
+        filled = fill_sampling_holes(depth, index, path_bounds=(0, w, 2 * w))
     mask = index >= 0
     channels = np.zeros((5, height, width2), dtype=np.float32)
     has_shadow = "shadow" in cloud.extra
@@ -400,7 +399,7 @@ def assemble(cloud: PointCloud, footprint: Footprint, cam: Camera, depth: np.nda
     _kernels.gather_pixels(index, colors, cloud.colors is not None, flags, has_shadow,
                            channels[0:3], shadow)
     channels[3] = depth
-    channels[4] = rotation_channel(cam.turn_rows, height_px=height, shape=cam.shape)
+    rotation_channel(cam.turn_rows, height_px=height, shape=cam.shape, out=channels[4])
     shadow = shadow if has_shadow else None
     w = cam.curve.width
     centers = np.concatenate([cam.curve.centers, cam.curve.centers[::-1]])
