@@ -287,16 +287,41 @@ def _table(result: dict[str, Any]) -> list[str]:
     return lines
 
 
+def _median_run(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """One result whose figures are the medians over ``runs`` (the runs themselves kept)."""
+    import statistics
+
+    out = {k: v for k, v in runs[0].items() if k not in ("submit", "status")}
+    for op in ("submit", "status"):
+        out[op] = {field: round(statistics.median(r[op][field] for r in runs), 2)
+                   for field in runs[0][op] if runs[0][op][field] is not None}
+        out[op]["requests"] = int(sum(r[op]["requests"] for r in runs))
+    out["errors"] = sum(r["errors"] for r in runs)
+    out["error_samples"] = sorted({e for r in runs for e in r["error_samples"]})[:5]
+    out["duration_s"] = round(sum(r["duration_s"] for r in runs), 2)
+    out["meets_target"] = out["errors"] == 0 and all(
+        out[op]["p99_ms"] < TARGET_P99_S * 1000 for op in ("submit", "status"))
+    out["runs"] = runs
+    return out
+
+
 def markdown(results: dict[str, Any]) -> str:
-    """Both runs as a BENCHMARKS.md section."""
+    """Both loads as a BENCHMARKS.md section."""
     paced, flat = results["paced"], results["saturated"]
+    n = len(paced["runs"])
     lines = [f"### API load ({paced['clients']} concurrent clients, PostgreSQL, "
              f"{paced['broker']} broker, {paced['api_workers']} API processes, loopback)", "",
-             f"**Paced** ({paced['duration_s']} s; each client waits "
-             f"{paced['poll_interval_s']} s between requests):", ""]
+             f"**Paced** ({n} runs, {paced['duration_s']} s in all; each client waits "
+             f"{paced['poll_interval_s']} s between requests); medians over the runs, "
+             "requests summed:", ""]
     lines += _table(paced)
-    lines += ["", f"Errors: {paced['errors']}. Target (p99 < 100 ms for submit and status, no "
-                  f"errors): {'met' if paced['meets_target'] else 'NOT met'}.", "",
+    per_run = "; ".join(f"submit {r['submit']['p99_ms']:.0f} / status {r['status']['p99_ms']:.0f}"
+                        for r in paced["runs"])
+    lines += ["", f"p99 (ms) of each run: {per_run}. Server-side (the API's Server-Timing) "
+                  f"median p99: submit {paced['submit']['server_p99_ms']:.0f} ms, status "
+                  f"{paced['status']['server_p99_ms']:.0f} ms.", "",
+              f"Errors: {paced['errors']}. Target (p99 < 100 ms for submit and status, no "
+              f"errors): {'met' if paced['meets_target'] else 'NOT met'}.", "",
               f"**Saturated** ({flat['duration_s']} s; each client sends its next request as "
               "soon as the last one answers: capacity, and the queueing it costs):", ""]
     lines += _table(flat)
@@ -306,12 +331,14 @@ def markdown(results: dict[str, Any]) -> str:
 
 
 def main(out_path: str | os.PathLike | None = None, **kwargs: Any) -> dict[str, Any]:
-    """Run the paced and the saturated load; write the JSON to ``out_path``; return it."""
+    """Run the paced load ``repeats`` times and the saturated load once; write the JSON to
+    ``out_path``; return it."""
     pause = kwargs.pop("poll_interval", 0.5)
-    results: dict[str, Any] = {"paced": run(poll_interval=pause, **kwargs),
-                               "saturated": run(poll_interval=0.0, **kwargs)}
-    results["meets_target"] = results["paced"]["meets_target"]
-    results["errors"] = results["paced"]["errors"] + results["saturated"]["errors"]
+    repeats = kwargs.pop("repeats", 3)
+    paced = _median_run([run(poll_interval=pause, **kwargs) for _ in range(repeats)])
+    results: dict[str, Any] = {"paced": paced, "saturated": run(poll_interval=0.0, **kwargs)}
+    results["meets_target"] = paced["meets_target"]
+    results["errors"] = paced["errors"] + results["saturated"]["errors"]
     results["markdown"] = markdown(results)
     if out_path is not None:
         Path(out_path).parent.mkdir(parents=True, exist_ok=True)
@@ -327,8 +354,10 @@ if __name__ == "__main__":
     parser.add_argument("--poll-interval", type=float, default=0.5,
                         help="seconds each client waits between requests in the paced run")
     parser.add_argument("--api-workers", type=int, default=2, help="API processes")
+    parser.add_argument("--repeats", type=int, default=3, help="paced runs (medians)")
     args = parser.parse_args()
     res = main(args.out, clients=args.clients, duration_s=args.duration,
-               poll_interval=args.poll_interval, api_workers=args.api_workers)
+               poll_interval=args.poll_interval, api_workers=args.api_workers,
+               repeats=args.repeats)
     print(res["markdown"])
     sys.exit(0 if res["errors"] == 0 else 1)
