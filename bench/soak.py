@@ -40,17 +40,11 @@ import httpx
 ROOT = Path(__file__).resolve().parents[1]
 # the integration suite's helpers start the real services (SeaweedFS, workers, the API)
 sys.path.insert(0, str(ROOT / "tests" / "integration"))
+sys.path.insert(0, str(ROOT / "bench"))
+
+from api_load import _percentile  # noqa: E402 - after the path it is found on
 
 FINISHED = ("succeeded", "failed", "cancelled")
-
-
-def _percentile(values: list[float], q: float) -> float:
-    if not values:
-        return float("nan")
-    ordered = sorted(values)
-    k = (len(ordered) - 1) * q
-    lo, hi = int(k), min(int(k) + 1, len(ordered) - 1)
-    return ordered[lo] + (ordered[hi] - ordered[lo]) * (k - lo)
 
 
 class Clients:

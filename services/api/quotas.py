@@ -45,18 +45,20 @@ def lock_team(session: Session, *, team_id: str) -> Team | None:
     return session.scalars(select(Team).where(Team.id == team_id).with_for_update()).first()
 
 
-def _quota(session: Session, *, team_id: str, column) -> int | None:
-    """The team's quota in ``column`` (None: no limit), read without a lock: a team with no
-    limit has nothing to serialise, so its submissions and uploads never wait on each other."""
-    return session.scalar(select(column).where(Team.id == team_id))
+def _team_under_quota(session: Session, *, team_id: str, column) -> Team | None:
+    """The team row, locked, if it has a quota in ``column``; else None and no lock (a team
+    with no limit has nothing to serialise, so its requests never wait on each other). The
+    quota is read without a lock first, then again under it."""
+    if session.scalar(select(column).where(Team.id == team_id)) is None:
+        return None
+    team = lock_team(session, team_id=team_id)
+    return team if team is not None and getattr(team, column.key) is not None else None
 
 
 def check_storage(session: Session, *, team_id: str, adding: int) -> None:
     """Raise 413 if ``adding`` more bytes would take the team over its storage quota."""
-    if _quota(session, team_id=team_id, column=Team.quota_storage_bytes) is None:
-        return
-    team = lock_team(session, team_id=team_id)  # the quota is read again under the lock
-    if team is None or team.quota_storage_bytes is None:
+    team = _team_under_quota(session, team_id=team_id, column=Team.quota_storage_bytes)
+    if team is None:
         return
     used = usage(session, team_id=team_id).storage_bytes
     if used + adding > team.quota_storage_bytes:
@@ -69,10 +71,8 @@ def check_storage(session: Session, *, team_id: str, adding: int) -> None:
 
 def check_jobs(session: Session, *, team_id: str, retry_after_s: int) -> None:
     """Raise 429 (with Retry-After) if the team has as many queued jobs as its quota allows."""
-    if _quota(session, team_id=team_id, column=Team.quota_queued_jobs) is None:
-        return
-    team = lock_team(session, team_id=team_id)  # the quota is read again under the lock
-    if team is None or team.quota_queued_jobs is None:
+    team = _team_under_quota(session, team_id=team_id, column=Team.quota_queued_jobs)
+    if team is None:
         return
     queued = usage(session, team_id=team_id).queued_jobs
     if queued >= team.quota_queued_jobs:

@@ -26,8 +26,6 @@ from typing import Any
 from sqlalchemy import and_, func, or_, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
-from sqlalchemy.orm.attributes import set_committed_value
-from sqlalchemy.orm.util import identity_key
 
 from pirqa.db.models import JOB_FINISHED, JOB_KINDS, Artifact, Job, Team, utcnow
 from pirqa.errors import PirqaInputError
@@ -129,16 +127,9 @@ def _transition(session: Session, job_id: str, where: Any, values: dict[str, Any
 
 def mark_enqueued(session: Session, job_id: str, *, task_id: str | None,
                   now: datetime | None = None) -> bool:
-    """Record that a message for the queued job was sent to the broker.
-
-    A job object of ``session`` with that id gets the new values too (no re-read needed)."""
-    values = {"enqueued_at": now or utcnow(), "task_id": task_id}
-    done = _transition(session, job_id, Job.state == "queued", values)
-    job = session.identity_map.get(identity_key(Job, job_id)) if done else None
-    if job is not None:
-        for name, value in values.items():
-            set_committed_value(job, name, value)
-    return done
+    """Record that a message for the queued job was sent to the broker."""
+    return _transition(session, job_id, Job.state == "queued",
+                       {"enqueued_at": now or utcnow(), "task_id": task_id})
 
 
 def start_attempt(session: Session, job_id: str, *, task_id: str | None,

@@ -31,6 +31,19 @@ def _processes_with(data_dir: Path) -> set[int]:
     return found
 
 
+def _wait_healthy(proc: subprocess.Popen, base: str, *, what: str) -> None:
+    """Wait for /healthz to answer 200; fail with the server's output if it exits first."""
+    def healthy() -> bool:
+        if proc.poll() is not None:
+            raise AssertionError(proc.stdout.read().decode())
+        try:
+            return httpx.get(f"{base}/healthz", timeout=2).status_code == 200
+        except httpx.HTTPError:
+            return False
+
+    wait_for(healthy, timeout=90, interval=0.3, what=what)
+
+
 def test_serve_embedded_starts_and_stops_its_workers(tmp_path: Path) -> None:
     data_dir = tmp_path / "var"
     env = {**os.environ, "PIRQA_DATA_DIR": str(data_dir)}
@@ -43,15 +56,7 @@ def test_serve_embedded_starts_and_stops_its_workers(tmp_path: Path) -> None:
                             stderr=subprocess.STDOUT, start_new_session=True)
     base = f"http://127.0.0.1:{port}"
     try:
-        def healthy() -> bool:
-            if proc.poll() is not None:
-                raise AssertionError(proc.stdout.read().decode())
-            try:
-                return httpx.get(f"{base}/healthz", timeout=2).status_code == 200
-            except httpx.HTTPError:
-                return False
-
-        wait_for(healthy, timeout=90, interval=0.3, what="pirqa serve")
+        _wait_healthy(proc, base, what="pirqa serve")
         assert (data_dir / "pirqa.db").exists()  # migrated SQLite
         subprocess.run([sys.executable, "-m", "pirqa.cli", "admin", "create-team", "t"],
                        env=env, capture_output=True, text=True, check=True)
@@ -91,15 +96,7 @@ def test_serve_runs_several_api_processes_on_postgres(tmp_path: Path, pg_url: st
                             start_new_session=True)
     base = f"http://127.0.0.1:{port}"
     try:
-        def healthy() -> bool:
-            if proc.poll() is not None:
-                raise AssertionError(proc.stdout.read().decode())
-            try:
-                return httpx.get(f"{base}/healthz", timeout=2).status_code == 200
-            except httpx.HTTPError:
-                return False
-
-        wait_for(healthy, timeout=90, interval=0.3, what="pirqa serve --api-workers 2")
+        _wait_healthy(proc, base, what="pirqa serve --api-workers 2")
         children = [int(p) for p in Path(f"/proc/{proc.pid}/task/{proc.pid}/children")
                     .read_text().split()
                     if b"spawn_main" in Path(f"/proc/{p}/cmdline").read_bytes()]

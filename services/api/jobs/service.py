@@ -150,16 +150,12 @@ def submit(session: Session, *, team_id: str, body: JobCreate, idempotency_key: 
                           check_existing=False, before_commit=created, task_id=task_id)
     if job.id not in ours:  # a concurrent request with the same key made it first
         return _twin(job, body, idempotency_key)
-    if task_id is not None and send_later is not None:
-        send_later(queue.send_job, job.id, job.kind, task_id=task_id)  # kind checked above
-    elif task_id is not None:
-        try:
-            queue.send_job(job.id, job.kind, task_id=task_id)
-        except PirqaInputError as exc:
-            jobs.fail(session, job.id, error=exc.message)
-            return jobs.get_job(session, job.id) or job, True
-    else:
+    if task_id is None:
         log.warning("pirqa.queue is not installed: job %s stays queued", job.id)
+    elif send_later is not None:  # the kind was checked against the queue's tasks above
+        send_later(queue.send_job, job.id, job.kind, task_id=task_id)
+    else:
+        queue.send_job(job.id, job.kind, task_id=task_id)
     return job, True
 
 

@@ -68,8 +68,9 @@ def segment_table(vertices: np.ndarray, closed: bool, tolerance: float = 1e-9) -
         after = np.concatenate([joint, [False]])
     straight = before & after
     table[:, SEG_STRAIGHT] = straight
-    run = np.cumsum(np.concatenate([[True], straight[1:] != straight[:-1]])) - 1
-    starts = np.flatnonzero(np.concatenate([[True], straight[1:] != straight[:-1]]))
+    begins = np.concatenate([[True], straight[1:] != straight[:-1]])
+    run = np.cumsum(begins) - 1
+    starts = np.flatnonzero(begins)
     ends = np.append(starts[1:], len(d)) - 1
     table[:, SEG_RUN_LO] = starts[run]
     table[:, SEG_RUN_HI] = ends[run]
