@@ -2,8 +2,20 @@
 beside Open3D's tensor-API pinhole projection of the same points into an image of the same
 pixel count, timed in the same run.
 
-Each stage runs in its own child process so that its peak memory (ru_maxrss) is its own.
-Usage: python bench/mcop_bench.py [--points 15000000] [--repeats 3]
+Open3D is timed three ways, each in its own process:
+- ``all_in_view``: a camera 30 m in front of the building's long side, its intrinsics fitted
+  so that every point falls inside the 384 x 7622 image and the building fills it (fx != fy:
+  the image is 20 times wider than high). Every point is projected and z-buffered, as in
+  the MCOP projection: this is the like-for-like baseline.
+- ``all_in_view_1cpu``: the same, the process pinned to one CPU. Open3D's parallel
+  projection contends on this machine (several times slower on two cores than on one), so
+  its fastest configuration is the one the target is held to.
+- ``culled``: the first sessions' camera (60 degrees wide, 30 m above the building), which
+  sees only a few percent of the points and discards the rest before any z-buffering;
+  kept for comparison with the earlier figures.
+
+Each stage runs in its own child process so that its peak memory (VmHWM) is its own.
+Usage: python bench/mcop_bench.py [--points 15000000] [--repeats 5]
 """
 
 from __future__ import annotations
@@ -52,7 +64,7 @@ def _stage(name: str, workdir: str, repeats: int, queue) -> None:
             times.append(time.perf_counter() - t)
             info["points"] = len(cloud)
             del cloud
-    elif name in ("project", "open3d"):
+    elif name == "project" or name.startswith("open3d"):
         xyz = np.load(work / "xyz.npy")
         colors = np.load(work / "colors.npy")
         origin = np.load(work / "origin.npy")
@@ -76,29 +88,7 @@ def _stage(name: str, workdir: str, repeats: int, queue) -> None:
             save_mcop(work / "building.npz", image)
             info["warm_peak_mb"] = base_peak
         else:
-            import open3d as o3d
-
-            shape = json.loads((work / "shape.json").read_text())
-            h, w = shape
-            dev = o3d.core.Device("CPU:0")
-            pts = o3d.t.geometry.PointCloud(dev)
-            centre = xyz.mean(axis=0)
-            # a camera 30 m back from the building, looking at it, so every point projects
-            cam_xyz = (xyz - centre + np.array([0, 0, 30.0], dtype=np.float32)).astype(
-                np.float32)
-            pts.point.positions = o3d.core.Tensor(cam_xyz, o3d.core.float32, dev)
-            f = 0.5 * w / np.tan(np.radians(30))
-            intr = o3d.core.Tensor([[f, 0, w / 2], [0, f, h / 2], [0, 0, 1]],
-                                   o3d.core.float64)
-            extr = o3d.core.Tensor(np.eye(4), o3d.core.float64)
-            for _ in range(repeats + 1):
-                t = time.perf_counter()
-                img = pts.project_to_depth_image(w, h, intr, extr, depth_scale=1.0,
-                                                 depth_max=100.0)
-                times.append(time.perf_counter() - t)
-            times = times[1:]
-            info["shape"] = [h, w]
-            info["nonzero_pixels"] = int((np.asarray(img.as_tensor().numpy()) > 0).sum())
+            info.update(_open3d_stage(name, xyz, work, repeats, times))
     elif name == "reproject":
         image = load_mcop(work / "building.npz")
         base = _rss_mb()
@@ -110,6 +100,64 @@ def _stage(name: str, workdir: str, repeats: int, queue) -> None:
     info.update(stage=name, median_s=statistics.median(times), times_s=times,
                 peak_mb=_peak_mb(), base_mb=base)
     queue.put(info)
+
+
+def open3d_camera(xyz, shape, view: str):
+    """Points in an Open3D camera frame (x right, y down, z forward) and the intrinsics.
+
+    ``all_in_view``: 30 m in front of the building's long side, the intrinsics fitted to the
+    points' extent so that all of them fall in the image and fill it. ``culled``: 30 m above
+    the building, 60 degrees wide, square pixels (most points fall outside the image).
+    """
+    import numpy as np
+
+    h, w = shape
+    c = xyz - xyz.mean(axis=0)
+    if view == "culled":
+        cam = c + np.array([0, 0, 30.0], dtype=np.float32)
+        f = 0.5 * w / np.tan(np.radians(30))
+        return cam.astype(np.float32), np.array([[f, 0, w / 2], [0, f, h / 2], [0, 0, 1]])
+    ext = c.max(axis=0) - c.min(axis=0)
+    along, across = (0, 1) if ext[0] >= ext[1] else (1, 0)
+    cam = np.stack([c[:, along], -c[:, 2], c[:, across] + 30.0], axis=1).astype(np.float32)
+    px = cam[:, 0].astype(np.float64) / cam[:, 2]
+    py = cam[:, 1].astype(np.float64) / cam[:, 2]
+    fx = (w - 1) / (px.max() - px.min())
+    fy = (h - 1) / (py.max() - py.min())
+    return cam, np.array([[fx, 0, -fx * px.min()], [0, fy, -fy * py.min()], [0, 0, 1]])
+
+
+def _open3d_stage(name: str, xyz, work: Path, repeats: int, times: list) -> dict:
+    import numpy as np
+
+    if name.endswith("_1cpu"):  # before Open3D starts its thread pool
+        os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
+    import open3d as o3d
+
+    h, w = json.loads((work / "shape.json").read_text())
+    view = "culled" if name == "open3d_culled" else "all_in_view"
+    cam, k = open3d_camera(xyz, (h, w), view)
+    u = k[0, 0] * cam[:, 0] / cam[:, 2] + k[0, 2]
+    v = k[1, 1] * cam[:, 1] / cam[:, 2] + k[1, 2]
+    in_view = float(np.mean((u >= 0) & (u < w) & (v >= 0) & (v < h) & (cam[:, 2] > 0)))
+    del u, v
+    dev = o3d.core.Device("CPU:0")
+    pts = o3d.t.geometry.PointCloud(dev)
+    pts.point.positions = o3d.core.Tensor(cam, o3d.core.float32, dev)
+    del cam
+    intr = o3d.core.Tensor(k, o3d.core.float64)
+    extr = o3d.core.Tensor(np.eye(4), o3d.core.float64)
+    for _ in range(repeats + 1):
+        t = time.perf_counter()
+        img = pts.project_to_depth_image(w, h, intr, extr, depth_scale=1.0, depth_max=100.0)
+        times.append(time.perf_counter() - t)
+    del times[0]  # warm-up
+    return {"shape": [h, w], "view": view, "cpus": len(os.sched_getaffinity(0)),
+            "points_in_view": in_view,
+            "nonzero_pixels": int((np.asarray(img.as_tensor().numpy()) > 0).sum())}
+
+
+OPEN3D_STAGES = ("open3d_all_in_view", "open3d_all_in_view_1cpu", "open3d_culled")
 
 
 def run_stage(name: str, workdir: str, repeats: int) -> dict:
@@ -143,7 +191,7 @@ def prepare(workdir: Path, points: int) -> dict:
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser()
     ap.add_argument("--points", type=int, default=15_000_000)
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
@@ -153,10 +201,15 @@ def main(argv=None) -> dict:
         for stage in ("read", "project"):
             results[stage] = run_stage(stage, tmp, args.repeats)
         (work / "shape.json").write_text(json.dumps(results["project"]["shape"]))
-        results["open3d"] = run_stage("open3d", tmp, args.repeats)
+        for stage in OPEN3D_STAGES:
+            results[stage] = run_stage(stage, tmp, args.repeats)
         results["reproject"] = run_stage("reproject", tmp, args.repeats)
-    pr, o3 = results["project"], results["open3d"]
-    results["ratio_project_vs_open3d"] = pr["median_s"] / o3["median_s"]
+    pr = results["project"]
+    for stage in OPEN3D_STAGES:
+        results[f"ratio_project_vs_{stage}"] = pr["median_s"] / results[stage]["median_s"]
+    # the target is held to Open3D's fastest like-for-like configuration
+    best = min(results[s]["median_s"] for s in OPEN3D_STAGES[:2])
+    results["ratio_project_vs_open3d"] = pr["median_s"] / best
     # peak of the projecting process (interpreter, libraries and the input arrays included),
     # and the part above what it held before projecting, both over the input arrays' size
     results["project_peak_over_input"] = pr["peak_mb"] / pr["input_mb"]

@@ -1,13 +1,16 @@
 """Numba kernels of the MCOP projection. Private: call them through pirqa.mcop.project.
 
 The ground-plane lookup stores, for each raster cell near the base curve, the index of the
-curve segment nearest to it; a point then searches that segment and two either side for
-its nearest position on the curve, which is exact except in the rare cells where the
-nearest segment lies further along (deep inside a corner's fan).
+curve segment nearest to it. A point on a straight run finds its own segment from that one
+with a dot product; elsewhere it walks along the curve from it while the distance drops,
+which is exact except where the distance has a second minimum further along (deep inside a
+corner's fan). The projection then z-buffers each point into both camera paths in one pass
+(``project_points``), and ``compose_pixels`` turns the z-buffer into the image's channels.
 """
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numba as nb
@@ -78,40 +81,43 @@ def segment_table(vertices: np.ndarray, closed: bool, tolerance: float = 1e-9) -
 
 
 @nb.njit(inline="always", cache=True)
-def _curve_position(x, y, grid, gx0, gy0, inv_cell, vertices, cum, closed, length, table):
-    """Arc length s (-1 outside the lookup's reach) and signed offset u (left positive).
-
-    Fast path: the lookup cell's segment lies on a straight run and the point's foot falls
-    inside it or a straight neighbour, which is then the nearest (one dot and one cross
-    product; the lookup cell's segment is often one off, a cell being a segment wide).
-    Otherwise walk along
-    the curve from that segment while the distance drops (a few steps at most, more only
-    deep inside a corner's fan).
-    """
+def _cell_segment(x, y, grid, gx0, gy0, inv_cell):
+    """The lookup cell's segment under (x, y); -1 outside the lookup's reach."""
     ny, nx = grid.shape
     fx = (x - gx0) * inv_cell
     fy = (y - gy0) * inv_cell
     if not (fx >= 0.0 and fy >= 0.0 and fx < nx and fy < ny):  # NaN fails too
-        return -1.0, 0.0
-    k = grid[int(fy), int(fx)]
-    if k < 0:
-        return -1.0, 0.0
+        return -1
+    return grid[int(fy), int(fx)]
+
+
+@nb.njit(inline="always", cache=True)
+def _straight_foot(x, y, k, table):
+    """Fast path from the cell's segment k: where k lies on a straight run (every segment of
+    it has collinear neighbours) and the foot of (x, y) falls in the run, the segment the
+    foot falls in is the nearest one. Returns that segment (-1 where the fast path does not
+    apply), the foot's fraction along it and the signed offset u. The cell's segment may be
+    a few off (cells are several segments wide and not aligned with the run): one dot and
+    one cross product still find the right one."""
+    if table[k, SEG_STRAIGHT] == 0.0:
+        return -1, 0.0, 0.0
     qx = x - table[k, SEG_AX]
     qy = y - table[k, SEG_AY]
     dx = table[k, SEG_DX]
     dy = table[k, SEG_DY]
     t = (qx * dx + qy * dy) * table[k, SEG_INV_L2]
+    j = math.floor(t)
+    k2 = k + j
+    if not (table[k, SEG_RUN_LO] <= k2 <= table[k, SEG_RUN_HI]):
+        return -1, 0.0, 0.0
+    return int(k2), t - j, (dx * qy - dy * qx) * table[k, SEG_INV_LEN]
+
+
+@nb.njit(inline="always", cache=True)
+def _walk_position(x, y, k, vertices, cum, closed, length):
+    """Arc length s and signed offset u of (x, y), walking along the curve from segment k
+    while the distance drops (a few steps at most, more only deep inside a corner's fan)."""
     nseg = vertices.shape[0] - 1
-    if table[k, SEG_STRAIGHT] != 0.0:
-        # k lies on a straight run whose every segment has collinear neighbours: a foot
-        # falling in the run falls in its nearest segment (the lookup cell's segment may be
-        # a few off: cells are a segment wide and the raster is not aligned with the run)
-        j = math.floor(t)
-        k2 = k + j
-        if table[k, SEG_RUN_LO] <= k2 <= table[k, SEG_RUN_HI]:
-            kk = int(k2)
-            return cum[kk] + (t - j) * (cum[kk + 1] - cum[kk]), \
-                (dx * qy - dy * qx) * table[k, SEG_INV_LEN]
     best, t, side = _segment_d2(x, y, vertices, k)
     for direction in (-1, 1):
         for _ in range(nseg):
@@ -134,6 +140,37 @@ def _curve_position(x, y, grid, gx0, gy0, inv_cell, vertices, cum, closed, lengt
     return s, u
 
 
+@nb.njit(inline="always", cache=True)
+def _curve_position(x, y, grid, gx0, gy0, inv_cell, vertices, cum, closed, length, table):
+    """Arc length s (-1 outside the lookup's reach) and signed offset u (left positive)."""
+    k = _cell_segment(x, y, grid, gx0, gy0, inv_cell)
+    if k < 0:
+        return -1.0, 0.0
+    kk, frac, u = _straight_foot(x, y, k, table)
+    if kk >= 0:
+        return cum[kk] + frac * (cum[kk + 1] - cum[kk]), u
+    return _walk_position(x, y, k, vertices, cum, closed, length)
+
+
+@nb.njit(inline="always", cache=True)
+def _curve_column(x, y, grid, gx0, gy0, inv_cell, vertices, cum, closed, length, table,
+                  spacing, width):
+    """Base column (-1 outside the lookup's reach) and signed offset u of (x, y): what
+    ``_curve_position`` gives, with the column ``int(s / spacing)`` taken straight from the
+    segment on the fast path (the segments are one column spacing long)."""
+    k = _cell_segment(x, y, grid, gx0, gy0, inv_cell)
+    if k < 0:
+        return -1, 0.0
+    kk, _, u = _straight_foot(x, y, k, table)
+    if kk >= 0:
+        return kk, u
+    s, u = _walk_position(x, y, k, vertices, cum, closed, length)
+    c = int(s / spacing)
+    if c >= width:
+        c = width - 1
+    return c, u
+
+
 @nb.njit(parallel=True, cache=True)
 def curve_coords(xyz, grid, gx0, gy0, cell, vertices, cum, closed, table):
     """(s, u) of every point; s = -1 outside reach."""
@@ -148,6 +185,49 @@ def curve_coords(xyz, grid, gx0, gy0, cell, vertices, cum, closed, table):
         s[i] = si
         u[i] = ui
     return s, u
+
+
+@nb.njit(parallel=True, cache=True)
+def sample_columns(xyz, stride, grid, gx0, gy0, cell, vertices, cum, closed, table, spacing,
+                   width):
+    """Base column (-1 out of reach), offset u (rounded to float32, as ``curve_coords``
+    gives it) and height z of every ``stride``-th point, and how many of those have a NaN or
+    infinite coordinate (their column is -1)."""
+    m = (xyz.shape[0] + stride - 1) // stride
+    col = np.empty(m, dtype=np.int64)
+    u = np.empty(m, dtype=np.float64)
+    z = np.empty(m, dtype=np.float64)
+    bad = np.zeros(m, dtype=np.int8)
+    length = cum[cum.shape[0] - 1]
+    inv = 1.0 / cell
+    for j in nb.prange(m):
+        i = j * stride
+        x = np.float64(xyz[i, 0])
+        y = np.float64(xyz[i, 1])
+        zz = np.float64(xyz[i, 2])
+        if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(zz)):
+            bad[j] = 1
+            col[j] = -1
+            continue
+        c, uu = _curve_column(x, y, grid, gx0, gy0, inv, vertices, cum, closed, length,
+                              table, spacing, width)
+        col[j] = c
+        u[j] = np.float32(uu)
+        z[j] = zz
+    return col, u, z, bad.sum()
+
+
+@nb.njit(cache=True)
+def column_extreme(col, values, keep, width, highest):
+    """Per column (0 .. width - 1): the lowest (or, with ``highest``, the highest) of the
+    kept values that fall in it; +inf (-inf) where none does."""
+    out = np.full(width, -np.inf if highest else np.inf)
+    for i in range(col.shape[0]):
+        if keep[i]:
+            c = col[i]
+            if (values[i] > out[c]) if highest else (values[i] < out[c]):
+                out[c] = values[i]
+    return out
 
 
 # columns of the per-image-column table that project_points makes from j0 and start_u
@@ -246,24 +326,32 @@ def _project_chunk(xyz, lo, hi, keys, grid, gx0, gy0, inv_cell, vertices, cum, c
     """Z-buffer points [lo, hi) into ``keys`` (column-major: a column's rows are adjacent in
     memory, as a scan's neighbouring points mostly fall in one column): depth bits in the
     high word, point index in the low word, so one unsigned minimum keeps the nearest point
-    (the lower index on a tie)."""
+    (the lower index on a tie). Returns the number of points with a NaN or infinite
+    coordinate (skipped: the caller refuses the cloud)."""
     w2 = 2 * width
     band = min(radius, 0.1)
+    bad = 0
     for i in range(lo, hi):
-        s, u = _curve_position(np.float64(xyz[i, 0]), np.float64(xyz[i, 1]), grid, gx0, gy0,
-                               inv_cell, vertices, cum, closed, length, table)
-        if s < 0.0:
+        x = np.float64(xyz[i, 0])
+        y = np.float64(xyz[i, 1])
+        z = np.float64(xyz[i, 2])
+        c, u = _curve_column(x, y, grid, gx0, gy0, inv_cell, vertices, cum, closed, length,
+                             table, spacing, width)
+        if c < 0:  # out of reach; a NaN or infinite x or y lands here too
+            if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(z)):
+                bad += 1
             continue
-        c = int(s / spacing)
-        if c >= width:
-            c = width - 1
-        v = np.float64(xyz[i, 2]) - ground[c]
+        if not np.isfinite(z):
+            bad += 1
+            continue
+        v = z - ground[c]
         # path a sees the point at +u in column c, path b at -u in its mirrored column
         row, d = _row_depth(u, v, cols, c, p, radius, band, arc_rows, top_rows, step)
         _zbuffer(keys, c, row, d, i, height)
         col = w2 - 1 - c
         row, d = _row_depth(-u, v, cols, col, p, radius, band, arc_rows, top_rows, step)
         _zbuffer(keys, col, row, d, i, height)
+    return bad
 
 
 @nb.njit(inline="always", cache=True)
@@ -272,8 +360,9 @@ def _zbuffer(keys, col, row, d, i, height):
     if row < 0 or row >= height or d <= 0.0:
         return
     key = (np.uint64(_f32_bits(np.float32(d))) << np.uint64(32)) | np.uint64(i)
-    if key < keys[col, row]:
-        keys[col, row] = key
+    # always store, without a branch on the comparison: which point is nearer is as good
+    # as random, and a mispredicted branch costs more than the store
+    keys[col, row] = min(key, keys[col, row])
 
 
 @nb.njit(parallel=True, cache=True)
@@ -286,19 +375,21 @@ def project_points(xyz, grid, gx0, gy0, cell, vertices, cum, closed, table, spac
     split into ``nchunks`` ranges, each z-buffered into its own buffer in parallel, then
     merged; ties go to the lower point index, so the result does not depend on threading.
 
-    Returns the (height, 2 * width) depth buffer (inf where empty) and the index of the
-    point in each pixel (-1 where empty).
+    Returns the (height, 2 * width) depth buffer (inf where empty), the index of the
+    point in each pixel (-1 where empty), and the number of points with a NaN or infinite
+    coordinate (left out; checking here spares the caller a pass over the points).
     """
     n = xyz.shape[0]
     w2 = 2 * width
     length = cum[cum.shape[0] - 1]
     inv = 1.0 / cell
     keys = np.empty((nchunks, w2, height), dtype=np.uint64)
+    bad = np.zeros(nchunks, dtype=np.int64)
     for t in nb.prange(nchunks):
         keys[t] = EMPTY
         lo = n * t // nchunks
         hi = n * (t + 1) // nchunks
-        _project_chunk(xyz, lo, hi, keys[t], grid, gx0, gy0, inv, vertices, cum, closed,
+        bad[t] = _project_chunk(xyz, lo, hi, keys[t], grid, gx0, gy0, inv, vertices, cum, closed,
                        length, table, spacing, width, ground, cols, p, radius, arc_rows,
                        top_rows, step, height)
     depth = np.empty((height, w2), dtype=np.float32)
@@ -319,73 +410,87 @@ def project_points(xyz, grid, gx0, gy0, cell, vertices, cum, closed, table, spac
                     else:
                         depth[r, c] = _bits_f32(np.uint32(key >> np.uint64(32)))
                         index[r, c] = np.int32(key & np.uint64(0x7FFF_FFFF))
-    return depth, index
+    return depth, index, bad.sum()
 
 
 @nb.njit(inline="always", cache=True)
-def _fill_row(depth, index, observed, filled, r, c0, c1, min_neighbours):
-    """Row r of fill_holes, columns [c0, c1) (one path)."""
+def _nearest_neighbour(depth, index, r, c, c0, c1, min_neighbours):
+    """The nearest of the observed 8-neighbours of (r, c) within columns [c0, c1), as
+    (point, depth), if there are at least ``min_neighbours`` of them; else (-1, inf)."""
     h = depth.shape[0]
-    for c in range(c0, c1):
-        if observed[r, c]:
+    count = 0
+    best = np.float32(np.inf)
+    pick = -1
+    for dr in range(-1, 2):
+        rr = r + dr
+        if rr < 0 or rr >= h:
             continue
-        count = 0
-        best = np.float32(np.inf)
-        pick = -1
-        for dr in range(-1, 2):
-            rr = r + dr
-            if rr < 0 or rr >= h:
+        for dc in range(-1, 2):
+            cc = c + dc
+            if (dr == 0 and dc == 0) or cc < c0 or cc >= c1:
                 continue
-            for dc in range(-1, 2):
-                cc = c + dc
-                if (dr == 0 and dc == 0) or cc < c0 or cc >= c1:
-                    continue
-                if observed[rr, cc]:
-                    count += 1
-                    if depth[rr, cc] < best:
-                        best = depth[rr, cc]
-                        pick = index[rr, cc]
-        if count >= min_neighbours:
-            depth[r, c] = best
-            index[r, c] = pick
-            filled[r] += 1
+            if index[rr, cc] >= 0:
+                count += 1
+                if depth[rr, cc] < best:
+                    best = depth[rr, cc]
+                    pick = index[rr, cc]
+    if count < min_neighbours:
+        return -1, np.float32(np.inf)
+    return pick, best
+
+
+TILE = 64  # columns per tile of compose_pixels
+
+
+def compose_tiles(bounds: np.ndarray) -> np.ndarray:
+    """Tiles of at most TILE columns that do not cross a path's bounds: rows of (first
+    column, end column, path's first column, path's end column)."""
+    tiles = [(a, min(a + TILE, hi), lo, hi)
+             for lo, hi in itertools.pairwise(bounds) for a in range(lo, hi, TILE)]
+    return np.asarray(tiles, dtype=np.int64).reshape(-1, 4)
 
 
 @nb.njit(parallel=True, cache=True)
-def fill_holes(depth, index, bounds, min_neighbours):
-    """Fill, in place, empty pixels that have >= ``min_neighbours`` observed pixels among
-    their 8 neighbours with the nearest neighbour's depth and point. ``bounds`` splits the
-    columns into paths ([bounds[k], bounds[k + 1]) each); neighbours are looked for within a
-    path. Decisions use the unfilled image only: a pixel reads only neighbours observed
-    before filling, which filling never changes, so rows run in parallel without copies.
-    Returns the number of pixels filled."""
-    h, w = depth.shape
-    observed = np.empty((h, w), dtype=np.bool_)
-    for r in nb.prange(h):
-        for c in range(w):
-            observed[r, c] = index[r, c] >= 0
-    filled = np.zeros(h, dtype=np.int64)
-    for r in nb.prange(h):
-        for path in range(bounds.shape[0] - 1):
-            _fill_row(depth, index, observed, filled, r, bounds[path], bounds[path + 1],
-                      min_neighbours)
-    return filled.sum()
+def compose_pixels(depth, index, tiles, fill, min_neighbours, colors, has_colors, shadow,
+                   has_shadow, channels, mask, shadow_out):
+    """Write the image's colour and depth channels, its mask and shadow flags from the
+    z-buffer's ``depth`` and ``index`` (read only), filling sampling gaps on the way.
 
-
-@nb.njit(parallel=True, cache=True)
-def gather_pixels(index, colors, has_colors, shadow, has_shadow, rgb_out, shadow_out):
-    """Colour (and shadow flag) of each pixel's point; grey where the cloud has no colour.
-
-    Column by column: a column's points lie close together in a scan's order, so the
-    colour reads stay in cache.
+    With ``fill``, an empty pixel with >= ``min_neighbours`` observed pixels among its 8
+    neighbours within its path takes the nearest of them (its depth and its point); the
+    decision reads only the z-buffer, so tiles run in parallel. Every pixel of
+    ``channels[0:4]``, ``mask`` and (with ``has_shadow``) ``shadow_out`` is written: empty
+    pixels get colour 0 and depth inf. Tile by tile (``compose_tiles``), row by row within
+    one: the writes run along rows and a tile's points, neighbours in a scan's order, stay
+    in cache. Returns the number of pixels filled.
     """
-    h, w = index.shape
-    for c in nb.prange(w):
+    h = depth.shape[0]
+    filled = np.zeros(tiles.shape[0], dtype=np.int64)
+    grey = np.float32(0.5)
+    for t in nb.prange(tiles.shape[0]):
+        a, b, lo, hi = tiles[t, 0], tiles[t, 1], tiles[t, 2], tiles[t, 3]
+        n = 0
         for r in range(h):
-            i = index[r, c]
-            if i < 0:
-                continue
-            for ch in range(3):
-                rgb_out[ch, r, c] = colors[i, ch] if has_colors else np.float32(0.5)
-            if has_shadow:
-                shadow_out[r, c] = shadow[i]
+            for c in range(a, b):
+                i = index[r, c]
+                d = depth[r, c]
+                if i < 0 and fill:
+                    i, d = _nearest_neighbour(depth, index, r, c, lo, hi, min_neighbours)
+                    if i >= 0:
+                        n += 1
+                if i < 0:
+                    mask[r, c] = False
+                    for ch in range(3):
+                        channels[ch, r, c] = 0.0
+                    channels[3, r, c] = np.inf
+                    if has_shadow:
+                        shadow_out[r, c] = False
+                    continue
+                mask[r, c] = True
+                for ch in range(3):
+                    channels[ch, r, c] = colors[i, ch] if has_colors else grey
+                channels[3, r, c] = d
+                if has_shadow:
+                    shadow_out[r, c] = shadow[i]
+        filled[t] = n
+    return filled.sum()

@@ -48,15 +48,15 @@ def build_lookup(curve: BaseCurve, *, reach: float = _REACH, max_cells: int = 60
     """Rasterise the base curve's neighbourhood: each cell within ``reach`` gets the index of
     the nearest segment (a Euclidean distance transform from the rasterised curve).
 
-    Cells are two segments wide: the kernels start from the cell's segment and find the
+    Cells are four segments wide: the kernels start from the cell's segment and find the
     point's own (along a straight run directly, round a corner by walking), so a finer
-    raster would only cost time.
+    raster would only cost time (the results are the same at two segments).
     """
     vertices = curve.vertices
     cum = np.arange(len(vertices), dtype=np.float64) * curve.spacing
     lo = vertices.min(axis=0) - reach
     hi = vertices.max(axis=0) + reach
-    cell = 2 * curve.spacing
+    cell = 4 * curve.spacing
     while math.prod(np.ceil((hi - lo) / cell)) > max_cells:
         cell *= 1.5
     nx, ny = (int(v) for v in np.ceil((hi - lo) / cell))
@@ -113,9 +113,7 @@ def _smooth(values: np.ndarray, window: int, closed: bool, kind: str) -> np.ndar
 def estimate_ground(col: np.ndarray, u: np.ndarray, z: np.ndarray, width: int, *,
                     spacing: float, closed: bool) -> np.ndarray:
     """Per-column ground height: the lowest points near the curve, median-smoothed over 1 m."""
-    near = np.abs(u) < 1.5
-    low = np.full(width, np.inf)
-    np.minimum.at(low, col[near], z[near])
+    low = _kernels.column_extreme(col, z, np.abs(u) < 1.5, width, False)
     low[~np.isfinite(low)] = np.nan
     low = _fill_columns(low, closed)
     return _smooth(low, round(1.0 / spacing), closed, "median")
@@ -136,9 +134,7 @@ def estimate_guide(col: np.ndarray, u: np.ndarray, v: np.ndarray, width: int, *,
     """Expected height per column from the highest observed points along the footprint:
     the per-column maximum, spread over 1.5 m either side (eroded stretches take their
     neighbours' height) and averaged over 1 m."""
-    body = (np.abs(u) <= face + 0.1) & (v > 0)
-    top = np.full(width, -np.inf)
-    np.maximum.at(top, col[body], v[body])
+    top = _kernels.column_extreme(col, v, (np.abs(u) <= face + 0.1) & (v > 0), width, True)
     top[~np.isfinite(top)] = np.nan
     top = _fill_columns(top, closed)
     top = _smooth(top, round(3.0 / spacing), closed, "max")
@@ -262,14 +258,17 @@ def plan_camera(cloud: PointCloud, footprint: Footprint, *, pixel_size: float = 
     curve = base_curve(footprint, cloud.origin[:2], pixel_size=pixel_size,
                        corner_radius=corner_radius)
     lookup = build_lookup(curve)
-    stride = max(1, -(-len(cloud) // _ESTIMATE_POINTS))
-    sample = cloud.xyz[::stride]
-    s, u = curve_coordinates(sample, lookup)
-    near = s >= 0
+    xyz = np.ascontiguousarray(cloud.xyz, dtype=np.float32)
+    col, u, z, bad = _kernels.sample_columns(
+        xyz, max(1, -(-len(xyz) // _ESTIMATE_POINTS)), lookup.grid, lookup.x0, lookup.y0,
+        lookup.cell, lookup.vertices, lookup.cum, lookup.closed, lookup.table, curve.spacing,
+        curve.width)
+    if bad:  # before the estimates read them (the projection kernel counts the rest)
+        _refuse_nonfinite(_kernels.count_nonfinite(xyz))
+    near = col >= 0
     if near.sum() < 10:
         raise FootprintError(outside_message(cloud, footprint))
-    s, u, z = s[near], u[near].astype(np.float64), sample[near, 2].astype(np.float64)
-    col = np.minimum((s / curve.spacing).astype(np.int64), curve.width - 1)
+    col, u, z = col[near], u[near], z[near]
     if footprint.ground_z is not None:
         ground = np.full(curve.width, footprint.ground_z - cloud.origin[2])
     else:
@@ -301,13 +300,17 @@ def plan_camera(cloud: PointCloud, footprint: Footprint, *, pixel_size: float = 
 
 
 def _check_cloud(cloud: PointCloud) -> None:
+    """Refuse an empty or oversized cloud. Non-finite coordinates are counted where the
+    points are read anyway: in the estimates' sample (``plan_camera``) and in the kernel."""
     if len(cloud) == 0:
         raise PirqaInputError("the cloud has no points", source="cloud")
     if len(cloud) >= _kernels.MAX_POINTS:
         raise PirqaInputError(f"{len(cloud)} points are more than one projection takes "
                               f"({_kernels.MAX_POINTS - 1}); crop the structure or thin the "
                               "cloud first", source="cloud")
-    bad = _kernels.count_nonfinite(np.ascontiguousarray(cloud.xyz))
+
+
+def _refuse_nonfinite(bad: int) -> None:
     if bad:
         raise PirqaInputError(f"{bad} points have NaN or infinite coordinates; "
                               "remove them before projecting", source="cloud")
@@ -337,7 +340,7 @@ def project_cloud(cloud: PointCloud, footprint: Footprint, *, pixel_size: float 
         Distance of the slit camera from the faces, metres.
     fill_holes : bool
         Fill single-pixel sampling gaps from their neighbours (see
-        :func:`fill_sampling_holes`); the count is kept in ``meta["pixels_gap_filled"]``.
+        :func:`assemble`); the count is kept in ``meta["pixels_gap_filled"]``.
     reference : bool
         Use the slow NumPy reference instead of the kernel (for tests).
 
@@ -355,53 +358,47 @@ def project_cloud(cloud: PointCloud, footprint: Footprint, *, pixel_size: float 
 
 
 def project_kernel(xyz: np.ndarray, cam: Camera) -> tuple[np.ndarray, np.ndarray]:
+    """Depth and point index of each pixel (``_kernels.project_points``); refuses points
+    with NaN or infinite coordinates."""
     lk, sh = cam.lookup, cam.shape
-    return _kernels.project_points(
+    depth, index, bad = _kernels.project_points(
         np.ascontiguousarray(xyz, dtype=np.float32), lk.grid, lk.x0, lk.y0, lk.cell,
         lk.vertices, lk.cum, lk.closed, lk.table, cam.curve.spacing, cam.curve.width,
         np.ascontiguousarray(cam.ground, dtype=np.float64),
         _kernels.column_table(cam.turn_rows, cam.start_u, cam.pixel_size, sh.radius,
                               sh.top_rows), cam.pixel_size, sh.radius,
         sh.arc_rows, sh.top_rows, sh.step, cam.height_px, max(1, numba.get_num_threads()))
-
-
-def fill_sampling_holes(depth: np.ndarray, index: np.ndarray, *,
-                        path_bounds: Sequence[int] | None = None,
-                        min_neighbours: int = 5) -> int:
-    """Fill, in place, empty pixels that are sampling gaps rather than missing surface.
-
-    A scan about as dense as the pixel grid leaves a fifth or more of the pixels of an
-    intact face empty, because points and pixels do not line up. An empty pixel with at
-    least ``min_neighbours`` observed pixels among its 8 neighbours (within its camera
-    path: ``path_bounds`` are the paths' first columns and the image width) takes the
-    nearest of them (its depth and its point). Larger holes (erosion, gaps in the scan)
-    stay empty. Returns the number of pixels filled.
-    """
-    bounds = np.asarray(path_bounds if path_bounds is not None else (0, depth.shape[1]),
-                        dtype=np.int64)
-    return int(_kernels.fill_holes(depth, index, bounds, min_neighbours))
+    _refuse_nonfinite(int(bad))
+    return depth, index
 
 
 def assemble(cloud: PointCloud, footprint: Footprint, cam: Camera, depth: np.ndarray,
-             index: np.ndarray, *, fill_holes: bool = True) -> McopImage:
-    """Turn the kernel's depth and index buffers into an :class:`McopImage`."""
+             index: np.ndarray, *, fill_holes: bool = True,
+             min_neighbours: int = 5) -> McopImage:
+    """Turn the kernel's depth and index buffers (left as they are) into an
+    :class:`McopImage`.
+
+    With ``fill_holes``, empty pixels that are sampling gaps rather than missing surface are
+    filled: a scan about as dense as the pixel grid leaves a fifth or more of the pixels of
+    an intact face empty, because points and pixels do not line up. An empty pixel with at
+    least ``min_neighbours`` observed pixels among its 8 neighbours, within its camera path
+    (the paths' neighbouring columns are far apart in space), takes the nearest of them (its
+    depth and its point). Larger holes (erosion, gaps in the scan) stay empty.
+    """
     height, width2 = depth.shape
-    filled = 0
-    if fill_holes:  # path by path: the paths' neighbouring columns are far apart in space
-        w = cam.curve.width
-        filled = fill_sampling_holes(depth, index, path_bounds=(0, w, 2 * w))
-    mask = index >= 0
-    channels = np.zeros((5, height, width2), dtype=np.float32)
+    w = cam.curve.width
+    channels = np.empty((5, height, width2), dtype=np.float32)
+    mask = np.empty((height, width2), dtype=bool)
     has_shadow = "shadow" in cloud.extra
-    shadow = np.zeros((height, width2), dtype=bool)
+    shadow = np.empty((height, width2) if has_shadow else (1, 1), dtype=bool)
     colors = cloud.colors if cloud.colors is not None else np.zeros((1, 3), np.float32)
     flags = np.asarray(cloud.extra["shadow"], dtype=bool) if has_shadow else np.zeros(1, bool)
-    _kernels.gather_pixels(index, colors, cloud.colors is not None, flags, has_shadow,
-                           channels[0:3], shadow)
-    channels[3] = depth
+    filled = int(_kernels.compose_pixels(
+        depth, index, _kernels.compose_tiles(np.array([0, w, 2 * w])), fill_holes,
+        min_neighbours, colors, cloud.colors is not None, flags, has_shadow, channels, mask,
+        shadow))
     rotation_channel(cam.turn_rows, height_px=height, shape=cam.shape, out=channels[4])
     shadow = shadow if has_shadow else None
-    w = cam.curve.width
     centers = np.concatenate([cam.curve.centers, cam.curve.centers[::-1]])
     normals = np.concatenate([cam.curve.normals, -cam.curve.normals[::-1]])
     ground = np.concatenate([cam.ground, cam.ground[::-1]])
@@ -460,6 +457,7 @@ def _row_depth_reference(u, v, j0, start_u, p, shape: TurnShape):
 def project_reference(xyz: np.ndarray, cam: Camera) -> tuple[np.ndarray, np.ndarray]:
     """Slow, obvious projection: brute-force nearest segment, vectorised rows, sort z-buffer."""
     xyz = np.asarray(xyz, dtype=np.float32).astype(np.float64)
+    _refuse_nonfinite(int((~np.isfinite(xyz)).any(axis=1).sum()))
     verts = cam.lookup.vertices
     a, b = verts[:-1], verts[1:]
     seg = b - a
