@@ -14,6 +14,9 @@ Open3D is timed three ways, each in its own process:
   sees only a few percent of the points and discards the rest before any z-buffering;
   kept for comparison with the earlier figures.
 
+``project_1cpu`` repeats the projection pinned to one CPU with one Numba thread, beside
+``all_in_view_1cpu``.
+
 Each stage runs in its own child process so that its peak memory (VmHWM) is its own.
 Usage: python bench/mcop_bench.py [--points 15000000] [--repeats 5]
 """
@@ -64,14 +67,20 @@ def _stage(name: str, workdir: str, repeats: int, queue) -> None:
             times.append(time.perf_counter() - t)
             info["points"] = len(cloud)
             del cloud
-    elif name == "project" or name.startswith("open3d"):
+    elif name.startswith(("project", "open3d")):
         xyz = np.load(work / "xyz.npy")
         colors = np.load(work / "colors.npy")
         origin = np.load(work / "origin.npy")
         info["input_mb"] = (xyz.nbytes + colors.nbytes) / 2**20
         base = _rss_mb()
-        if name == "project":
+        if name.startswith("project"):
             from pirqa.cloud import PointCloud
+
+            if name == "project_1cpu":  # for comparison with Open3D on one CPU
+                import numba
+
+                os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
+                numba.set_num_threads(1)
 
             cloud = PointCloud(xyz=xyz, origin=origin, colors=colors)
             fp = load_footprint(work / "footprint.geojson")
@@ -83,10 +92,11 @@ def _stage(name: str, workdir: str, repeats: int, queue) -> None:
                 times.append(time.perf_counter() - t)
             info["shape"] = list(image.channels.shape[1:])
             info["observed_pixels"] = int(image.mask.sum())
-            from pirqa.mcop import save_mcop
-
-            save_mcop(work / "building.npz", image)
             info["warm_peak_mb"] = base_peak
+            if name == "project":
+                from pirqa.mcop import save_mcop
+
+                save_mcop(work / "building.npz", image)
         else:
             info.update(_open3d_stage(name, xyz, work, repeats, times))
     elif name == "reproject":
@@ -201,7 +211,7 @@ def main(argv=None) -> dict:
         for stage in ("read", "project"):
             results[stage] = run_stage(stage, tmp, args.repeats)
         (work / "shape.json").write_text(json.dumps(results["project"]["shape"]))
-        for stage in OPEN3D_STAGES:
+        for stage in (*OPEN3D_STAGES, "project_1cpu"):
             results[stage] = run_stage(stage, tmp, args.repeats)
         results["reproject"] = run_stage("reproject", tmp, args.repeats)
     pr = results["project"]
@@ -210,6 +220,9 @@ def main(argv=None) -> dict:
     # the target is held to Open3D's fastest like-for-like configuration
     best = min(results[s]["median_s"] for s in OPEN3D_STAGES[:2])
     results["ratio_project_vs_open3d"] = pr["median_s"] / best
+    # both on one CPU, all points in view
+    one_cpu = results["open3d_all_in_view_1cpu"]["median_s"]
+    results["ratio_project_1cpu_vs_open3d_1cpu"] = results["project_1cpu"]["median_s"] / one_cpu
     # peak of the projecting process (interpreter, libraries and the input arrays included),
     # and the part above what it held before projecting, both over the input arrays' size
     results["project_peak_over_input"] = pr["peak_mb"] / pr["input_mb"]
