@@ -59,8 +59,9 @@ def test_kernel_matches_reference(case):
     cloud = cloud.subset(np.arange(0, len(cloud), 4))  # the reference is slow
     image = project_cloud(cloud, fp)
     ref = project_cloud(cloud, fp, reference=True)
-    # the kernel projects onto its lookup cell's segment; the reference searches every
-    # segment: they may differ where the nearest segment changes inside a 2 cm cell
+    # the kernel walks from its lookup cell's segment while the distance drops; the
+    # reference searches every segment: they may differ where the distance has a second
+    # minimum further along (inside a corner's fan)
     assert (ref.mask != image.mask).mean() < 0.002
     both = ref.mask & image.mask
     close = np.abs(ref.depth[both] - image.depth[both]) < 0.002
