@@ -79,7 +79,7 @@ def _stage(name: str, workdir: str, repeats: int, queue) -> None:
             if name == "project_1cpu":  # for comparison with Open3D on one CPU
                 import numba
 
-                os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
+                _pin_to_one_cpu()
                 numba.set_num_threads(1)
 
             cloud = PointCloud(xyz=xyz, origin=origin, colors=colors)
@@ -112,6 +112,10 @@ def _stage(name: str, workdir: str, repeats: int, queue) -> None:
     queue.put(info)
 
 
+def _pin_to_one_cpu() -> None:
+    os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
+
+
 def open3d_camera(xyz, shape, view: str):
     """Points in an Open3D camera frame (x right, y down, z forward) and the intrinsics.
 
@@ -141,7 +145,7 @@ def _open3d_stage(name: str, xyz, work: Path, repeats: int, times: list) -> dict
     import numpy as np
 
     if name.endswith("_1cpu"):  # before Open3D starts its thread pool
-        os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
+        _pin_to_one_cpu()
     import open3d as o3d
 
     h, w = json.loads((work / "shape.json").read_text())

@@ -408,9 +408,9 @@ def project_points(xyz, grid, gx0, gy0, cell, vertices, cum, closed, table, spac
         keys[t] = EMPTY
         lo = n * t // nchunks
         hi = n * (t + 1) // nchunks
-        bad[t] = _project_chunk(xyz, lo, hi, keys[t], grid, gx0, gy0, inv, vertices, cum, closed,
-                       length, table, spacing, width, ground, cols, p, radius, arc_rows,
-                       top_rows, step, height)
+        bad[t] = _project_chunk(xyz, lo, hi, keys[t], grid, gx0, gy0, inv, vertices, cum,
+                                closed, length, table, spacing, width, ground, cols, p, radius,
+                                arc_rows, top_rows, step, height)
     depth = np.empty((height, w2), dtype=np.float32)
     index = np.empty((height, w2), dtype=np.int32)
     block = 64  # merge and transpose in square blocks

@@ -457,7 +457,7 @@ def _row_depth_reference(u, v, j0, start_u, p, shape: TurnShape):
 def project_reference(xyz: np.ndarray, cam: Camera) -> tuple[np.ndarray, np.ndarray]:
     """Slow, obvious projection: brute-force nearest segment, vectorised rows, sort z-buffer."""
     xyz = np.asarray(xyz, dtype=np.float32).astype(np.float64)
-    _refuse_nonfinite(int((~np.isfinite(xyz)).any(axis=1).sum()))
+    _refuse_nonfinite(_kernels.count_nonfinite(xyz))
     verts = cam.lookup.vertices
     a, b = verts[:-1], verts[1:]
     seg = b - a
