@@ -16,7 +16,7 @@ from starlette.concurrency import run_in_threadpool
 
 from pirqa.storage import LocalStore
 from services.api.deps import SettingsDep, StoreDep
-from services.api.errors import Forbidden, NotFound, error_responses
+from services.api.errors import Forbidden, Invalid, NotFound, error_responses
 from services.api.uploads.routes import spool_body
 
 router = APIRouter(tags=["blobs"], include_in_schema=False,
@@ -46,15 +46,22 @@ def get_blob(key: str, store: StoreDep, expires: Annotated[int, Query()] = 0,
 async def put_blob(key: str, request: Request, store: StoreDep, settings: SettingsDep,
                    expires: Annotated[int, Query()] = 0, sig: Annotated[str, Query()] = "",
                    upload_id: Annotated[str, Query()] = "",
-                   part: Annotated[int, Query(ge=0, le=10000)] = 0) -> dict[str, object]:
+                   part: Annotated[int, Query(ge=0, le=10000)] = 0,
+                   size: Annotated[int, Query(ge=0)] = -1) -> dict[str, object]:
     local = _local(store)
-    if not local.verify("PUT", key, expires=expires, sig=sig, upload_id=upload_id, part=part):
+    if size < 0 or not local.verify("PUT", key, expires=expires, sig=sig,
+                                    upload_id=upload_id, part=part, size=size):
         raise Forbidden(_DENIED)
-    limit = settings.max_upload_bytes
-    spool, size, digest = await spool_body(request, limit=limit, what="the body")
+    # the signed size, not max_upload_bytes: the quota counted the size the URL was made for
+    what = f"part {part}" if upload_id else "the body"
+    spool, got, digest = await spool_body(request, limit=min(size, settings.max_upload_bytes),
+                                          what=what)
     with spool:
+        if got != size:
+            raise Invalid(f"{what} must have exactly {size} bytes, got {got}; send it again "
+                          "with the size this link was made for")
         if upload_id:
-            info = await run_in_threadpool(local.upload_part, key, upload_id, part, spool, size)
+            info = await run_in_threadpool(local.upload_part, key, upload_id, part, spool, got)
             return {"n": info.n, "size_bytes": info.size, "etag": info.etag, "sha256": digest}
-        obj = await run_in_threadpool(lambda: local.put_stream(key, spool, size))
+        obj = await run_in_threadpool(lambda: local.put_stream(key, spool, got))
         return {"key": key, "size_bytes": obj.size, "etag": obj.etag, "sha256": digest}

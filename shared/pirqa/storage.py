@@ -254,12 +254,16 @@ class ObjectStore(ABC):
         """A URL that downloads the object for ``ttl_s`` seconds."""
 
     @abstractmethod
-    def presign_put(self, key: str, ttl_s: int) -> str:
-        """A URL that accepts one PUT of the whole object for ``ttl_s`` seconds."""
+    def presign_put(self, key: str, ttl_s: int, *, size: int) -> str:
+        """A URL that accepts one PUT of exactly ``size`` bytes to ``key`` for ``ttl_s`` s."""
 
     @abstractmethod
-    def presign_upload_part(self, key: str, upload_id: str, n: int, ttl_s: int) -> str:
-        """A URL that accepts a PUT of part ``n`` of the multipart upload."""
+    def presign_upload_part(self, key: str, upload_id: str, n: int, ttl_s: int, *,
+                            size: int) -> str:
+        """A URL that accepts a PUT of part ``n`` of exactly ``size`` bytes.
+
+        The size is part of the signature: a URL handed out for a 1-byte part cannot store
+        more (the quota counts the declared size)."""
 
     @abstractmethod
     def check(self) -> None:
@@ -437,8 +441,9 @@ class LocalStore(ObjectStore):
 
     # signed URLs served by the API
     def _sign(self, method: str, key: str, expires: int, upload_id: str = "",
-              part: int = 0) -> str:
-        msg = f"{method}\n{key}\n{expires}\n{upload_id}\n{part}".encode()
+              part: int = 0, size: int | None = None) -> str:
+        length = "" if size is None else str(size)
+        msg = f"{method}\n{key}\n{expires}\n{upload_id}\n{part}\n{length}".encode()
         return hmac.new(self._secret, msg, hashlib.sha256).hexdigest()
 
     def _url(self, key: str, query: dict[str, Any]) -> str:
@@ -448,21 +453,26 @@ class LocalStore(ObjectStore):
         expires = int(time.time()) + int(ttl_s)
         return self._url(key, {"expires": expires, "sig": self._sign("GET", key, expires)})
 
-    def presign_put(self, key: str, ttl_s: int) -> str:
+    def presign_put(self, key: str, ttl_s: int, *, size: int) -> str:
         expires = int(time.time()) + int(ttl_s)
-        return self._url(key, {"expires": expires, "sig": self._sign("PUT", key, expires)})
+        return self._url(key, {"size": size, "expires": expires,
+                               "sig": self._sign("PUT", key, expires, size=size)})
 
-    def presign_upload_part(self, key: str, upload_id: str, n: int, ttl_s: int) -> str:
+    def presign_upload_part(self, key: str, upload_id: str, n: int, ttl_s: int, *,
+                            size: int) -> str:
         expires = int(time.time()) + int(ttl_s)
-        return self._url(key, {"upload_id": upload_id, "part": n, "expires": expires,
-                               "sig": self._sign("PUT", key, expires, upload_id, n)})
+        return self._url(key, {"upload_id": upload_id, "part": n, "size": size,
+                               "expires": expires,
+                               "sig": self._sign("PUT", key, expires, upload_id, n, size)})
 
     def verify(self, method: str, key: str, *, expires: int, sig: str, upload_id: str = "",
-               part: int = 0, now: float | None = None) -> bool:
-        """True if ``sig`` was made by this store for that request and has not expired."""
+               part: int = 0, size: int | None = None, now: float | None = None) -> bool:
+        """True if ``sig`` was made by this store for that request and has not expired.
+
+        A PUT's URL names the body's exact ``size``; the caller enforces it on the body."""
         if (now if now is not None else time.time()) > expires:
             return False
-        want = self._sign(method, key, expires, upload_id, part)
+        want = self._sign(method, key, expires, upload_id, part, size)
         return hmac.compare_digest(want, sig or "")
 
     def check(self) -> None:
@@ -699,14 +709,54 @@ class S3Store(ObjectStore):
                                                 expires=timedelta(seconds=ttl_s),
                                                 response_headers=headers)
 
-    def presign_put(self, key: str, ttl_s: int) -> str:
-        return self.client.presigned_put_object(self.bucket, check_key(key),
-                                                expires=timedelta(seconds=ttl_s))
+    def presign_put(self, key: str, ttl_s: int, *, size: int) -> str:
+        return self._presign_sized_put(key, ttl_s, size, {})
 
-    def presign_upload_part(self, key: str, upload_id: str, n: int, ttl_s: int) -> str:
-        return self.client.get_presigned_url(
-            "PUT", self.bucket, check_key(key), expires=timedelta(seconds=ttl_s),
-            extra_query_params={"uploadId": upload_id, "partNumber": str(n)})
+    def presign_upload_part(self, key: str, upload_id: str, n: int, ttl_s: int, *,
+                            size: int) -> str:
+        return self._presign_sized_put(key, ttl_s, size,
+                                       {"uploadId": upload_id, "partNumber": str(n)})
+
+    def _presign_sized_put(self, key: str, ttl_s: int, size: int,
+                           query: dict[str, str]) -> str:
+        """A SigV4 query-string signature over ``content-length`` and ``host``.
+
+        The SDK's presigner signs ``host`` only, so any body length would be accepted; with
+        ``content-length`` among the signed headers the S3 server recomputes the signature
+        from the request's own Content-Length and refuses (403) any other length, and a
+        chunked body without one."""
+        from urllib.parse import urlunsplit
+
+        from minio import signer
+        from minio import time as mtime
+        from minio.helpers import queryencode, sha256_hash
+
+        if not 1 <= int(ttl_s) <= 604800:
+            raise PirqaInputError("a presigned URL lives 1 s to 7 days", source="ttl_s")
+        region = self.client._get_region(self.bucket)
+        creds = self.client._provider.retrieve() if self.client._provider else None
+        if creds is None:
+            raise PirqaInputError("presigned URLs need S3 credentials", source="s3_access_key")
+        if creds.session_token:
+            query = {**query, "X-Amz-Security-Token": creds.session_token}
+        url = self.client._base_url.build(method="PUT", region=region, bucket_name=self.bucket,
+                                          object_name=check_key(key), query_params=query)
+        date = mtime.utcnow()
+        scope = signer._get_scope(date, region, "s3")
+        signed_headers = "content-length;host"
+        q = (url.query + "&" if url.query else "") + (
+            "X-Amz-Algorithm=AWS4-HMAC-SHA256"
+            f"&X-Amz-Credential={queryencode(creds.access_key + '/' + scope)}"
+            f"&X-Amz-Date={mtime.to_amz_date(date)}"
+            f"&X-Amz-Expires={int(ttl_s)}"
+            f"&X-Amz-SignedHeaders={queryencode(signed_headers)}")
+        canonical = (f"PUT\n{url.path or '/'}\n{signer._get_canonical_query_string(q)}\n"
+                     f"content-length:{int(size)}\nhost:{url.netloc}\n\n"
+                     f"{signed_headers}\nUNSIGNED-PAYLOAD")
+        to_sign = signer._get_string_to_sign(date, scope, sha256_hash(canonical))
+        signature = signer._get_signature(
+            signer._get_signing_key(creds.secret_key, date, region, "s3"), to_sign)
+        return urlunsplit(url._replace(query=q + "&X-Amz-Signature=" + signature))
 
     def check(self) -> None:
         self.client.bucket_exists(self.bucket)

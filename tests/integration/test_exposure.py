@@ -93,7 +93,7 @@ def test_a_presigned_part_url_accepts_that_part_only(s3_store) -> None:
     key = f"teams/t-{uuid.uuid4().hex[:6]}/uploads/u/c.ply"
     upload_id = s3_store.create_multipart(key)
     try:
-        url = s3_store.presign_upload_part(key, upload_id, 1, 60)
+        url = s3_store.presign_upload_part(key, upload_id, 1, 60, size=10)
         elsewhere = url.replace("partNumber=1", "partNumber=2")
         assert httpx.put(elsewhere, content=b"x" * 10, timeout=10).status_code == 403
         other_key = url.replace("/uploads/u/c.ply", "/uploads/u/d.ply")

@@ -61,7 +61,7 @@ def test_multipart_and_presigned_urls(store) -> None:
         store.list_parts(key + ".2", uid2)
     if isinstance(store, S3Store):  # the local store's URLs are served by the API (tested there)
         assert httpx.get(store.presign_get(key, 60)).content[-4:] == b"tail"
-        put = store.presign_put(key + ".direct", 60)
+        put = store.presign_put(key + ".direct", 60, size=6)
         assert httpx.put(put, content=b"direct").status_code == 200
         assert store.get_bytes(key + ".direct") == b"direct"
     store.check()

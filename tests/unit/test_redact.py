@@ -38,7 +38,7 @@ def test_keys_tokens_and_signatures_are_replaced() -> None:
 
 def test_local_store_signatures_are_replaced(tmp_path) -> None:
     store = LocalStore(tmp_path, secret_key="k")
-    url = store.presign_upload_part("teams/t/uploads/u/c.ply", "0" * 32, 3, 60)
+    url = store.presign_upload_part("teams/t/uploads/u/c.ply", "0" * 32, 3, 60, size=5)
     sig = url.split("sig=")[1]
     clean = redact.redact(f'127.0.0.1:5 - "PUT {url} HTTP/1.1" 200')
     assert sig not in clean and "sig=" + redact.MARK in clean and "part=3" in clean

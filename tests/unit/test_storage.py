@@ -121,12 +121,17 @@ def test_signed_urls_verify_and_expire(store: LocalStore) -> None:
     assert not store.verify("GET", key, expires=expires, sig=q["sig"], now=expires + 1)
     other = LocalStore(store.root, secret_key="different")
     assert not other.verify("GET", key, expires=expires, sig=q["sig"])
-    part = urlsplit(store.presign_upload_part("k/a", "u1", 3, 60))
+    part = urlsplit(store.presign_upload_part("k/a", "u1", 3, 60, size=1000))
     pq = {k: v[0] for k, v in parse_qs(part.query).items()}
+    assert pq["size"] == "1000"
     assert store.verify("PUT", "k/a", expires=int(pq["expires"]), sig=pq["sig"],
-                        upload_id="u1", part=3)
+                        upload_id="u1", part=3, size=1000)
     assert not store.verify("PUT", "k/a", expires=int(pq["expires"]), sig=pq["sig"],
-                            upload_id="u1", part=4)
+                            upload_id="u1", part=4, size=1000)
+    # the signature binds the part's size: a bigger body cannot ride on it
+    for size in (1001, 10**9, None):
+        assert not store.verify("PUT", "k/a", expires=int(pq["expires"]), sig=pq["sig"],
+                                upload_id="u1", part=3, size=size)
 
 
 def test_secret_key_is_made_once(tmp_path: Path, embedded_settings) -> None:

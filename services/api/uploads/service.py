@@ -120,7 +120,8 @@ def presign_part(*, upload: Upload, n: int, store: ObjectStore,
     """A URL that accepts a PUT of part ``n`` for ``ttl_s`` seconds; (url, size, expiry)."""
     require_open(upload)
     size = expected_part_size(upload, n)
-    url = store.presign_upload_part(upload.object_key, upload.multipart_id or "", n, ttl_s)
+    url = store.presign_upload_part(upload.object_key, upload.multipart_id or "", n, ttl_s,
+                                    size=size)
     return url, size, utcnow() + timedelta(seconds=ttl_s)
 
 

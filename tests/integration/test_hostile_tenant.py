@@ -1,0 +1,101 @@
+"""Hardening round two (issue 15): each attack of the red-team pass, replayed as described.
+
+Every test here failed before its fix. They run on the real PostgreSQL database of the suite,
+the local store served by the API, and the real S3 server (SeaweedFS) where the finding is
+about S3.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from urllib.parse import urlsplit
+
+import httpx
+import pytest
+from api_helpers import TEST_MAX_UPLOAD, make_app, sha256_hex
+from fastapi.testclient import TestClient
+from fixtures_services import seaweed  # noqa: F401 - fixture
+
+pytestmark = pytest.mark.integration
+
+
+def _tiny_upload(client, h, size: int = 1) -> dict:
+    data = b"x" * size
+    r = client.post("/v1/uploads", headers=h, json={
+        "filename": "scan.ply", "size_bytes": size, "sha256": sha256_hex(data)})
+    assert r.status_code == 201, r.text
+    return r.json()
+
+
+@pytest.fixture(scope="module")
+def s3_api(seaweed, api_settings, pg_engine):  # noqa: F811 - fixture
+    from pirqa.storage import S3Store
+
+    store = S3Store(endpoint=seaweed.endpoint, access_key=seaweed.access_key,
+                    secret_key=seaweed.secret_key, bucket="pirqa-hostile")
+    app = make_app(api_settings.replace(max_upload_bytes=50 * 1024 * 1024), store, pg_engine)
+    with TestClient(app) as c:
+        yield c, store
+
+
+# ------------------------------------------------- 1. quota bypass through a presigned part
+
+
+def test_a_presigned_part_url_on_the_local_store_takes_the_parts_size_only(
+        client, make_team, local_store) -> None:
+    team = make_team(roles=("member",))
+    h = team.auth()
+    up = _tiny_upload(client, h)
+    signed = client.post(f"/v1/uploads/{up['id']}/parts/1/url", headers=h).json()
+    url = urlsplit(signed["url"])
+    # the attack: 1 byte declared, far more sent to the part's URL (under max_upload_bytes)
+    big = b"y" * (TEST_MAX_UPLOAD - 10)
+    r = client.put(f"{url.path}?{url.query}", content=big)
+    assert r.status_code == 422, r.text
+    assert "1 byte" in r.json()["error"]["message"]
+    # a changed size in the URL breaks the signature
+    forged = url.query.replace("size=1", f"size={len(big)}")
+    assert forged != url.query
+    assert client.put(f"{url.path}?{forged}", content=big).status_code == 403
+    # nothing of it was kept, and usage is what was declared
+    key = f"teams/{team.id}/uploads/{up['id']}/scan.ply"
+    assert local_store.list_parts(key, _multipart_id(client, up)) == []
+    assert client.get("/v1/usage", headers=h).json()["storage_bytes"] == 1
+    # the right size still goes through
+    assert client.put(f"{url.path}?{url.query}", content=b"x").status_code == 200
+    assert client.post(f"/v1/uploads/{up['id']}/commit", headers=h).status_code == 200
+
+
+def _multipart_id(client, up: dict) -> str:
+    from sqlalchemy import select
+
+    from pirqa.db import Upload
+
+    session = client.app.state.sessionmaker()
+    try:
+        return session.scalar(select(Upload.multipart_id).where(Upload.id == up["id"]))
+    finally:
+        session.close()
+
+
+def test_a_presigned_part_url_on_s3_binds_the_content_length(s3_api, make_team) -> None:
+    client, store = s3_api
+    team = make_team(roles=("member",))
+    h = team.auth()
+    up = _tiny_upload(client, h)
+    signed = client.post(f"/v1/uploads/{up['id']}/parts/1/url", headers=h).json()
+    assert signed["size_bytes"] == 1
+    big = b"y" * (store.min_part_size + 1)
+    r = httpx.put(signed["url"], content=big, timeout=30)
+    assert r.status_code == 403, r.status_code
+    # neither a short body nor a chunked one without a length slips through
+    assert httpx.put(signed["url"], content=b"", timeout=30).status_code == 403
+    assert httpx.put(signed["url"], content=iter([b"y" * 100]), timeout=30).status_code == 403
+    key = f"teams/{team.id}/uploads/{up['id']}/scan.ply"
+    assert store.list_parts(key, _multipart_id(client, up)) == []
+    assert client.get("/v1/usage", headers=h).json()["storage_bytes"] == 1
+    assert httpx.put(signed["url"], content=b"x", timeout=30).status_code == 200
+    c = client.post(f"/v1/uploads/{up['id']}/commit", headers=h)
+    assert c.status_code == 200, c.text
+    assert store.stat(key).size == 1
+    assert hashlib.sha256(store.get_bytes(key)).hexdigest() == sha256_hex(b"x")
