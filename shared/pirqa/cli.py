@@ -3,12 +3,17 @@
 Each sub-command lives in its own module under :mod:`pirqa.commands` with a
 ``register(subparsers)`` function, so that the parts of the project stay independent.
 User errors (:class:`pirqa.errors.PirqaInputError`) become one line on stderr and exit 2.
+
+Building the parser imports only the command modules, whose top level and ``register``
+import nothing heavy (NumPy, Numba, torch load in ``run``): ``pirqa --help`` is a
+standard-library program, and a command names only its own module.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import importlib.util
 import sys
 
 from pirqa.errors import PirqaInputError
@@ -16,13 +21,16 @@ from pirqa.errors import PirqaInputError
 # module names under pirqa.commands, in the order they appear in --help
 COMMAND_MODULES = ("synth", "project", "reproject", "preview", "complete", "inpaint", "eval",
                    "train", "serve", "admin", "worker", "beat", "demo")
+# commands that another command's module registers
+_REGISTERED_BY = {"beat": "worker"}
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The ``pirqa`` parser; with ``only``, just that sub-command (what a run needs)."""
     parser = argparse.ArgumentParser(prog="pirqa", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
-    for name in COMMAND_MODULES:
+    for name in COMMAND_MODULES if only is None else (only,):
         try:
             module = importlib.import_module(f"pirqa.commands.{name}")
         except ModuleNotFoundError as exc:  # a command whose module is not written yet
@@ -33,8 +41,17 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _named_command(argv: list[str]) -> str | None:
+    """The module of the sub-command ``argv`` starts with, if any (else: the full parser)."""
+    if not argv or argv[0] not in COMMAND_MODULES:
+        return None
+    module = _REGISTERED_BY.get(argv[0], argv[0])
+    return module if importlib.util.find_spec(f"pirqa.commands.{module}") else None
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(_named_command(argv))
     args = parser.parse_args(argv)
     try:
         code = args.func(args)

@@ -31,7 +31,6 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.ndimage import gaussian_filter1d
 
 from pirqa.cloud import PointCloud
 from pirqa.errors import PirqaInputError
@@ -616,6 +615,8 @@ class _Erosion:
 
         def smooth(corr: float) -> np.ndarray:
             """Stationary smooth noise of unit variance and correlation length ``corr``."""
+            from scipy.ndimage import gaussian_filter1d  # scipy loads only when sampling
+
             sigma = corr / self.step
             x = gaussian_filter1d(rng.normal(size=len(self.S)), sigma, mode=mode)
             return x * math.sqrt(2.0 * math.sqrt(math.pi) * sigma)

@@ -8,8 +8,7 @@ from pathlib import Path
 
 
 def register(sub) -> None:
-    from pirqa.evaluation.baselines import METHODS
-    from pirqa.evaluation.harness import DEFAULT_STEPS, N_WINDOWS, PAPER_WINDOWS
+    from pirqa.evaluation import DEFAULT_STEPS, METHODS, N_WINDOWS, PAPER_WINDOWS
 
     p = sub.add_parser(
         "eval", help="score every method with the paper's protocol (results.md, results.json)",

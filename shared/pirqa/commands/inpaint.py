@@ -6,8 +6,6 @@ import dataclasses
 import sys
 import time
 
-import numpy as np
-
 
 def register(sub) -> None:
     p = sub.add_parser("inpaint", help="fill the missing pixels of an MCOP file with a model")
@@ -22,6 +20,8 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
+    import numpy as np
+
     from pirqa.mcop import load_mcop, save_mcop
     from pirqa.model import inpaint, load_generator
 

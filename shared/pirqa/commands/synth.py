@@ -8,6 +8,10 @@ from pathlib import Path
 
 from pirqa.errors import PirqaInputError
 
+# pirqa.synth.KINDS, written out so that building the CLI does not import NumPy (a unit test
+# keeps the two equal)
+KINDS = ("wall", "building", "tower")
+
 
 def _points(text: str) -> int:
     try:
@@ -18,8 +22,6 @@ def _points(text: str) -> int:
 
 
 def register(sub) -> None:
-    from pirqa.synth import KINDS
-
     p = sub.add_parser("synth", help="make a synthetic eroded structure with its ground truth")
     p.add_argument("--kind", required=True, choices=KINDS, help="what to build")
     p.add_argument("--seed", required=True, type=int, help="random seed (same seed, same sample)")

@@ -34,12 +34,9 @@ from typing import Any
 import numpy as np
 
 from pirqa.errors import PirqaInputError
+from pirqa.evaluation import LEARNED, METHODS, OPENCV, POINT  # noqa: F401  (re-exported)
 from pirqa.mcop.image import DEPTH, ROT, McopImage
 
-LEARNED = ("ours", "no_sim", "ssii_patch", "ssii", "uair")
-OPENCV = ("telea", "ns")
-POINT = ("point",)
-METHODS = (*LEARNED, *OPENCV, *POINT)  # what ``--methods`` may name
 NOT_RUN = {
     "acl_spc": "not reimplemented: ACL-SPC trains an adaptive closed-loop point network per "
                "category on a GPU; the CPU point baseline here is the Poisson one",

@@ -46,6 +46,7 @@ from typing import Any
 import numpy as np
 
 from pirqa.errors import PirqaInputError
+from pirqa.evaluation import DEFAULT_STEPS, N_WINDOWS, PAPER_WINDOWS  # noqa: F401  (re-exported)
 from pirqa.evaluation import baselines as bl
 from pirqa.evaluation.masks import WINDOW, IncompleteSet, make_incomplete_set
 from pirqa.evaluation.metrics import (
@@ -60,9 +61,6 @@ from pirqa.evaluation.metrics import (
 )
 from pirqa.mcop.image import DEPTH, McopImage
 
-PAPER_WINDOWS = 500  # the paper's 500 windows (``--windows 500``)
-N_WINDOWS = 20  # default: Inception at 299 x 299 costs ~0.5 s a window per method on a CPU
-DEFAULT_STEPS = 30  # per learned method: the CLI default finishes in minutes on a CPU
 DEFAULT_METHODS = bl.METHODS
 RESULTS_JSON, RESULTS_MD = "results.json", "results.md"
 
