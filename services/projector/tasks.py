@@ -37,6 +37,7 @@ class ProjectionInput:
     footprint: dict[str, Any]
     expected_height_m: float | None
     crs: str | None
+    team_max_points: int | None = None  # the team's quota_job_points
 
 
 def projection_params(params: dict[str, Any]) -> dict[str, Any]:
@@ -62,7 +63,7 @@ def projection_params(params: dict[str, Any]) -> dict[str, Any]:
 
 def load_input(job_id: str, upload_id: str | None, structure_id: str | None) -> ProjectionInput:
     """Read the upload and structure of a projection job (both must still exist)."""
-    from pirqa.db import Site, Structure, Upload
+    from pirqa.db import Site, Structure, Team, Upload
 
     if not upload_id:
         raise PirqaInputError("a projection job needs an upload_id (a committed cloud upload)",
@@ -83,10 +84,12 @@ def load_input(job_id: str, upload_id: str | None, structure_id: str | None) -> 
             raise PirqaInputError("the job's structure was deleted; create it again and submit "
                                   "a new job", source="structure_id")
         site = session.get(Site, structure.site_id)
+        team = session.get(Team, upload.team_id)
         return ProjectionInput(upload_key=upload.object_key, upload_filename=upload.filename,
                                footprint=dict(structure.footprint),
                                expected_height_m=structure.expected_height_m,
-                               crs=site.crs if site is not None else None)
+                               crs=site.crs if site is not None else None,
+                               team_max_points=team.quota_job_points if team else None)
 
 
 def _suffix(filename: str) -> str:
@@ -95,6 +98,11 @@ def _suffix(filename: str) -> str:
         if name.endswith(ext):
             return ext
     return Path(name).suffix or ".bin"
+
+
+def points_budget(installation: int, team: int | None) -> int:
+    """The points a job may read: the installation's budget, lowered by the team's quota."""
+    return installation if team is None else min(installation, team)
 
 
 def fetch_cloud(ctx: JobContext, job: ProjectionInput, *, downloaded: float, read: float):
@@ -115,7 +123,8 @@ def fetch_cloud(ctx: JobContext, job: ProjectionInput, *, downloaded: float, rea
                                   source=job.upload_filename) from None
     with ctx.stage("read", until=read):
         try:
-            cloud = read_cloud(path)
+            cloud = read_cloud(path, max_points=points_budget(ctx.settings.max_job_points,
+                                                              job.team_max_points))
         except PirqaInputError as exc:
             raise type(exc)(exc.message, source=job.upload_filename) from None
         ctx.count_points(len(cloud))

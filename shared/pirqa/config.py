@@ -57,6 +57,9 @@ class Settings:
     secret_key: str = ""
     # jobs
     job_max_attempts: int = 3
+    # the most points one job may read (checked from the file's header before decoding; a
+    # team's quota_job_points can lower it): about 24 bytes a point in memory, more with extras
+    max_job_points: int = 40_000_000
     # a queued job not picked up, or a running job without heartbeat, for this long is lost
     job_lost_after_s: int = 120
     heartbeat_interval_s: int = 15
@@ -88,6 +91,7 @@ class Settings:
         if not self.database_url:
             object.__setattr__(self, "database_url", f"sqlite:///{self.data_dir / 'pirqa.db'}")
         for name in ("max_upload_bytes", "part_size", "presign_ttl_s", "job_max_attempts",
+                     "max_job_points",
                      "visibility_timeout_s", "task_soft_time_limit_s", "task_time_limit_s",
                      "upload_retention_s", "retention_interval_s", "auth_fail_burst",
                      "auth_fail_per_minute", "quota_retry_after_s", "api_workers", "db_pool_size"):

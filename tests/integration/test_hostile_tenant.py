@@ -99,3 +99,88 @@ def test_a_presigned_part_url_on_s3_binds_the_content_length(s3_api, make_team) 
     assert c.status_code == 200, c.text
     assert store.stat(key).size == 1
     assert hashlib.sha256(store.get_bytes(key)).hexdigest() == sha256_hex(b"x")
+
+
+# ---------------------------------------------------- 3. a leaked key outlives its revocation
+
+
+def _bearer(token: str) -> dict[str, str]:
+    return {"Authorization": f"Bearer {token}"}
+
+
+def _own_id(client, token: str) -> str:
+    listed = client.get("/v1/keys", headers=_bearer(token)).json()
+    return next(k["id"] for k in listed if token.startswith(k["prefix"]))
+
+
+def test_revoking_a_leaked_key_revokes_every_key_rotated_from_it(client, make_team) -> None:
+    team = make_team(roles=("operator", "member"))
+    leaked = team.keys["member"]
+    leaked_id = _own_id(client, leaked)
+    # the attack: the leaked key rotates itself with the longest overlap, again and again
+    chain, current, current_id = [], leaked, leaked_id
+    for _ in range(5):
+        r = client.post(f"/v1/keys/{current_id}/rotate", headers=_bearer(current),
+                        json={"overlap_s": 86400})
+        assert r.status_code == 201, r.text
+        current, current_id = r.json()["key"], r.json()["id"]
+        chain.append(current)
+    assert all(client.get("/v1/sites", headers=_bearer(k)).status_code == 200
+               for k in [leaked, *chain])
+    # a key rotates once: a second rotation of the same key would fork the lineage
+    again = client.post(f"/v1/keys/{leaked_id}/rotate", headers=_bearer(leaked),
+                        json={"overlap_s": 86400})
+    assert again.status_code == 409, again.text
+    # the team's operator revokes the key it knows leaked: its successors die with it
+    r = client.post(f"/v1/keys/{leaked_id}/revoke", headers=team.auth("operator"))
+    assert r.status_code == 200, r.text
+    live = [k for k in [leaked, *chain]
+            if client.get("/v1/sites", headers=_bearer(k)).status_code != 401]
+    assert live == []
+    assert client.get("/v1/sites", headers=team.auth("operator")).status_code == 200
+    events = client.get(f"/v1/audit?action=key.revoke&target_id={leaked_id}",
+                        headers=team.auth("operator")).json()
+    assert len(events[0]["details"]["successors_revoked"]) == 5
+
+
+def test_revoking_a_successor_leaves_its_predecessors_overlap_alone(client, make_team) -> None:
+    team = make_team(roles=("member",))
+    old = team.keys["member"]
+    old_id = _own_id(client, old)
+    new = client.post(f"/v1/keys/{old_id}/rotate", headers=_bearer(old),
+                      json={"overlap_s": 600}).json()
+    newer = client.post(f"/v1/keys/{new['id']}/rotate", headers=_bearer(new["key"]),
+                        json={"overlap_s": 600}).json()
+    assert client.post(f"/v1/keys/{new['id']}/revoke", headers=_bearer(old)).status_code == 200
+    assert client.get("/v1/sites", headers=_bearer(newer["key"])).status_code == 401
+    assert client.get("/v1/sites", headers=_bearer(new["key"])).status_code == 401
+    assert client.get("/v1/sites", headers=_bearer(old)).status_code == 200
+
+
+def test_the_lineage_migration_links_existing_rotation_chains() -> None:
+    """Keys rotated before the lineage column existed get their chain's first key."""
+    from alembic import command
+    from fixtures_services import create_database, drop_database
+    from sqlalchemy import text
+
+    from pirqa.db import alembic_config, make_engine
+
+    url = create_database("pirqa_lineage")
+    try:
+        command.upgrade(alembic_config(url), "0001")
+        engine = make_engine(url)
+        with engine.begin() as conn:
+            conn.execute(text("INSERT INTO teams (id, name, created_at) "
+                              "VALUES ('t', 't', now())"))
+            for kid, parent in [("a", None), ("b", "a"), ("c", "b"), ("z", None)]:
+                conn.execute(text(
+                    "INSERT INTO api_keys (id, team_id, prefix, key_hash, role, created_at, "
+                    "rotated_from_id) VALUES (:id, 't', :id, :id, 'member', now(), :p)"),
+                    {"id": kid, "p": parent})
+        command.upgrade(alembic_config(url), "head")
+        with engine.connect() as conn:
+            lineage = dict(conn.execute(text("SELECT id, lineage_id FROM api_keys")).all())
+        engine.dispose()
+        assert lineage == {"a": "a", "b": "a", "c": "a", "z": "z"}
+    finally:
+        drop_database(url)

@@ -5,7 +5,14 @@ only), revoked (the next request with it fails: every request reads the key's ro
 cached) and rotated. Rotation makes a new key of the same team, role and name, shown once,
 and ends the old one: at once by default, or after an overlap of up to
 :data:`MAX_ROTATION_OVERLAP_S` seconds (``overlap_s``), so that a fleet of clients can switch
-over without an outage. The new key records the one it replaced (``rotated_from_id``).
+over without an outage. The new key records the one it replaced (``rotated_from_id``) and
+the first key of its chain (``lineage_id``).
+
+Lineage (issue 15): a leaked key could rotate itself again and again, each successor a fresh
+live key, and revoking the leaked one left them all working. Now revoking a key revokes every
+key of its lineage made after it (its successors), a key rotates once (a second rotation of
+the same key is refused: a lineage never forks), and a successor inherits its predecessor's
+expiry, so no rotation extends a key's life.
 """
 
 from __future__ import annotations
@@ -17,7 +24,7 @@ from datetime import datetime, timedelta
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from pirqa.db import ROLES, ApiKey, Team, utcnow
+from pirqa.db import ROLES, ApiKey, Team, new_id, utcnow
 from pirqa.errors import PirqaInputError
 from services.api.deps import Principal
 
@@ -35,7 +42,7 @@ def hash_token(token: str) -> str:
 
 
 def create(session: Session, *, team_id: str, role: str, name: str | None = None,
-           rotated_from_id: str | None = None, expires_at: datetime | None = None,
+           rotated_from: ApiKey | None = None, expires_at: datetime | None = None,
            commit: bool = True) -> tuple[ApiKey, str]:
     """Create a key for the team; return the row and the key itself (shown once)."""
     if role not in ROLES:
@@ -46,9 +53,12 @@ def create(session: Session, *, team_id: str, role: str, name: str | None = None
         raise PirqaInputError("a key's expiry must lie in the future, within 10 years",
                               source="expires_at")
     token = TOKEN_PREFIX + secrets.token_urlsafe(32)
-    key = ApiKey(team_id=team_id, role=role, name=name, prefix=token[:PREFIX_LEN],
-                 key_hash=hash_token(token), rotated_from_id=rotated_from_id,
-                 expires_at=expires_at, created_at=now)
+    key_id = new_id()
+    lineage = key_id if rotated_from is None else (rotated_from.lineage_id or rotated_from.id)
+    key = ApiKey(id=key_id, team_id=team_id, role=role, name=name, prefix=token[:PREFIX_LEN],
+                 key_hash=hash_token(token),
+                 rotated_from_id=rotated_from.id if rotated_from is not None else None,
+                 lineage_id=lineage, expires_at=expires_at, created_at=now)
     session.add(key)
     if commit:
         session.commit()
@@ -66,12 +76,37 @@ def is_active(key: ApiKey, *, now: datetime | None = None) -> bool:
     return key.revoked_at is None and (key.expires_at is None or key.expires_at > now)
 
 
-def revoke(session: Session, *, key: ApiKey) -> ApiKey:
-    """Revoke the key now; revoking a revoked key changes nothing."""
-    if key.revoked_at is None:
-        key.revoked_at = utcnow()
+def successors(session: Session, *, key: ApiKey) -> list[ApiKey]:
+    """The keys rotated from ``key``, directly or down the chain, oldest first."""
+    children: dict[str | None, list[ApiKey]] = {}
+    for row in session.scalars(select(ApiKey).where(
+            ApiKey.lineage_id == (key.lineage_id or key.id), ApiKey.id != key.id)):
+        children.setdefault(row.rotated_from_id, []).append(row)
+    out: list[ApiKey] = []
+    todo = [key.id]
+    while todo:
+        for child in children.pop(todo.pop(), []):
+            out.append(child)
+            todo.append(child.id)
+    return sorted(out, key=lambda k: k.created_at)
+
+
+def revoke(session: Session, *, key: ApiKey) -> list[ApiKey]:
+    """Revoke the key and every key rotated from it, now; return the keys this revoked
+    (revoking a revoked key still revokes successors that are live)."""
+    now = utcnow()
+    revoked = [k for k in [key, *successors(session, key=key)] if k.revoked_at is None]
+    for k in revoked:
+        k.revoked_at = now
+    if revoked:
         session.commit()
-    return key
+    return revoked
+
+
+def was_rotated(session: Session, *, key: ApiKey) -> bool:
+    """True if a key was rotated from ``key`` already."""
+    return session.scalar(select(ApiKey.id).where(ApiKey.rotated_from_id == key.id)
+                          .limit(1)) is not None
 
 
 def rotate(session: Session, *, key: ApiKey, overlap_s: int = 0) -> tuple[ApiKey, str]:
@@ -80,12 +115,15 @@ def rotate(session: Session, *, key: ApiKey, overlap_s: int = 0) -> tuple[ApiKey
     if not is_active(key):
         raise PirqaInputError(f"key {key.prefix}… is revoked or expired; a revoked key cannot "
                               "be rotated, ask an operator for a new key", source="key_id")
+    if was_rotated(session, key=key):
+        raise PirqaInputError(f"key {key.prefix}… was rotated already; rotate the key that "
+                              "replaced it (a key rotates once)", source="key_id")
     if not 0 <= overlap_s <= MAX_ROTATION_OVERLAP_S:
         raise PirqaInputError(f"overlap_s must be 0 to {MAX_ROTATION_OVERLAP_S}, got "
                               f"{overlap_s}", source="overlap_s")
     now = utcnow()
     new, token = create(session, team_id=key.team_id, role=key.role, name=key.name,
-                        rotated_from_id=key.id, expires_at=key.expires_at
+                        rotated_from=key, expires_at=key.expires_at
                         if key.expires_at is not None and key.expires_at > now else None,
                         commit=False)
     if overlap_s == 0:

@@ -87,12 +87,16 @@ def revoke_key(key_id: str, key: CurrentKey, session: SessionDep) -> ApiKey:
     row = _own_key(session, key, key_id)
     if row.role == "operator" and not key.is_operator and row.id != key.key_id:
         raise Forbidden("only an operator can revoke an operator key")
-    was_active = row.revoked_at is None
-    keys.revoke(session, key=row)
-    if was_active:
+    revoked = keys.revoke(session, key=row)
+    if revoked:
         audit.record(session, key=key, action="key.revoke", target_type="api_key",
-                     target_id=row.id, details={"prefix": row.prefix, "role": row.role})
+                     target_id=row.id, details=_revoked_details(row, revoked))
     return row
+
+
+def _revoked_details(row: ApiKey, revoked: list[ApiKey]) -> dict[str, object]:
+    return {"prefix": row.prefix, "role": row.role,
+            "successors_revoked": [k.prefix for k in revoked if k.id != row.id]}
 
 
 @router.post("/v1/keys/{key_id}/rotate", response_model=KeyCreated, status_code=201,
@@ -107,6 +111,9 @@ def rotate_key(key_id: str, key: CurrentKey, session: SessionDep,
         raise Forbidden("a key can rotate only itself; ask an operator to rotate another key")
     if not keys.is_active(row):
         raise Conflict(f"key {row.prefix}… is revoked or expired and cannot be rotated")
+    if keys.was_rotated(session, key=row):
+        raise Conflict(f"key {row.prefix}… was rotated already and ends with its overlap; "
+                       "rotate the key that replaced it (a key rotates once)")
     overlap = body.overlap_s if body is not None else 0
     new, token = keys.rotate(session, key=row, overlap_s=overlap)
     audit.record(session, key=key, action="key.rotate", target_type="api_key",
@@ -197,10 +204,8 @@ def revoke_team_key(team_id: str, key_id: str, key: OperatorKey,
     row = keys.get(session, team_id=team.id, key_id=key_id)
     if row is None:
         raise not_found("key", key_id)
-    was_active = row.revoked_at is None
-    keys.revoke(session, key=row)
-    if was_active:
+    revoked = keys.revoke(session, key=row)
+    if revoked:
         audit.record(session, key=key, action="key.revoke", target_type="api_key",
-                     target_id=row.id, team_id=team.id,
-                     details={"prefix": row.prefix, "role": row.role})
+                     target_id=row.id, team_id=team.id, details=_revoked_details(row, revoked))
     return row

@@ -20,6 +20,8 @@ class TeamPublic(BaseModel):
                                                         "null: no limit")
     quota_running_jobs: int | None = Field(description="jobs running at once; null: no limit")
     quota_queued_jobs: int | None = Field(description="jobs waiting at once; null: no limit")
+    quota_job_points: int | None = Field(default=None, description=(
+        "points one job may read (the installation's budget applies too); null: no limit"))
 
 
 class TeamUpdate(BaseModel):
@@ -29,6 +31,7 @@ class TeamUpdate(BaseModel):
     quota_storage_bytes: int | None = Field(default=None, ge=0, le=2**62)
     quota_running_jobs: int | None = Field(default=None, ge=0, le=1_000_000)
     quota_queued_jobs: int | None = Field(default=None, ge=0, le=1_000_000)
+    quota_job_points: int | None = Field(default=None, ge=1, le=10**12)
 
 
 class UsagePublic(BaseModel):

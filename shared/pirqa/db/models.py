@@ -99,6 +99,9 @@ class Team(Base):
     quota_storage_bytes: Mapped[int | None] = mapped_column(BigInteger)
     quota_running_jobs: Mapped[int | None] = mapped_column(Integer)
     quota_queued_jobs: Mapped[int | None] = mapped_column(Integer)
+    # the most points one job of the team may read (issue 15); the installation's
+    # PIRQA_MAX_JOB_POINTS applies on top
+    quota_job_points: Mapped[int | None] = mapped_column(BigInteger)
 
 
 class ApiKey(Base):
@@ -119,6 +122,9 @@ class ApiKey(Base):
     # the key this one replaced when it was rotated (issue 6)
     rotated_from_id: Mapped[str | None] = mapped_column(
         String(36), ForeignKey("api_keys.id", ondelete="SET NULL"))
+    # the first key of its rotation chain (its own id when never rotated): revoking a key
+    # revokes every key of its lineage made after it (issue 15)
+    lineage_id: Mapped[str | None] = mapped_column(String(36), index=True)
 
     team: Mapped[Team] = relationship()
 

@@ -6,7 +6,8 @@
 The format follows the file's extension. Anything unreadable (missing, empty, truncated,
 garbage, non-finite or absurd coordinates, a header that claims more points than the file
 or the machine can hold) raises :class:`pirqa.errors.CloudReadError` naming the file and
-the reason; a header's point count is checked before any array is allocated.
+the reason; a header's point count is checked before any array is allocated, and against
+the caller's points budget (``max_points``) before any point is decoded.
 """
 
 from __future__ import annotations
@@ -40,8 +41,8 @@ def _unsupported(path, ext: str) -> str:
     return f"{what}; supported: {', '.join(SUPPORTED_EXTENSIONS)}"
 
 
-def read_cloud(path: str | os.PathLike, *,
-               chunk_points: int = DEFAULT_CHUNK_POINTS) -> PointCloud:
+def read_cloud(path: str | os.PathLike, *, chunk_points: int = DEFAULT_CHUNK_POINTS,
+               max_points: int | None = None) -> PointCloud:
     """Read a point cloud, choosing the format by the file's extension.
 
     Parameters
@@ -68,7 +69,7 @@ def read_cloud(path: str | os.PathLike, *,
     reader = _READERS.get(ext)
     if reader is None:
         raise CloudReadError(_unsupported(path, ext), source=str(path))
-    return reader(path, chunk_points=chunk_points)
+    return reader(path, chunk_points=chunk_points, max_points=max_points)
 
 
 def write_cloud(path: str | os.PathLike, cloud: PointCloud) -> None:

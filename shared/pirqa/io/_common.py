@@ -63,6 +63,27 @@ def check_fits_memory(path, n_points: int, bytes_per_point: int) -> None:
                          f"be split")
 
 
+# what one point of a read cloud weighs at least: float32 xyz and float32 colours
+BUDGET_BYTES_PER_POINT = 24
+
+
+def check_point_budget(path, n_points: int, max_points: int | None, *,
+                       what: str = "header declares") -> None:
+    """Refuse a cloud of more than ``max_points`` points before anything is allocated.
+
+    Readers call it with the count their file's header declares (a LAZ file of 20 M identical
+    points takes 236 KB on disk and gigabytes once decoded), so a job's memory follows the
+    budget, not the file's size on disk. ``None``: no budget.
+    """
+    if max_points is None or n_points <= max_points:
+        return
+    need = n_points * BUDGET_BYTES_PER_POINT
+    raise fail(path, f"{what} {n_points:,} points (at least {need / 2**20:,.0f} MiB once "
+                     f"decoded), more than the budget of {max_points:,} points a job may read; "
+                     f"crop the cloud to the structure, or ask an operator to raise the budget "
+                     f"(PIRQA_MAX_JOB_POINTS, or the team's quota_job_points)")
+
+
 def count_nonfinite(values: np.ndarray) -> int:
     """Return the number of rows of ``values`` (N, k) holding a NaN or an infinity."""
     return int(np.count_nonzero(~np.isfinite(values).all(axis=1)))

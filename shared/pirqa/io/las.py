@@ -33,6 +33,7 @@ from pirqa.errors import CloudReadError, PirqaInputError
 from ._common import (
     check_coordinates,
     check_fits_memory,
+    check_point_budget,
     choose_origin,
     fail,
     file_size,
@@ -61,14 +62,15 @@ _DIMS_BY_FORMAT = _standard_dims()
 _STANDARD = set().union(*_DIMS_BY_FORMAT.values()) - set(_COORDS) - set(_RGB)
 
 
-def read_las(path: str | os.PathLike, *, chunk_points: int = 1_000_000) -> PointCloud:
+def read_las(path: str | os.PathLike, *, chunk_points: int = 1_000_000,
+             max_points: int | None = None) -> PointCloud:
     """Read a LAS or LAZ file, keeping scale, offset, CRS, colours and other dimensions."""
     size = file_size(path)
-    read_evlrs = _check_layout(path, size)
+    read_evlrs = _check_layout(path, size, max_points)
     try:
         with laspy.open(path, laz_backend=laspy.LazBackend.Lazrs,
                         read_evlrs=read_evlrs) as reader:
-            return _read(path, reader, size, max(int(chunk_points), 1))
+            return _read(path, reader, size, max(int(chunk_points), 1), max_points)
     except CloudReadError:
         raise
     except _PARSE_ERRORS as exc:
@@ -76,7 +78,7 @@ def read_las(path: str | os.PathLike, *, chunk_points: int = 1_000_000) -> Point
                          f"{_short(exc)})") from None
 
 
-def _check_layout(path, size: int) -> bool:
+def _check_layout(path, size: int, max_points: int | None = None) -> bool:
     """Check the header's byte layout before laspy trusts it; return whether EVLRs are sane.
 
     laspy loops over the declared number of VLRs (up to 2^32) and reads each EVLR's
@@ -93,6 +95,11 @@ def _check_layout(path, size: int) -> bool:
                          f"{size:,}")
     minor = head[25]
     header_size, points_at, n_vlrs = struct.unpack_from("<HII", head, 94)
+    # the points budget, from the raw header before laspy or the LAZ decoder sees the file
+    declared = struct.unpack_from("<I", head, 107)[0]
+    if minor >= 4 and len(head) >= 255:
+        declared = max(declared, struct.unpack_from("<Q", head, 247)[0])
+    check_point_budget(path, declared, max_points)
     if points_at > size:
         raise fail(path, f"truncated: the header says the points start at byte {points_at:,} "
                          f"but the file is {size:,} bytes")
@@ -130,7 +137,8 @@ def _short(exc: BaseException, limit: int = 200) -> str:
     return text if len(text) <= limit else text[:limit] + "..."
 
 
-def _read(path, reader: laspy.LasReader, size: int, chunk_points: int) -> PointCloud:
+def _read(path, reader: laspy.LasReader, size: int, chunk_points: int,
+          max_points: int | None) -> PointCloud:
     header = reader.header
     n = int(header.point_count)
     scale = np.asarray(header.scales, dtype=np.float64)
@@ -143,6 +151,7 @@ def _read(path, reader: laspy.LasReader, size: int, chunk_points: int) -> PointC
     if n == 0:
         raise fail(path, "the file holds no points (its header declares 0)")
     _check_declared_count(path, header, n, size)
+    check_point_budget(path, n, max_points)
     dims = list(header.point_format.dimension_names)
     has_rgb = all(c in dims for c in _RGB)
     others = [d for d in dims if d not in _COORDS and d not in _RGB]

@@ -24,6 +24,7 @@ from pirqa.errors import PirqaInputError
 from ._common import (
     check_colors,
     check_coordinates,
+    check_point_budget,
     choose_origin,
     colors_to_uint8,
     crs_comment,
@@ -174,13 +175,15 @@ def _color_full_scale(kind: str, top: float) -> float:
     return 255.0 if top <= 255.0 else 65535.0
 
 
-def read_ply(path: str | os.PathLike, *, chunk_points: int = 1_000_000) -> PointCloud:
+def read_ply(path: str | os.PathLike, *, chunk_points: int = 1_000_000,
+             max_points: int | None = None) -> PointCloud:
     """Read the vertices of a PLY file (binary or ASCII) as a cloud."""
     size = file_size(path)
     with open(path, "rb") as f:
         head = f.read(min(size, _MAX_HEADER))
     header = _parse_header(path, head)
     vertex, before = _find_vertex(path, header)
+    check_point_budget(path, vertex.count, max_points)
     if header.fmt == "ascii":
         table = _read_ascii_vertices(path, header, vertex, before, size)
     else:

@@ -14,7 +14,15 @@ import numpy as np
 
 from pirqa.cloud import PointCloud
 
-from ._common import colors_to_uint8, crs_comment, fail, file_size, finish, parse_crs_comment
+from ._common import (
+    check_point_budget,
+    colors_to_uint8,
+    crs_comment,
+    fail,
+    file_size,
+    finish,
+    parse_crs_comment,
+)
 
 _PROBE = 1 << 16  # bytes read to find the header comments and the separator
 
@@ -41,8 +49,11 @@ def _sniff(path, head: bytes) -> tuple[str | None, str | None]:
     return None, crs
 
 
-def read_xyz(path: str | os.PathLike, *, chunk_points: int = 1_000_000) -> PointCloud:
-    """Read a text cloud with 3 (x y z) or 6 (x y z r g b) columns."""
+def read_xyz(path: str | os.PathLike, *, chunk_points: int = 1_000_000,
+             max_points: int | None = None) -> PointCloud:
+    """Read a text cloud with 3 (x y z) or 6 (x y z r g b) columns.
+
+    Text has no header to declare a count: the parser stops one line past ``max_points``."""
     del chunk_points  # NumPy's text parser reads the whole file at C speed
     size = file_size(path)
     with open(path, "rb") as f:
@@ -50,7 +61,8 @@ def read_xyz(path: str | os.PathLike, *, chunk_points: int = 1_000_000) -> Point
     delimiter, crs = _sniff(path, head)
     try:
         with open(path, encoding="utf-8") as f:
-            values = np.loadtxt(f, dtype=np.float64, comments="#", delimiter=delimiter, ndmin=2)
+            values = np.loadtxt(f, dtype=np.float64, comments="#", delimiter=delimiter,
+                                ndmin=2, max_rows=None if max_points is None else max_points + 1)
     except UnicodeDecodeError:
         raise fail(path, "not a text point file (it is not UTF-8 text)") from None
     except ValueError as exc:
@@ -58,6 +70,7 @@ def read_xyz(path: str | os.PathLike, *, chunk_points: int = 1_000_000) -> Point
                          f"(x y z r g b) numbers per line") from None
     if values.size == 0:
         raise fail(path, "the file holds no points (only comments or blank lines)")
+    check_point_budget(path, len(values), max_points, what="the file holds at least")
     if values.shape[1] not in (3, 6):
         raise fail(path, f"text clouds need 3 (x y z) or 6 (x y z r g b) columns, "
                          f"this one has {values.shape[1]}")
