@@ -1,8 +1,9 @@
 # Pirqa on one host: the API, the workers, and what they need.
 #
 #   docker compose up -d                       API, projector, CPU inferencer, trainer, beat
-#   docker compose --profile gpu up -d --scale inferencer-cpu=0
-#                                              ... with the GPU inferencer instead of the CPU one
+#   docker compose --profile gpu up -d --scale inferencer-cpu=0 --scale trainer=0
+#                                              ... with the GPU inferencer and trainer instead
+#                                              of the CPU ones
 #   docker compose exec api pirqa admin create-team NAME
 #   docker compose exec api pirqa admin create-key --team NAME --role member
 #
@@ -26,6 +27,18 @@ x-pirqa-env: &pirqa-env
   PIRQA_TASK_SOFT_TIME_LIMIT_S: "21600"
   PIRQA_TASK_TIME_LIMIT_S: "22200"
   PIRQA_VISIBILITY_TIMEOUT_S: "43200"
+
+# the trainer's and the beat's knobs (see services/trainer/training.py TrainerSettings)
+x-pirqa-train-env: &pirqa-train-env
+  PIRQA_TRAIN_MIN_NEW_STRUCTURES: ${PIRQA_TRAIN_MIN_NEW_STRUCTURES:-20}
+  PIRQA_TRAIN_SHARED_TEAMS: ${PIRQA_TRAIN_SHARED_TEAMS:-}
+  PIRQA_TRAIN_STEPS: ${PIRQA_TRAIN_STEPS:-2000}
+  PIRQA_TRAIN_BATCH_SIZE: ${PIRQA_TRAIN_BATCH_SIZE:-4}
+  PIRQA_TRAIN_CROP_WIDTH: ${PIRQA_TRAIN_CROP_WIDTH:-256}
+  PIRQA_TRAIN_GENERATOR: ${PIRQA_TRAIN_GENERATOR:-tiny}
+  PIRQA_TRAIN_METHOD: ${PIRQA_TRAIN_METHOD:-ours}
+  # the team whose operators manage the institution's shared model
+  PIRQA_INSTITUTION_TEAM: ${PIRQA_INSTITUTION_TEAM:-}
 
 x-app: &app
   build: &app-build
@@ -198,13 +211,45 @@ services:
     image: pirqa/ml-cpu:0.1.0
     command: ["pirqa", "worker", "--queues", "training", "--concurrency", "1",
               "--metrics-port", "9101"]
+    environment:
+      <<: [*pirqa-env, *pirqa-train-env]
+      PIRQA_TRAIN_DEVICE: cpu
+    depends_on: *after-migrations
+    healthcheck: *worker-health
+
+  # the GPU trainer: `docker compose --profile gpu up -d --scale trainer=0`. One service per
+  # GPU: copy this one as trainer-gpu-1 with CUDA_VISIBLE_DEVICES "1", and so on; each
+  # trains one job at a time on the one GPU it sees (cuda:0 inside the container)
+  trainer-gpu:
+    <<: *app
+    profiles: ["gpu"]
+    build:
+      <<: *app-build
+      target: gpu
+    image: pirqa/gpu:0.1.0
+    command: ["pirqa", "worker", "--queues", "training", "--concurrency", "1",
+              "--metrics-port", "9101"]
+    environment:
+      <<: [*pirqa-env, *pirqa-train-env]
+      CUDA_VISIBLE_DEVICES: "0"
+      PIRQA_TRAIN_DEVICE: cuda
+    deploy:
+      resources:
+        reservations:
+          devices:
+            - driver: nvidia
+              count: 1
+              capabilities: [gpu]
     depends_on: *after-migrations
     healthcheck: *worker-health
 
   beat:
     <<: *app
-    # the reconciler: resends jobs whose message was lost, fails jobs past their attempts
+    # the reconciler: resends jobs whose message was lost, fails jobs past their attempts;
+    # the scheduled retraining (PIRQA_TRAIN_MIN_NEW_STRUCTURES and the job params)
     command: ["pirqa", "beat", "--metrics-port", "9101"]
+    environment:
+      <<: [*pirqa-env, *pirqa-train-env]
     depends_on: *after-migrations
     healthcheck: *worker-health
 

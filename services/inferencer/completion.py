@@ -4,7 +4,8 @@ Thin, like every task here: ids in, one library call (:func:`pirqa.complete.comp
 artifacts out under ``teams/<team>/jobs/<job>/``. The model is the job's own version if it
 names one, else the team's active version, else the institution's shared active version,
 else the tiny model shipped with Pirqa; each pool process keeps the models it has loaded
-(keyed by version, so promoting a new version makes the next job load it).
+(keyed by version, so promoting a new version makes the next job load it). The model used
+is recorded in the job (``result.model_ref``, ``model_version_id``) and in report.json.
 """
 
 from __future__ import annotations
@@ -28,6 +29,8 @@ class ModelChoice:
     key: str  # cache key: the version id, or "shipped"
     name: str
     checkpoint_key: str | None  # object-store key; None for the shipped model
+    ref: str = ""  # the trace: the version id, or shipped:<sha256 prefix>
+    version_id: str | None = None
 
 
 def completion_params(params: dict[str, Any]) -> dict[str, Any]:
@@ -62,8 +65,8 @@ def completion_params(params: dict[str, Any]) -> dict[str, Any]:
 
 def choose_model(team_id: str, version_id: str | None) -> ModelChoice:
     """The model a completion for ``team_id`` uses (see the module docstring)."""
-    from sqlalchemy import select
-
+    from pirqa import versions
+    from pirqa.complete import default_model_path
     from pirqa.db import ModelVersion
 
     with db_session() as session:
@@ -73,17 +76,27 @@ def choose_model(team_id: str, version_id: str | None) -> ModelChoice:
                 raise PirqaInputError("the job's model version is gone or has no checkpoint; "
                                       "submit again without model_version_id",
                                       source="model_version_id")
-            return ModelChoice(v.id, v.name, v.checkpoint_key)
-        for owner in (team_id, None):
-            v = session.scalars(
-                select(ModelVersion).where(ModelVersion.team_id.is_(owner) if owner is None
-                                           else ModelVersion.team_id == owner,
-                                           ModelVersion.state == "active",
-                                           ModelVersion.checkpoint_key.is_not(None))
-                .order_by(ModelVersion.promoted_at.desc())).first()
-            if v is not None:
-                return ModelChoice(v.id, v.name, v.checkpoint_key)
-    return ModelChoice("shipped", "pirqa-tiny-synth (shipped)", None)
+        else:
+            v = versions.active(session, team_id=team_id)
+        if v is not None:
+            return ModelChoice(v.id, v.name, v.checkpoint_key, ref=v.id, version_id=v.id)
+    return ModelChoice("shipped", "pirqa-tiny-synth (shipped)", None,
+                       ref=versions.model_ref(None, shipped_path=default_model_path()))
+
+
+def record_trace(job_id: str, choice: ModelChoice) -> None:
+    """Write the model the completion used into the job: ``result.model_ref`` and, for an
+    unpinned job that used a version, ``model_version_id``."""
+    from pirqa.db import Job
+
+    with db_session() as session:
+        job = session.get(Job, job_id)
+        if job is None:
+            return
+        job.result = {**(job.result or {}), "model_ref": choice.ref, "model": choice.name}
+        if job.model_version_id is None and choice.version_id is not None:
+            job.model_version_id = choice.version_id
+        session.commit()
 
 
 def load_model(ctx: JobContext, choice: ModelChoice):
@@ -131,10 +144,11 @@ def complete(ctx: JobContext) -> None:
             progress=lambda name, fraction: stage.progress(fraction))
     with ctx.stage("store", until=1.0):
         out = ctx.workdir / "out"
-        paths = write_artifacts(result, out, model=choice.name)
+        paths = write_artifacts(result, out, model=choice.name, model_ref=choice.ref)
         for i, (name, p) in enumerate(sorted(paths.items()), start=1):
             ctype = ARTIFACTS.get(name, "image/png" if name.endswith(".png") else
                                   "application/octet-stream")
             ctx.store_artifact(name.replace("/", "-"), p, ctype)
             ctx.progress(i / len(paths))
         shutil.rmtree(out, ignore_errors=True)
+        record_trace(ctx.job.id, choice)

@@ -6,7 +6,9 @@ structures have at least ``min_new`` projections its last model has not seen, it
 ``train`` job that fine-tunes from the active version, through :func:`pirqa.jobs.create_job`
 with an Idempotency-Key made from the data manifest and :func:`pirqa.queue.enqueue_job`. Two
 beats that see the same data find the first one's job by its key and send nothing; a scope
-with a training still queued or running gets no second one.
+with a training still queued or running gets no second one. A training that failed, was
+cancelled or was lost freed its key and its version failed (:mod:`pirqa.versions`), so the
+next beat submits the same images again: retraining never stalls.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from typing import Any
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
+from pirqa import versions
 from pirqa.db import Artifact, Job, ModelVersion, Team
 from services.trainer.training import (
     MCOP_NAME,
@@ -45,14 +48,10 @@ def current_images(session: Session, team_ids: Sequence[str]) -> list[ImageSourc
     return latest_images(rows)
 
 
-def owner_filter(owner: str | None) -> Any:
-    return ModelVersion.team_id.is_(None) if owner is None else ModelVersion.team_id == owner
-
-
 def last_version(session: Session, owner: str | None) -> ModelVersion | None:
-    """The scope's newest model version (any state: a rejected candidate saw its data too)."""
-    return session.scalars(select(ModelVersion).where(owner_filter(owner))
-                           .order_by(ModelVersion.created_at.desc()).limit(1)).first()
+    """The scope's newest version whose training finished (a rejected candidate saw its data
+    too; a failed, cancelled or lost one saw nothing: :func:`pirqa.versions.last_trained`)."""
+    return versions.last_trained(session, owner)
 
 
 @dataclass(frozen=True)
@@ -102,6 +101,9 @@ def submit_due_trainings(session: Session, *, min_new: int, shared_teams: Sequen
     from pirqa.queue import enqueue_job
 
     sent: list[str] = []
+    lost = versions.settle_lost(session)  # their images and keys are free again
+    if lost:
+        log.info("failed %d model versions whose training ended without them", len(lost))
     for plan in due_trainings(session, min_new=min_new, shared_teams=shared_teams,
                               teams=teams):
         if find_by_idempotency_key(session, team_id=plan.team_id,

@@ -25,6 +25,7 @@ the pool child (:mod:`services.inferencer.runtime`): no torch import at module l
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import logging
 import time
@@ -43,7 +44,6 @@ from services.trainer.training import (
     TrainParams,
     bank_key,
     manifest_digest,
-    promotion_decision,
     split_columns,
     train_params,
     update_bank,
@@ -62,6 +62,22 @@ def device(self: Any) -> dict[str, Any]:
     return device_info()
 
 
+def torch_device() -> Any:
+    """The device this trainer trains on: ``PIRQA_TRAIN_DEVICE``, else the worker's default
+    (the first visible GPU, else the CPU)."""
+    import torch
+
+    from services.inferencer.runtime import device
+
+    configured = TrainerSettings.from_env().device
+    if not configured:
+        return device()
+    if configured.startswith("cuda") and not torch.cuda.is_available():
+        raise PirqaInputError("this trainer has no GPU; set PIRQA_TRAIN_DEVICE=cpu or run the "
+                              "GPU trainer", source="PIRQA_TRAIN_DEVICE")
+    return torch.device(configured)
+
+
 # ---------------------------------------------------------------------------------------------
 # the version of a job, and its scope
 
@@ -78,6 +94,9 @@ class VersionInfo:
     manifest: dict[str, Any]
     metrics: dict[str, Any]
     state: str
+    parent_sha256: str | None = None
+    active_id: str | None = None  # what the scope's completions use now: the gate's reference
+    active_key: str | None = None
 
     @property
     def prefix(self) -> str:
@@ -98,10 +117,8 @@ def _scope_teams(job_team: str, params: TrainParams) -> tuple[str | None, list[s
 
 
 def _choose_parent(session: Any, owner: str | None, params: TrainParams) -> Any:
-    from sqlalchemy import select
-
+    from pirqa import versions
     from pirqa.db import ModelVersion
-    from services.trainer.schedule import owner_filter
 
     if params.init_from == "none":
         return None
@@ -111,11 +128,11 @@ def _choose_parent(session: Any, owner: str | None, params: TrainParams) -> Any:
             raise PirqaInputError("the model version to fine-tune from is not this team's or "
                                   "has no checkpoint", source="params.init_from")
         return parent
-    stmt = select(ModelVersion).where(owner_filter(owner), ModelVersion.state == "active",
-                                      ModelVersion.checkpoint_key.is_not(None))
-    if params.generator is not None:
-        stmt = stmt.where(ModelVersion.name == f"pirqa-{params.generator}")
-    return session.scalars(stmt.order_by(ModelVersion.promoted_at.desc())).first()
+    parent = versions.active(session, team_id=owner)
+    if parent is not None and params.generator is not None \
+            and parent.name != f"pirqa-{params.generator}":
+        return None  # another architecture: train from scratch (the gate still compares)
+    return parent
 
 
 def _resolve_images(session: Any, team_ids: list[str], params: TrainParams
@@ -139,16 +156,15 @@ def _resolve_images(session: Any, team_ids: list[str], params: TrainParams
 
 
 def prepare_version(ctx: JobContext, params: TrainParams) -> VersionInfo:
-    """This job's model version: found (a re-delivery) or created with the frozen manifest."""
-    from sqlalchemy import select
-
-    from pirqa.db import ModelVersion, utcnow
+    """This job's model version: found (a re-delivery, or a retried job) or created in
+    ``training`` with the frozen manifest (:mod:`pirqa.versions`)."""
+    from pirqa import versions
+    from pirqa.db import ModelVersion
     from pirqa.model import GENERATOR_CONFIGS
 
     owner, team_ids = _scope_teams(ctx.job.team_id, params)
     with db_session() as session:
-        row = session.scalars(select(ModelVersion).where(ModelVersion.job_id == ctx.job.id)
-                              ).first()
+        row = versions.for_job(session, ctx.job.id)
         if row is None:
             parent = _choose_parent(session, owner, params)
             generator = params.generator
@@ -162,20 +178,56 @@ def prepare_version(ctx: JobContext, params: TrainParams) -> VersionInfo:
                         "held_out": {"fraction": params.held_out,
                                      "split": "last columns of each image"},
                         "scope": params.scope, "source_teams": team_ids}
-            row = ModelVersion(team_id=owner, name=f"pirqa-{generator}",
-                               parent_id=parent.id if parent is not None else None,
-                               state="candidate", metrics={"status": "training"},
-                               manifest=manifest, job_id=ctx.job.id, created_at=utcnow())
-            session.add(row)
-            session.commit()
-        parent_key = None
+            row = versions.start_training(session, owner=owner, name=f"pirqa-{generator}",
+                                          parent_id=parent.id if parent is not None else None,
+                                          manifest=manifest, job_id=ctx.job.id)
+        else:
+            versions.resume_training(session, row)
+        parent_key = parent_sha = None
         if row.parent_id is not None:
             parent_row = session.get(ModelVersion, row.parent_id)
-            parent_key = parent_row.checkpoint_key if parent_row is not None else None
+            if parent_row is not None:
+                parent_key = parent_row.checkpoint_key
+                parent_sha = ((parent_row.manifest or {}).get("checkpoint") or {}).get("sha256")
+        reference = versions.active(session, team_id=owner)
         return VersionInfo(id=row.id, owner=row.team_id, name=row.name,
                            parent_id=row.parent_id, parent_key=parent_key,
                            manifest=dict(row.manifest or {}), metrics=dict(row.metrics or {}),
-                           state=row.state)
+                           state=row.state, parent_sha256=parent_sha,
+                           active_id=reference.id if reference is not None else None,
+                           active_key=reference.checkpoint_key if reference is not None
+                           else None)
+
+
+def _read_model(ctx: JobContext, key: str, *, sha256: str | None, source: str) -> tuple[bytes,
+                                                                                       Any]:
+    """A model version's checkpoint bytes and generator; an unreadable or altered file is an
+    input error naming ``source``, not an internal one."""
+    import hashlib
+
+    from pirqa.model import load_generator
+    from pirqa.storage import ObjectNotFoundError
+
+    try:
+        data = ctx.store.get_bytes(key)
+    except ObjectNotFoundError:
+        raise PirqaInputError("the checkpoint of the model version is no longer in the object "
+                              "store; choose another version or init_from 'none'",
+                              source=source) from None
+    if sha256 and hashlib.sha256(data).hexdigest() != sha256:
+        raise PirqaInputError("the checkpoint of the model version is not the file its "
+                              "training recorded (checksum mismatch); choose another version "
+                              "or init_from 'none'", source=source)
+    try:
+        return data, load_generator(data, map_location=torch_device())
+    except PirqaInputError as exc:
+        raise PirqaInputError(f"the checkpoint of the model version is corrupt "
+                              f"({exc.message}); choose another version or init_from 'none'",
+                              source=source) from None
+    except (RuntimeError, KeyError, ValueError, TypeError) as exc:
+        raise PirqaInputError(f"the checkpoint of the model version cannot be loaded "
+                              f"({type(exc).__name__}); choose another version or init_from "
+                              "'none'", source=source) from None
 
 
 def load_images(ctx: JobContext, manifest: dict[str, Any]) -> list[tuple[str, Any, Any]]:
@@ -210,17 +262,18 @@ def load_images(ctx: JobContext, manifest: dict[str, Any]) -> list[tuple[str, An
 
 @job_task(TRAIN_TASK)
 def train_job(ctx: JobContext) -> None:
-    """Train (or fine-tune) a completion model on the team's MCOP images; promote if better."""
-    from pirqa.model import load_generator, save_generator
-    from pirqa.patchbank import window_for_height
-    from pirqa.train import TrainConfig, evaluate, train
-    from services.inferencer.runtime import device as torch_device
+    """Train (or fine-tune) a completion model on the team's MCOP images; the gate decides."""
+    from pirqa import versions
+    from pirqa.model import save_generator
+    from pirqa.train import TrainConfig, train
 
     params = train_params(ctx.job.params)
     t0 = time.monotonic()
     with ctx.stage("data", until=0.05):
         version = prepare_version(ctx, params)
-        if version.metrics.get("decision"):  # recorded by an attempt that died just after
+        if version.state != versions.TRAINING:  # recorded by an attempt that died just after
+            with db_session() as session:
+                versions.settle(session, version.id, read=ctx.store.get_bytes)
             log.info("job %s: version %s was recorded already", ctx.job.id, version.id)
             return
         images = load_images(ctx, version.manifest)
@@ -246,7 +299,9 @@ def train_job(ctx: JobContext) -> None:
         batch_size=params.batch_size, seed=params.seed, max_steps=params.steps,
         checkpoint_every=params.checkpoint_interval, log_every=max(1, params.steps // 100),
         eval_windows=params.eval_windows, device=str(torch_device()), **overrides)
-    window = config.window or window_for_height(height)
+    window = train_window(train_items, height, config.window, min_known=config.min_known)
+    if window != config.window:
+        config = dataclasses.replace(config, window=window)
 
     with ctx.stage("patchbank", until=0.1):
         key = bank_key(version.prefix.split("models/")[0], height=height, window=window,
@@ -257,9 +312,12 @@ def train_job(ctx: JobContext) -> None:
         if scanned or rebuilt:
             ctx.store.put_bytes(key, bank.to_bytes(), content_type=BANK_CONTENT_TYPE)
 
-    parent_bytes = ctx.store.get_bytes(version.parent_key) if version.parent_key else None
+    parent_bytes = None
+    if version.parent_key:
+        parent_bytes, _ = _read_model(ctx, version.parent_key, sha256=version.parent_sha256,
+                                      source="params.init_from")
     checkpoints = StoreCheckpoints(ctx.store, version.prefix)
-    with ctx.stage("train", until=0.9) as stage:
+    with ctx.stage("train", until=0.85) as stage:
         def report(record: dict[str, Any]) -> None:
             stage.progress(record["step"] / params.steps)
 
@@ -270,31 +328,24 @@ def train_job(ctx: JobContext) -> None:
                      result.resumed_from, params.steps)
         generator = result.generator
         assert generator is not None
+        generator_bytes = save_generator(generator)
         generator_key = checkpoints.key(GENERATOR_FILE)
-        ctx.store.put_bytes(generator_key, save_generator(generator),
+        ctx.store.put_bytes(generator_key, generator_bytes,
                             content_type="application/x-pirqa-generator")
 
     with ctx.stage("evaluate", until=0.97):
-        eval_window = _eval_window(eval_items, height, window)
-        candidate = evaluate(generator, eval_items, n_windows=params.eval_windows,
-                             window=eval_window, seed=params.seed, tile=crop_width)
-        parent_eval = None
-        if parent_bytes is not None:
-            parent = load_generator(parent_bytes, map_location=torch_device())
-            parent_eval = evaluate(parent, eval_items, n_windows=params.eval_windows,
-                                   window=eval_window, seed=params.seed, tile=crop_width)
-    decision = promotion_decision(candidate["score"],
-                                  parent_eval["score"] if parent_eval else None)
+        evaluation = evaluate_candidate(ctx, version, generator, eval_items, height=height,
+                                        window=window, params=params, tile=crop_width)
     last = result.history[-1] if result.history else {}
-    metrics = {**decision.as_metrics(), "candidate": candidate, "parent": parent_eval,
-               "eval_window": eval_window,
+    metrics = {**evaluation,
                "training": {"steps": result.step, "resumed_from": result.resumed_from,
                             "attempt": ctx.job.attempts, "steps_this_attempt":
                             len(result.history), "seconds_this_attempt":
                             round(time.monotonic() - t0, 3),
                             "config": {"method": params.method, "generator": generator_name,
-                                       "crop_width": crop_width,
+                                       "crop_width": crop_width, "window": window,
                                        "batch_size": params.batch_size, "seed": params.seed,
+                                       "init_from": params.init_from,
                                        "discriminator": config.discriminator,
                                        "use_sim": config.use_sim, "use_reg": config.use_reg},
                             "final_losses": {k: v for k, v in last.items() if k != "step"}},
@@ -303,53 +354,87 @@ def train_job(ctx: JobContext) -> None:
     with ctx.stage("record", until=1.0):
         manifest = {**version.manifest, "height": height, "skipped_other_height": skipped,
                     "checkpoint_prefix": version.prefix}
-        record_version(version, metrics=metrics, manifest=manifest,
-                       checkpoint_key=generator_key, promote=decision.promote)
-    log.info("job %s: version %s %s (%s)", ctx.job.id, version.id, metrics["decision"],
-             decision.reason)
+        with db_session() as session:
+            versions.record_evaluation(
+                session, version.id, metrics=metrics, manifest=manifest,
+                checkpoint_key=generator_key,
+                checkpoint_sha256=versions.sha256_bytes(generator_bytes),
+                checkpoint_bytes=len(generator_bytes))
+            row = versions.settle(session, version.id, read=ctx.store.get_bytes)
+            state = row.state
+    log.info("job %s: version %s %s (%s)", ctx.job.id, version.id, state,
+             metrics["gate"]["reason"])
 
 
-def _eval_window(items: list[tuple[str, Any, Any]], height: int, window: int) -> int:
-    """The evaluation window: 128 (or half the height), else the patch-bank window when the
-    held-out columns have no larger almost-complete window."""
-    from pirqa.patchbank import known_windows
+def train_window(items: list[tuple[str, Any, Any]], height: int, configured: int | None, *,
+                 min_known: float) -> int:
+    """The patch-bank window: the configured one, else the paper's for the height (64 for 256
+    rows, 96 for 384), halved while the training columns hold no window that is almost
+    complete, so that every image height the projector makes can be trained."""
+    from pirqa.patchbank import known_windows, window_for_height
 
-    for w in dict.fromkeys((min(128, height // 2), window)):
-        if any(len(known_windows(m, w)[0]) for _, _, m in items):
+    window = configured or window_for_height(height)
+    while True:
+        if any(len(known_windows(m, window, min_known, stride=max(1, window // 8))[0])
+               for _, _, m in items):
+            return window
+        if configured or window <= 16:
+            raise PirqaInputError(f"no {window}x{window} window with {min_known:.0%} known "
+                                  "pixels in the training columns; project more structures, "
+                                  "or ones with fewer gaps", source="images")
+        window //= 2
+
+
+def _eval_window(items: list[tuple[str, Any, Any]], height: int, window: int, *,
+                 n_windows: int) -> int:
+    """The evaluation window: the largest of 128 (or half the height), the patch-bank window
+    and half of it whose held-out columns give ``n_windows`` windows, else the one that gives
+    the most (the gate then refuses, saying how many it had)."""
+    from pirqa.evaluation.gate import heldout_windows
+
+    best, best_n = None, 0
+    for w in dict.fromkeys((min(128, height // 2), window, max(8, window // 2))):
+        n = len(heldout_windows(items, n_windows=n_windows, window=w, seed=0))
+        if n >= n_windows:
             return w
-    raise PirqaInputError(f"the held-out columns hold no {window}x{window} window with 95% "
-                          "known pixels; project more structures or raise params.held_out",
-                          source="images")
+        if n > best_n:
+            best, best_n = w, n
+    if best is None:
+        raise PirqaInputError(f"the held-out columns hold no {window}x{window} window with 95% "
+                              "known pixels; project more structures or raise params.held_out",
+                              source="images")
+    return best
 
 
-def record_version(version: VersionInfo, *, metrics: dict[str, Any], manifest: dict[str, Any],
-                   checkpoint_key: str, promote: bool) -> None:
-    """Write the version's results; promote it (retiring the scope's active one) in one
-    transaction, with the owning team's row locked so two promotions do not interleave."""
-    from sqlalchemy import select
+def evaluate_candidate(ctx: JobContext, version: VersionInfo, generator: Any,
+                       eval_items: list[tuple[str, Any, Any]], *, height: int, window: int,
+                       params: TrainParams, tile: int) -> dict[str, Any]:
+    """The gate's judgement of the candidate against the scope's active version, the shipped
+    model and OpenCV Telea on the same held-out windows (:mod:`pirqa.evaluation.gate`)."""
+    from pirqa.complete import default_model_path
+    from pirqa.evaluation import gate
+    from pirqa.model import load_generator
 
-    from pirqa.db import ModelVersion, Team, utcnow
-    from services.trainer.schedule import owner_filter
-
-    with db_session() as session:
-        if version.owner is not None:
-            session.get(Team, version.owner, with_for_update=True)
-        row = session.get(ModelVersion, version.id, with_for_update=True)
-        if row is None:
-            raise PirqaInputError("the job's model version was deleted while it trained",
-                                  source="model_version")
-        now = utcnow()
-        if promote:
-            for old in session.scalars(select(ModelVersion).where(
-                    owner_filter(version.owner), ModelVersion.name == version.name,
-                    ModelVersion.state == "active", ModelVersion.id != row.id)
-                    .with_for_update()):
-                old.state, old.retired_at = "retired", now
-            row.state, row.promoted_at = "active", now
-        row.metrics = metrics
-        row.manifest = manifest
-        row.checkpoint_key = checkpoint_key
-        session.commit()
+    n_windows = max(params.eval_windows, gate.MIN_WINDOWS)
+    eval_window = _eval_window(eval_items, height, window, n_windows=n_windows)
+    windows = gate.heldout_windows(eval_items, n_windows=n_windows, window=eval_window,
+                                   seed=params.seed)
+    methods = {"candidate": gate.generator_fill(generator, tile=tile),
+               "shipped": gate.generator_fill(load_generator(default_model_path(),
+                                                             map_location=torch_device()),
+                                              tile=tile),
+               "telea": gate.telea_fill}
+    if version.active_key:
+        _, active = _read_model(ctx, version.active_key, sha256=None, source="active version")
+        methods["active"] = gate.generator_fill(active, tile=tile)
+    scores = gate.score_windows(windows, methods)
+    decision = gate.judge(scores, seed=params.seed)
+    return {"gate": decision.as_dict(),
+            "decision": "promoted" if decision.promote else "rejected",
+            "reason": decision.reason, "score": float(scores["candidate"].mean()),
+            "scores": {k: float(v.mean()) for k, v in scores.items()},
+            "window_scores": {k: [round(float(x), 6) for x in v] for k, v in scores.items()},
+            "eval_window": eval_window, "active_id": version.active_id}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -370,4 +455,4 @@ def schedule_training() -> list[str]:
                                     max_attempts=current_settings().job_max_attempts)
 
 
-__all__ = ["SCHEDULE_TASK", "TRAIN_TASK", "record_version", "schedule_training", "train_job"]
+__all__ = ["SCHEDULE_TASK", "TRAIN_TASK", "schedule_training", "train_job"]

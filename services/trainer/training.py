@@ -15,8 +15,9 @@ these pieces, each small enough to test alone:
   yet are scanned;
 - :class:`StoreCheckpoints`: the :class:`pirqa.train.CheckpointIO` of the object store, so a
   re-delivered job resumes from its last checkpoint;
-- the **promotion rule** (:func:`promotion_decision`): lower held-out score is better; a
-  candidate is promoted when it is not worse than its parent's score on the same windows.
+- promotion is not decided here: the gate (:mod:`pirqa.evaluation.gate`) judges every
+  candidate against the active version, the shipped model and OpenCV Telea, and
+  :mod:`pirqa.versions` applies its decision.
 
 Scopes. A version belongs to a team (``team_id``), or to the institution (``team_id`` NULL)
 when it is trained with ``scope: shared`` on the images of the teams listed in
@@ -31,8 +32,9 @@ import hashlib
 import json
 import math
 import os
+import re
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -60,7 +62,8 @@ class TrainerSettings:
     its structures have a projection the scope's last model was not trained on.
     ``shared_teams``: team ids opted in to the institution-wide model (empty: none).
     ``steps``, ``batch_size``, ``crop_width``, ``generator``, ``method``: the params of the jobs
-    the beat submits.
+    the beat submits. ``device``: where the trainer trains and evaluates (``cpu``, ``cuda``,
+    ``cuda:N``; empty: the first visible GPU, else the CPU).
     """
 
     min_new_structures: int = 20
@@ -70,6 +73,7 @@ class TrainerSettings:
     crop_width: int = 256
     generator: str = "tiny"
     method: str = "ours"
+    device: str = ""  # cpu, cuda, cuda:N; empty: the first visible GPU, else the CPU
 
     @classmethod
     def from_env(cls, env: Mapping[str, str] | None = None) -> TrainerSettings:
@@ -91,12 +95,17 @@ class TrainerSettings:
 
         teams = tuple(t.strip() for t in env.get("PIRQA_TRAIN_SHARED_TEAMS", "").split(",")
                       if t.strip())
+        device = env.get("PIRQA_TRAIN_DEVICE", "").strip()
+        if device and not re.fullmatch(r"cpu|cuda(:\d+)?", device):
+            raise PirqaInputError(f"expected cpu, cuda or cuda:N, got {device!r}",
+                                  source="PIRQA_TRAIN_DEVICE")
         return cls(min_new_structures=integer("min_new_structures", cls.min_new_structures),
                    shared_teams=teams, steps=integer("steps", cls.steps),
                    batch_size=integer("batch_size", cls.batch_size),
                    crop_width=integer("crop_width", cls.crop_width),
                    generator=env.get("PIRQA_TRAIN_GENERATOR", "").strip() or cls.generator,
-                   method=env.get("PIRQA_TRAIN_METHOD", "").strip() or cls.method)
+                   method=env.get("PIRQA_TRAIN_METHOD", "").strip() or cls.method,
+                   device=device)
 
     def job_params(self) -> dict[str, Any]:
         """Params of a job the beat submits (fine-tune from the active version)."""
@@ -330,39 +339,3 @@ class StoreCheckpoints:
     def write(self, name: str, data: bytes) -> None:
         self.store.put_bytes(self.key(name), data, content_type=CHECKPOINT_CONTENT_TYPE)
         self.written.append(name)
-
-
-# ---------------------------------------------------------------------------------------------
-# promotion
-
-
-@dataclass(frozen=True)
-class Decision:
-    promote: bool
-    reason: str
-    candidate_score: float
-    parent_score: float | None = None
-    extra: dict[str, Any] = field(default_factory=dict)
-
-    def as_metrics(self) -> dict[str, Any]:
-        return {"decision": "promoted" if self.promote else "kept_parent",
-                "reason": self.reason, "score": self.candidate_score,
-                "parent_score": self.parent_score, **self.extra}
-
-
-def promotion_decision(candidate_score: float, parent_score: float | None) -> Decision:
-    """Promote when the held-out score (lower is better) is not worse than the parent's.
-
-    Without a parent there is nothing to be worse than: the first version of a scope is
-    promoted. A non-finite score is never promoted.
-    """
-    if not math.isfinite(candidate_score):
-        return Decision(False, "the candidate's held-out score is not finite", candidate_score,
-                        parent_score)
-    if parent_score is None:
-        return Decision(True, "no parent version to compare with", candidate_score, None)
-    if not math.isfinite(parent_score) or candidate_score <= parent_score:
-        return Decision(True, f"held-out score {candidate_score:.5f} is not worse than the "
-                        f"parent's {parent_score:.5f}", candidate_score, parent_score)
-    return Decision(False, f"held-out score {candidate_score:.5f} is worse than the parent's "
-                    f"{parent_score:.5f}", candidate_score, parent_score)

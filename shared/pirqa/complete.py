@@ -236,8 +236,12 @@ def before_after_picture(image_in: McopImage, image_out: McopImage) -> np.ndarra
     return np.concatenate([before, gap, after, gap, marked.astype(np.uint8)])
 
 
-def write_artifacts(result: Completion, out_dir: str | Path, *, model: str = "") -> dict:
-    """Write every artifact of a completion into ``out_dir``; return {name: path}."""
+def write_artifacts(result: Completion, out_dir: str | Path, *, model: str = "",
+                    model_ref: str = "") -> dict:
+    """Write every artifact of a completion into ``out_dir``; return {name: path}.
+
+    ``model_ref`` names the exact model in report.json: a model version id, or
+    ``shipped:<sha256 prefix>`` (:func:`pirqa.versions.model_ref`)."""
     from PIL import Image
 
     from pirqa.io import write_cloud
@@ -263,7 +267,7 @@ def write_artifacts(result: Completion, out_dir: str | Path, *, model: str = "")
     Image.fromarray(before_after_picture(result.image_in, result.image_out)).save(
         out / "before_after.png")
     paths["before_after.png"] = out / "before_after.png"
-    report = {"model": model, "crs": result.cloud.crs, **result.stats,
+    report = {"model": model, "model_ref": model_ref, "crs": result.cloud.crs, **result.stats,
               "provenance": "points and mesh vertices with synthesised=1 were restored by the "
                             "model; they are not evidence"}
     (out / "report.json").write_text(json.dumps(report, indent=2))

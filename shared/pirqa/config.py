@@ -85,6 +85,9 @@ class Settings:
     db_pool_size: int = 20
     db_max_overflow: int = 20
     log_level: str = "info"
+    # the team whose operators manage the institution's shared model (empty: nobody over
+    # the API); other teams' operators manage only their own team's versions
+    institution_team: str = ""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "data_dir", Path(self.data_dir).expanduser().resolve())

@@ -122,7 +122,19 @@ def _transition(session: Session, job_id: str, where: Any, values: dict[str, Any
         update(Job).where(Job.id == job_id, where).values(**values)
         .execution_options(synchronize_session=False))
     session.commit()
-    return result.rowcount == 1
+    changed = result.rowcount == 1
+    if changed and values.get("state") in ("failed", "cancelled"):
+        _end_training(session, job_id, values["state"])
+    return changed
+
+
+def _end_training(session: Session, job_id: str, state: str) -> None:
+    """A training job that ended without its version fails that version and frees its key
+    (see :mod:`pirqa.versions`); other kinds have no version to settle."""
+    from pirqa import versions
+
+    if session.scalar(select(Job.kind).where(Job.id == job_id)) == "train":
+        versions.fail_training(session, job_id=job_id, reason=f"its training job was {state}")
 
 
 def mark_enqueued(session: Session, job_id: str, *, task_id: str | None,

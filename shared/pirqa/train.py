@@ -383,6 +383,9 @@ def _init_distributed() -> tuple[int, int, bool]:
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if world > 1 and not dist.is_initialized():
         backend = "nccl" if torch.cuda.is_available() else "gloo"
+        if torch.cuda.is_available():
+            # one GPU per rank: NCCL and every default-device allocation use this one
+            torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")))
         dist.init_process_group(backend)
         return dist.get_rank(), dist.get_world_size(), True
     if dist.is_initialized():

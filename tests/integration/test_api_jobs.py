@@ -1,5 +1,5 @@
 """Jobs over HTTP: submit with Idempotency-Key, state as the workers move it, cancel, retry,
-artifacts with presigned URLs, model versions."""
+artifacts with presigned URLs (model versions: test_api_models.py)."""
 
 from __future__ import annotations
 
@@ -158,35 +158,6 @@ def test_artifacts_list_and_download(client, inputs, pg_engine, local_store) -> 
     assert client.get(r.headers["location"]).content == mcop
     r = client.get(f"/v1/jobs/{job_id}/artifacts/nothing.png", headers=team.auth())
     assert r.status_code == 404 and r.json()["error"]["code"] == "not_found"
-
-
-def test_models_list_promote_retire(client, make_team, pg_engine) -> None:
-    from services.api.models import service as models
-
-    team = make_team()
-    with make_sessionmaker(pg_engine)() as s:
-        shared = models.create(s, team_id=None, name="institution-" + team.id[:6],
-                               metrics={"psnr": 21.0})
-        v1 = models.create(s, team_id=team.id, name="walls", metrics={"psnr": 22.5},
-                           manifest={"config": "tiny"})
-        v2 = models.create(s, team_id=team.id, name="walls", parent_id=v1.id)
-    listed = {m["id"] for m in client.get("/v1/models", headers=team.auth("viewer")).json()}
-    assert {shared.id, v1.id, v2.id} <= listed
-    got = client.get(f"/v1/models/{v1.id}", headers=team.auth("viewer")).json()
-    assert got["metrics"] == {"psnr": 22.5} and got["state"] == "candidate"
-    r = client.post(f"/v1/models/{v1.id}/promote", headers=team.auth("member"))
-    assert r.status_code == 403
-    assert client.post(f"/v1/models/{v1.id}/promote",
-                       headers=team.auth("operator")).json()["state"] == "active"
-    assert client.post(f"/v1/models/{v2.id}/promote",
-                       headers=team.auth("operator")).json()["state"] == "active"
-    assert client.get(f"/v1/models/{v1.id}", headers=team.auth()).json()["state"] == "retired"
-    r = client.post(f"/v1/models/{v1.id}/promote", headers=team.auth("operator"))
-    assert r.status_code == 409 and "retired" in r.json()["error"]["message"]
-    assert client.post(f"/v1/models/{v2.id}/retire",
-                       headers=team.auth("operator")).json()["state"] == "retired"
-    active = client.get("/v1/models?state=active", headers=team.auth()).json()
-    assert v2.id not in {m["id"] for m in active}
 
 
 def test_concurrent_submits_with_one_key_make_one_job(client, inputs) -> None:

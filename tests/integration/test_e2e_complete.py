@@ -77,6 +77,14 @@ def test_complete_a_wall_over_http(stack: Stack, live_api: str, tmp_path: Path) 
     assert "_SYNTHESISED" in gltf["meshes"][0]["primitives"][0]["attributes"]
     report = json.loads((out / "report.json").read_text())
     assert report["points_synthesised"] == int(flags.sum())
+    # the trace: no model of its own, so the shipped one, named by its checksum, in the job
+    # and in the report
+    from pirqa.complete import default_model_path
+    from pirqa.versions import shipped_ref
+
+    assert report["model_ref"] == final["result"]["model_ref"] == shipped_ref(
+        default_model_path())
+    assert final["model_version_id"] is None
     assert report["mesh_faces"] > 1000 and report["mesh_synthesised_vertices"] > 0
     image = load_mcop(io.BytesIO((out / "output.mcop.npz").read_bytes()))
     assert image.mask.all() and np.isfinite(image.depth).all()

@@ -1,10 +1,13 @@
 """The trainer service on the real stack: PostgreSQL, SeaweedFS, Redis, Celery workers.
 
 A team projects two small walls (real ``project`` jobs, 64-row MCOP images); the beat's
-scheduling function submits one ``train`` job for it however often it runs; the job trains,
-records a version with its manifest, metrics and decision and promotes it, and the inference
-side then chooses it. A second job fine-tunes from it, its worker is killed with SIGKILL after
-the first checkpoint, and the job resumes from that checkpoint on the restarted worker.
+scheduling function submits one ``train`` job for it however often it runs; the job trains
+2 steps from scratch and records a version with its manifest, metrics and the gate's
+judgement: it is not better than the shipped model and Telea, so it is rejected and the
+inference side keeps the shipped model. A second job's worker is killed with SIGKILL after the
+first checkpoint; the job resumes from that checkpoint on the restarted worker, finishes once,
+and its version ends in a final state. A cancelled scheduled training fails its version and
+frees its key: the next beat trains the same new images.
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 import pirqa.queue as q
+from pirqa import versions
 from pirqa.db import Artifact, Job, ModelVersion, Structure, Upload, make_engine, new_id
 from pirqa.jobs import create_job, get_job, mark_enqueued
 from pirqa.storage import sha256_file, store_from_settings, upload_key
@@ -26,7 +30,8 @@ pytestmark = pytest.mark.integration
 
 # tiny and fast: patch discriminator, no VGG, a few steps on 64-row images
 FAST = {"generator": "tiny", "method": "ours", "discriminator": "patch", "use_sim": False,
-        "disc_ndf": 16, "crop_width": 64, "batch_size": 2, "eval_windows": 4}
+        "disc_ndf": 16, "crop_width": 64, "batch_size": 2, "eval_windows": 16,
+        "held_out": 0.5}
 PROJECTION = {"height_px": 64, "pixel_size": 0.04, "guide_height": 1.0}
 
 
@@ -108,14 +113,14 @@ def _choose(team_id: str):
     return choose_model(team_id, None)
 
 
-def test_beat_submits_one_training_which_is_recorded_promoted_and_chosen(stack: Stack, engine,
-                                                                         team: dict) -> None:
+def test_beat_submits_one_training_which_the_gate_rejects(stack: Stack, engine,
+                                                         team: dict) -> None:
     from pirqa.model import load_generator
     from services.trainer.schedule import submit_due_trainings
     from services.trainer.training import idempotency_key
 
     assert _choose(team["id"]).key == "shipped"  # no model of its own yet
-    params = {**FAST, "steps": 4, "checkpoint_every": 2}
+    params = {**FAST, "steps": 2, "checkpoint_every": 1}
     with Session(engine) as session:
         sent = submit_due_trainings(session, min_new=2, params=params, teams=[team["id"]])
         again = submit_due_trainings(session, min_new=2, params=params, teams=[team["id"]])
@@ -127,7 +132,7 @@ def test_beat_submits_one_training_which_is_recorded_promoted_and_chosen(stack: 
         assert [j.id for j in trains] == sent  # two beats, one job
         assert trains[0].params["data"] == team["projections"]
         assert trains[0].params["init_from"] == "active"
-    job = _finished(engine, sent[0], timeout=240)
+    job = _finished(engine, sent[0], timeout=300)
     assert job.state == "succeeded", job.error
     assert job.progress == 1.0 and job.attempts == 1
     # run once more after the training: its data is the last model's, so nothing is due
@@ -136,13 +141,21 @@ def test_beat_submits_one_training_which_is_recorded_promoted_and_chosen(stack: 
 
     version = _version_of(engine, job.id)
     assert version is not None and version.team_id == team["id"]
-    assert version.state == "active" and version.promoted_at is not None
     assert version.parent_id is None and version.name == "pirqa-tiny"
+    # the gate: a 2-step model from scratch is not promoted over the shipped model
     m = version.metrics
-    assert m["decision"] == "promoted" and m["parent_score"] is None
-    assert math.isfinite(m["score"]) and m["score"] == m["candidate"]["score"]
-    assert m["candidate"]["n_windows"] >= 1 and m["eval_window"] in (16, 32)
-    assert m["training"]["steps"] == 4 and m["training"]["resumed_from"] is None
+    gate = m["gate"]
+    assert version.state == "rejected" and version.promoted_at is None
+    assert m["decision"] == "rejected" and gate["promote"] is False
+    assert gate["n_windows"] >= 16
+    compared = {c["reference"]: c for c in gate["comparisons"]}
+    assert set(compared) == {"shipped", "telea"}  # no active version of its own yet
+    assert any(not c["wins"] for c in compared.values())
+    for c in compared.values():
+        assert c["ci_low"] <= c["mean_diff"] <= c["ci_high"] and c["n_windows"] == gate["n_windows"]
+        assert len(m["window_scores"][c["reference"]]) == gate["n_windows"]
+    assert math.isfinite(m["score"]) and m["score"] == m["scores"]["candidate"]
+    assert m["training"]["steps"] == 2 and m["training"]["resumed_from"] is None
     assert m["bank"]["scanned"] == 2 and m["bank"]["windows"] > 0
     # the manifest names the images and their checksums, as the artifacts recorded them
     with Session(engine) as session:
@@ -150,19 +163,20 @@ def test_beat_submits_one_training_which_is_recorded_promoted_and_chosen(stack: 
             select(Artifact).where(Artifact.job_id.in_(team["projections"]),
                                    Artifact.name == "mcop.npz"))}
     assert {i["id"]: i["sha256"] for i in version.manifest["images"]} == arts
-    assert version.manifest["held_out"]["fraction"] == 0.25
+    assert version.manifest["held_out"]["fraction"] == 0.5
     assert sent[0] == job.id and job.idempotency_key == idempotency_key(
         "team", [_image(i) for i in version.manifest["images"]])
     store = store_from_settings(stack.settings())
     prefix = f"teams/{team['id']}/models/{version.id}/"
     assert version.checkpoint_key == prefix + "generator.pt"
+    assert version.manifest["checkpoint"]["sha256"] == versions.sha256_bytes(
+        store.get_bytes(version.checkpoint_key))
     assert store.exists(prefix + "last.pt")
     assert any(o.key.startswith(f"teams/{team['id']}/trainer/patchbank-h64-")
                for o in store.list(f"teams/{team['id']}/trainer/"))
     assert load_generator(store.get_bytes(version.checkpoint_key)) is not None
-    # the inference side now completes this team's structures with it
-    choice = _choose(team["id"])
-    assert (choice.key, choice.checkpoint_key) == (version.id, version.checkpoint_key)
+    # the inference side keeps the shipped model
+    assert _choose(team["id"]).key == "shipped"
 
 
 def _image(entry: dict):
@@ -175,13 +189,11 @@ def test_training_worker_killed_resumes_from_its_checkpoint(stack: Stack, engine
                                                             team: dict) -> None:
     from pirqa.train import read_checkpoint
 
-    parent = _choose(team["id"])
-    assert parent.key != "shipped", "runs after the first training of the team"
     store = store_from_settings(stack.settings())
     steps = 12
     job_id = _submit(engine, team_id=team["id"], kind="train",
                      params={**FAST, "steps": steps, "checkpoint_every": 2,
-                             "init_from": "active", "seed": 3})
+                             "init_from": "none", "seed": 3})
 
     def checkpointed() -> int:
         version = _version_of(engine, job_id)
@@ -194,6 +206,7 @@ def test_training_worker_killed_resumes_from_its_checkpoint(stack: Stack, engine
     stack.procs["training"].kill9()  # the worker and its pool child, at once
     assert 0 < step < steps, step
     assert _job(engine, job_id).state == "running"
+    assert _version_of(engine, job_id).state == "training"
     stack.worker("training")
     # the reconciler sees the heartbeat stop and sends the job again
     job = _finished(engine, job_id, timeout=300)
@@ -208,19 +221,47 @@ def test_training_worker_killed_resumes_from_its_checkpoint(stack: Stack, engine
     assert training["steps_this_attempt"] == steps - training["resumed_from"]
     assert training["attempt"] == 2
     assert version.metrics["bank"]["scanned"] == 0  # the bank held both images already
-    # fine-tuned from the active version, compared on the same held-out windows
-    assert version.parent_id == parent.key
-    m = version.metrics
-    assert math.isfinite(m["parent_score"]) and m["parent"]["score"] == m["parent_score"]
-    assert m["candidate"]["n_windows"] == m["parent"]["n_windows"]
-    promoted = m["score"] <= m["parent_score"]
-    assert m["decision"] == ("promoted" if promoted else "kept_parent")
+    # it ended in a final state, the one its gate decided
+    gate = version.metrics["gate"]
+    assert version.state == ("active" if gate["promote"] else "rejected")
     with Session(engine) as session:
-        old = session.get(ModelVersion, parent.key)
-        assert old is not None
-        assert (version.state, old.state) == (("active", "retired") if promoted
-                                              else ("candidate", "active"))
-    assert _choose(team["id"]).key == (version.id if promoted else parent.key)
+        trained = session.scalars(select(ModelVersion).where(ModelVersion.job_id == job_id)
+                                  ).all()
+    assert len(trained) == 1  # one version for the job, across both attempts
+
+
+def test_cancelled_scheduled_training_does_not_stall_the_next_beat(stack: Stack, engine,
+                                                                  team: dict) -> None:
+    from pirqa.jobs import cancel
+    from services.trainer.schedule import submit_due_trainings
+
+    # a re-projection of one wall: a new image the team's last model has not seen
+    with Session(engine) as session:
+        first = session.get(Job, team["projections"][0])
+        structure_id, upload_id = first.structure_id, first.upload_id
+    reprojected = _submit(engine, team_id=team["id"], kind="project", params=PROJECTION,
+                          structure_id=structure_id, upload_id=upload_id)
+    assert _finished(engine, reprojected, timeout=120).state == "succeeded"
+    params = {**FAST, "steps": 2000, "checkpoint_every": 1000}
+    with Session(engine) as session:
+        sent = submit_due_trainings(session, min_new=1, params=params, teams=[team["id"]])
+        assert len(sent) == 1
+        key = _job(engine, sent[0]).idempotency_key
+        assert key is not None
+        cancel(session, sent[0])
+    assert _finished(engine, sent[0], timeout=30).state == "cancelled"
+    assert _job(engine, sent[0]).idempotency_key is None  # freed
+    # the next beat sends the same images again, under the same key
+    with Session(engine) as session:
+        again = submit_due_trainings(session, min_new=1, params=params, teams=[team["id"]])
+        assert len(again) == 1 and again != sent
+        job = _job(engine, again[0])
+        assert job.idempotency_key == key
+        assert reprojected in job.params["data"]
+        cancel(session, again[0])
+    # whenever the worker got to it, the cancelled job's version (if any) ended failed
+    cancelled = _version_of(engine, sent[0])
+    assert cancelled is None or cancelled.state == "failed"
 
 
 def test_bad_training_params_fail_the_job_naming_them(stack: Stack, engine, team: dict) -> None:
@@ -235,7 +276,7 @@ def test_bad_training_params_fail_the_job_naming_them(stack: Stack, engine, team
 
 def test_shared_model_plan_takes_the_opted_in_teams_images(stack: Stack, engine,
                                                           team: dict) -> None:
-    from services.trainer.schedule import due_trainings
+    from services.trainer.schedule import current_images, due_trainings
     from services.trainer.training import idempotency_key
 
     with Session(engine) as session:
@@ -243,10 +284,12 @@ def test_shared_model_plan_takes_the_opted_in_teams_images(stack: Stack, engine,
         assert due_trainings(session, min_new=1, teams=[]) == []
         plans = due_trainings(session, min_new=2, shared_teams=[team["id"], str(uuid.uuid4())],
                               teams=[])
+        # the newest projection of each structure (another test may have re-projected one)
+        newest = [i.id for i in current_images(session, [team["id"]])]
     assert len(plans) == 1
     plan = plans[0]
     # the shared scope has no model yet: every opted-in structure is new to it
     assert (plan.scope, plan.team_id, plan.new) == ("shared", team["id"], 2)
-    assert [i.id for i in plan.images] == team["projections"]
+    assert [i.id for i in plan.images] == newest and len(newest) == 2
     assert plan.idempotency_key == idempotency_key("shared", plan.images)
     assert plan.idempotency_key != idempotency_key("team", plan.images)

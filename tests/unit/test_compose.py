@@ -14,8 +14,9 @@ from pirqa import metrics
 
 ROOT = Path(__file__).resolve().parents[2]
 INFRA = {"postgres", "redis", "minio", "minio-init", "prometheus", "grafana"}
-APP = {"migrate", "api", "projector", "inferencer", "inferencer-cpu", "trainer", "beat"}
-WORKERS = {"projector", "inferencer", "inferencer-cpu", "trainer", "beat"}
+APP = {"migrate", "api", "projector", "inferencer", "inferencer-cpu", "trainer", "trainer-gpu",
+       "beat"}
+WORKERS = {"projector", "inferencer", "inferencer-cpu", "trainer", "trainer-gpu", "beat"}
 ONE_SHOT = {"minio-init", "migrate"}
 
 
@@ -83,11 +84,40 @@ def test_gpu_inferencer_reserves_a_gpu_under_its_profile(services: dict) -> None
     assert cpu["command"][cpu["command"].index("--queues") + 1] == "inference"
 
 
+def test_gpu_trainer_reserves_a_gpu_and_trainer_settings_reach_trainer_and_beat(
+        services: dict) -> None:
+    from services.trainer.training import TrainerSettings
+
+    gpu = services["trainer-gpu"]
+    assert gpu["profiles"] == ["gpu"] and gpu["build"]["target"] == "gpu"
+    devices = gpu["deploy"]["resources"]["reservations"]["devices"]
+    assert devices == [{"driver": "nvidia", "count": 1, "capabilities": ["gpu"]}]
+    assert gpu["environment"]["CUDA_VISIBLE_DEVICES"] == "0"
+    assert gpu["command"][gpu["command"].index("--concurrency") + 1] == "1"
+    cpu = services["trainer"]
+    assert "profiles" not in cpu and "deploy" not in cpu
+    # every PIRQA_TRAIN_* setting, with its compose default, parses as the trainer reads it
+    train_vars = {"PIRQA_TRAIN_MIN_NEW_STRUCTURES", "PIRQA_TRAIN_SHARED_TEAMS",
+                  "PIRQA_TRAIN_STEPS", "PIRQA_TRAIN_BATCH_SIZE", "PIRQA_TRAIN_CROP_WIDTH",
+                  "PIRQA_TRAIN_GENERATOR", "PIRQA_TRAIN_METHOD"}
+    for name in ("trainer", "trainer-gpu", "beat"):
+        env = services[name]["environment"]
+        assert train_vars <= set(env), name
+        assert "@postgres:5432/" in env["PIRQA_DATABASE_URL"], name  # the common env too
+        defaults = {k: re.sub(r"^\$\{[A-Z_]+:-(.*)\}$", r"\1", str(v)) for k, v in env.items()
+                    if k.startswith("PIRQA_TRAIN_")}
+        settings = TrainerSettings.from_env(defaults)
+        assert (settings.min_new_structures, settings.steps) == (20, 2000), name
+    assert TrainerSettings.from_env({"PIRQA_TRAIN_DEVICE": "cuda"}).device == "cuda"
+    assert services["trainer"]["environment"]["PIRQA_TRAIN_DEVICE"] == "cpu"
+
+
 def test_workers_consume_their_queues(services: dict) -> None:
     queues = {name: svc["command"][svc["command"].index("--queues") + 1]
               for name, svc in services.items() if "--queues" in svc.get("command", [])}
     assert queues == {"projector": "projection", "inferencer": "inference",
-                      "inferencer-cpu": "inference", "trainer": "training"}
+                      "inferencer-cpu": "inference", "trainer": "training",
+                      "trainer-gpu": "training"}
     assert services["beat"]["command"][:2] == ["pirqa", "beat"]
     assert services["migrate"]["command"] == ["pirqa", "admin", "migrate"]
 

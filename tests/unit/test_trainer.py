@@ -1,9 +1,8 @@
-"""The trainer service's decisions: params, manifest and idempotency key, promotion rule,
+"""The trainer service's decisions: params, manifest and idempotency key, training window,
 incremental patch bank, held-out split, and resuming from checkpoints in an object store."""
 
 from __future__ import annotations
 
-import math
 from dataclasses import replace
 from datetime import UTC, datetime, timedelta
 
@@ -25,7 +24,6 @@ from services.trainer.training import (
     latest_images,
     manifest_digest,
     new_structures,
-    promotion_decision,
     split_columns,
     train_params,
     update_bank,
@@ -106,20 +104,21 @@ def test_latest_projection_per_structure_is_the_image() -> None:
     assert len(new_structures(images, None)) == 2
 
 
-# ---------------------------------------------------------------------------- promotion
+# ---------------------------------------------------------------------- training window
 
 
-def test_promotion_rule() -> None:
-    first = promotion_decision(0.3, None)
-    assert first.promote and first.as_metrics()["decision"] == "promoted"
-    assert first.as_metrics()["parent_score"] is None
-    better, equal, worse = (promotion_decision(s, 0.3) for s in (0.2, 0.3, 0.31))
-    assert better.promote and equal.promote and not worse.promote  # not worse: promoted
-    assert worse.as_metrics() == {"decision": "kept_parent", "reason": worse.reason,
-                                 "score": 0.31, "parent_score": 0.3}
-    assert not promotion_decision(math.nan, 0.3).promote
-    assert not promotion_decision(math.inf, None).promote
-    assert promotion_decision(0.5, math.nan).promote  # a broken parent is no bar
+def test_train_window_fits_the_image_so_384_rows_train() -> None:
+    from services.trainer.tasks import train_window
+
+    # a 384-row projection of a wall known only up to about 80 rows: no 96x96 window is
+    # almost complete, the issue's "cannot be trained at all"
+    ch, mask = wall_image(384, 400, seed=5, known_top=0.2)
+    items = [("a", ch, mask)]
+    assert train_window(items, 384, None, min_known=0.95) == 48
+    ch, mask = wall_image(384, 400, seed=5, known_top=0.7)
+    assert train_window([("a", ch, mask)], 384, None, min_known=0.95) == 96  # the paper's
+    with pytest.raises(PirqaInputError, match="no 96x96 window"):
+        train_window(items, 384, 96, min_known=0.95)  # a window asked for is not changed
 
 
 # --------------------------------------------------------------------- bank and split

@@ -29,7 +29,11 @@ class JobPublic(BaseModel):
     params: dict[str, Any]
     structure_id: str | None
     upload_id: str | None
-    model_version_id: str | None
+    model_version_id: str | None = Field(
+        description="the model version the job asked for or, once a completion ran, used")
+    result: dict[str, Any] | None = Field(
+        default=None, description="what the finished job reports: a completion's model_ref "
+                                  "(a version id, or shipped:<sha256 prefix>)")
     idempotency_key: str | None
     created_at: datetime
     enqueued_at: datetime | None

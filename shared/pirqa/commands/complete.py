@@ -55,7 +55,10 @@ def run(args) -> int:
                                 pixel_size=args.pixel_size, height_px=args.height_px,
                                 tile=args.tile or None, device=device, mesh=not args.no_mesh,
                                 mesh_depth=args.mesh_depth, progress=progress)
-    paths = write_artifacts(result, args.out_dir, model=model)
+    from pirqa.versions import model_file_ref
+
+    paths = write_artifacts(result, args.out_dir, model=model,
+                            model_ref=model_file_ref(model, shipped=not args.model))
     s = result.stats
     print(f"{args.out_dir}: {s['points_observed']:,} observed + {s['points_synthesised']:,} "
           f"synthesised points (completed.ply/.laz, property 'synthesised'), "

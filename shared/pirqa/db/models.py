@@ -33,7 +33,8 @@ JOB_KINDS = ("project", "complete", "train")
 JOB_STATES = ("queued", "running", "succeeded", "failed", "cancelled")
 JOB_FINISHED = ("succeeded", "failed", "cancelled")
 UPLOAD_STATES = ("created", "committed", "aborted")
-MODEL_STATES = ("candidate", "active", "retired")
+# the lifecycle is in pirqa.versions
+MODEL_STATES = ("training", "candidate", "active", "retired", "rejected", "failed")
 
 
 def new_id() -> str:
@@ -247,6 +248,8 @@ class Job(Base):
     max_attempts: Mapped[int] = mapped_column(Integer, default=3)
     error: Mapped[str | None] = mapped_column(Text)
     params: Mapped[dict[str, Any]] = mapped_column(default=dict)
+    # what the finished job reports beside its artifacts: a completion's model_ref
+    result: Mapped[dict[str, Any] | None] = mapped_column(JSON)
     idempotency_key: Mapped[str | None] = mapped_column(String(255))
     structure_id: Mapped[str | None] = mapped_column(
         String(36), ForeignKey("structures.id", ondelete="SET NULL"), index=True)
