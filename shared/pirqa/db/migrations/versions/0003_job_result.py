@@ -1,7 +1,7 @@
 """jobs.result: what a finished job reports beside its artifacts (a completion's model_ref)
 
-Revision ID: 0002_job_result
-Revises: 0001
+Revision ID: 0003
+Revises: 0002
 Create Date: 2026-12-20 16:20:00
 """
 
@@ -10,8 +10,8 @@ from __future__ import annotations
 import sqlalchemy as sa
 from alembic import op
 
-revision = '0002_job_result'
-down_revision = '0001'
+revision = '0003'
+down_revision = '0002'
 branch_labels = None
 depends_on = None
 
