@@ -31,8 +31,6 @@ def register(sub) -> None:
 def run(args) -> int:
     from pirqa.io import read_cloud
     from pirqa.mcop import crop_to_footprint, load_footprint, project_cloud, save_mcop
-    from pirqa.mcop.deshadow import deshadow
-    from pirqa.mcop.preview import write_previews
     from pirqa.mcop.project import parse_guide
     from pirqa.progress import step
 
@@ -46,10 +44,14 @@ def run(args) -> int:
                               height_px=args.height_px, guide=parse_guide(args.guide_height),
                               camera_distance=args.camera_distance)
     if args.deshadow:
+        from pirqa.mcop.deshadow import deshadow
+
         image = deshadow(image, method=args.deshadow)
     with step(f"writing {args.out}"):
         save_mcop(args.out, image)
     if args.previews:
+        from pirqa.mcop.preview import write_previews
+
         write_previews(image, args.previews)
     share = image.mask.mean()
     print(f"{args.out}: {image.height} x {image.width} MCOP image from {len(cloud):,} points, "

@@ -18,11 +18,24 @@ from pathlib import Path
 from pirqa.cloud import PointCloud
 from pirqa.errors import CloudReadError, PirqaInputError
 
-from .las import read_las, write_las
 from .ply import read_ply, write_ply
 from .xyz import read_xyz, write_xyz
 
 __all__ = ["SUPPORTED_EXTENSIONS", "read_cloud", "write_cloud"]
+
+
+# laspy and pyproj take a second to import: only LAS/LAZ files load them
+def read_las(path, **kwargs) -> PointCloud:
+    from .las import read_las as read
+
+    return read(path, **kwargs)
+
+
+def write_las(path, cloud: PointCloud, **kwargs) -> None:
+    from .las import write_las as write
+
+    write(path, cloud, **kwargs)
+
 
 _READERS = {".ply": read_ply, ".las": read_las, ".laz": read_las,
             ".xyz": read_xyz, ".txt": read_xyz, ".xyzrgb": read_xyz}

@@ -52,6 +52,9 @@ _COORDS = ("X", "Y", "Z")
 _RGB = ("red", "green", "blue")
 _FORMATS = (0, 1, 2, 3, 6, 7, 8)  # the point formats Pirqa writes (no waveforms)
 _INT32 = np.iinfo(np.int32)
+# LAZ chunks decompress in parallel (lazrs' own threads) when lazrs has the parallel decoder
+LAZ_BACKEND = (laspy.LazBackend.LazrsParallel if laspy.LazBackend.LazrsParallel.is_available()
+               else laspy.LazBackend.Lazrs)
 
 
 def _standard_dims() -> dict[int, set[str]]:
@@ -68,8 +71,7 @@ def read_las(path: str | os.PathLike, *, chunk_points: int = 1_000_000,
     size = file_size(path)
     read_evlrs = _check_layout(path, size, max_points)
     try:
-        with laspy.open(path, laz_backend=laspy.LazBackend.Lazrs,
-                        read_evlrs=read_evlrs) as reader:
+        with laspy.open(path, laz_backend=LAZ_BACKEND, read_evlrs=read_evlrs) as reader:
             return _read(path, reader, size, max(int(chunk_points), 1), max_points)
     except CloudReadError:
         raise

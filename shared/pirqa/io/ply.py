@@ -11,8 +11,10 @@ extras; the CRS goes in a ``comment crs ...`` header line, which the reader pick
 
 from __future__ import annotations
 
+import contextlib
 import io
 import itertools
+import mmap
 import os
 from dataclasses import dataclass
 
@@ -30,6 +32,7 @@ from ._common import (
     crs_comment,
     fail,
     file_size,
+    memory_bytes,
     parse_crs_comment,
     restore_flags,
 )
@@ -177,13 +180,36 @@ def _color_full_scale(kind: str, top: float) -> float:
 
 def read_ply(path: str | os.PathLike, *, chunk_points: int = 1_000_000,
              max_points: int | None = None) -> PointCloud:
-    """Read the vertices of a PLY file (binary or ASCII) as a cloud."""
-    size = file_size(path)
-    with open(path, "rb") as f:
-        head = f.read(min(size, _MAX_HEADER))
-    header = _parse_header(path, head)
-    vertex, before = _find_vertex(path, header)
-    check_point_budget(path, vertex.count, max_points)
+    """Read the vertices of a PLY file (binary or ASCII) as a cloud.
+
+    Binary files in the machine's byte order take the fast path: the file is memory-mapped,
+    the ``x``/``y``/``z`` columns are read in place by two compiled passes (bounds, then
+    float64 minus the local origin to float32), the colours by a third. Other files, and
+    :func:`read_ply_reference`, take the NumPy path, which the tests hold as the reference.
+    """
+    header, vertex, before, size = _open_header(path, max_points)
+    if header.fmt == "ascii":
+        table = _read_ascii_vertices(path, header, vertex, before, size)
+        if _native(table.dtype):
+            return _to_cloud_fast(path, table, vertex, header.crs)
+        return _to_cloud(path, table, vertex, header.crs, chunk_points)
+    offset = _vertex_offset(path, header, vertex, before, size)
+    dtype = vertex.dtype(_FORMATS[header.fmt])
+    if not _native(dtype):
+        table = np.memmap(path, dtype=dtype, mode="r", offset=offset, shape=(vertex.count,))
+        return _to_cloud(path, table, vertex, header.crs, chunk_points)
+    with _mapped(path, offset + vertex.count * dtype.itemsize) as buffer:
+        table = np.frombuffer(buffer, dtype=dtype, count=vertex.count, offset=offset)
+        try:
+            return _to_cloud_fast(path, table, vertex, header.crs)
+        finally:
+            del table  # the map closes only once no array points into it
+
+
+def read_ply_reference(path: str | os.PathLike, *, chunk_points: int = 1_000_000,
+                       max_points: int | None = None) -> PointCloud:
+    """The NumPy reader (chunked, memory-mapped): the reference :func:`read_ply` is tested on."""
+    header, vertex, before, size = _open_header(path, max_points)
     if header.fmt == "ascii":
         table = _read_ascii_vertices(path, header, vertex, before, size)
     else:
@@ -191,8 +217,45 @@ def read_ply(path: str | os.PathLike, *, chunk_points: int = 1_000_000,
     return _to_cloud(path, table, vertex, header.crs, chunk_points)
 
 
-def _map_binary_vertices(path, header: _Header, vertex: _Element, before: list[_Element],
-                         size: int) -> np.ndarray:
+def _open_header(path, max_points: int | None) -> tuple[_Header, _Element, list[_Element], int]:
+    size = file_size(path)
+    with open(path, "rb") as f:
+        head = f.read(min(size, _MAX_HEADER))
+    header = _parse_header(path, head)
+    vertex, before = _find_vertex(path, header)
+    check_point_budget(path, vertex.count, max_points)
+    return header, vertex, before, size
+
+
+def _native(dtype: np.dtype) -> bool:
+    """Whether every field of a structured dtype is in the machine's byte order."""
+    return all(dtype.fields[name][0].isnative for name in dtype.names)
+
+
+@contextlib.contextmanager
+def _mapped(path, length: int):
+    """The first ``length`` bytes of ``path``, memory-mapped read-only.
+
+    Pages are faulted in with one call (``MAP_POPULATE``) when the mapping is under a
+    quarter of the machine's memory: many times faster than one fault per page.
+    """
+    flags = mmap.MAP_SHARED
+    if hasattr(mmap, "MAP_POPULATE") and length < memory_bytes() // 4:
+        flags |= mmap.MAP_POPULATE
+    with open(path, "rb") as f:
+        buffer = mmap.mmap(f.fileno(), length, flags=flags, prot=mmap.PROT_READ)
+    try:
+        yield buffer
+    finally:
+        try:
+            buffer.close()
+        except BufferError:  # an error's traceback still holds a view: the GC closes it
+            pass
+
+
+def _vertex_offset(path, header: _Header, vertex: _Element, before: list[_Element],
+                   size: int) -> int:
+    """The byte offset of the vertex element, refusing files too short to hold it."""
     endian = _FORMATS[header.fmt]
     offset = header.data_start
     for element in before:
@@ -201,12 +264,18 @@ def _map_binary_vertices(path, header: _Header, vertex: _Element, before: list[_
                              f"the vertices, which Pirqa does not read; write the vertex "
                              f"element first")
         offset += element.count * element.dtype(endian).itemsize
-    dtype = vertex.dtype(endian)
-    room = max(size - offset, 0)
-    holds = room // dtype.itemsize
+    itemsize = vertex.dtype(endian).itemsize
+    holds = max(size - offset, 0) // itemsize
     if holds < vertex.count:
         raise fail(path, f"truncated: header declares {vertex.count:,} vertices but the file "
                          f"holds {holds:,}")
+    return offset
+
+
+def _map_binary_vertices(path, header: _Header, vertex: _Element, before: list[_Element],
+                         size: int) -> np.ndarray:
+    offset = _vertex_offset(path, header, vertex, before, size)
+    dtype = vertex.dtype(_FORMATS[header.fmt])
     return np.memmap(path, dtype=dtype, mode="r", offset=offset, shape=(vertex.count,))
 
 
@@ -290,6 +359,40 @@ def _to_cloud(path, table: np.ndarray, vertex: _Element, crs: str | None,
              for name in names if name not in skip}
     if isinstance(table, np.memmap):
         table._mmap.close()  # release the file now rather than at garbage collection
+    return PointCloud(xyz=xyz, origin=origin, colors=colors, crs=crs, extra=restore_flags(extra))
+
+
+def _to_cloud_fast(path, table: np.ndarray, vertex: _Element, crs: str | None) -> PointCloud:
+    """:func:`_to_cloud` in compiled passes over the (native byte order) vertex table."""
+    from pirqa.io import _kernels  # Numba loads only when a cloud is read
+
+    n = len(table)
+    kinds = dict(vertex.props)
+    x, y, z = table["x"], table["y"], table["z"]
+    lo, hi, n_bad = _kernels.xyz_bounds(x, y, z)
+    check_coordinates(path, int(n_bad), n, lo, hi)
+    origin = choose_origin(lo)
+    xyz = np.empty((n, 3), dtype=np.float32)
+    _kernels.local_xyz(x, y, z, origin, xyz)
+    names = [name for name, _ in vertex.props]
+    triple = _color_names(names)
+    colors = None
+    if triple is not None:
+        kind = kinds[triple[0]]
+        if all(kinds[c][0] in "iu" for c in triple) and \
+                _color_full_scale(kind, 0.0) == _color_full_scale(kind, 1e9):
+            colors = np.empty((n, 3), dtype=np.float32)
+            _kernels.unit_colors(*(table[c] for c in triple),
+                                 np.float32(_color_full_scale(kind, 0.0)), colors)
+        else:  # float (or wide integer) colours: their range decides their scale
+            colors = np.stack([table[c].astype(np.float32) for c in triple], axis=1)
+            finite = np.isfinite(colors)
+            top = float(colors[finite].max()) if finite.any() else 0.0
+            colors /= np.float32(_color_full_scale(kind, top))
+            colors = check_colors(path, colors)
+    skip = {"x", "y", "z", *(triple or ())}
+    extra = {name: np.array(table[name], dtype=np.dtype(kinds[name]))
+             for name in names if name not in skip}
     return PointCloud(xyz=xyz, origin=origin, colors=colors, crs=crs, extra=restore_flags(extra))
 
 

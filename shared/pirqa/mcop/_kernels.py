@@ -513,3 +513,46 @@ def compose_pixels(depth, index, tiles, fill, min_neighbours, colors, has_colors
                     shadow_out[r, c] = shadow[i]
         filled[t] = n
     return filled.sum()
+
+
+@nb.njit(parallel=True, cache=True)
+def xy_bounds(xyz):
+    """(2,) float64 min and max of the first two columns of ``xyz`` (N, 2 or 3), NaN-blind."""
+    n = xyz.shape[0]
+    block = 1 << 16
+    blocks = (n + block - 1) // block
+    lo = np.full((blocks, 2), np.inf)
+    hi = np.full((blocks, 2), -np.inf)
+    for b in nb.prange(blocks):
+        l0 = l1 = np.inf
+        h0 = h1 = -np.inf
+        for i in range(b * block, min((b + 1) * block, n)):
+            x = np.float64(xyz[i, 0])
+            y = np.float64(xyz[i, 1])
+            l0 = min(l0, x)
+            l1 = min(l1, y)
+            h0 = max(h0, x)
+            h1 = max(h1, y)
+        lo[b, 0], lo[b, 1], hi[b, 0], hi[b, 1] = l0, l1, h0, h1
+    out_lo = np.full(2, np.inf)
+    out_hi = np.full(2, -np.inf)
+    for b in range(blocks):
+        for k in range(2):
+            out_lo[k] = min(out_lo[k], lo[b, k])
+            out_hi[k] = max(out_hi[k], hi[b, k])
+    return out_lo, out_hi
+
+
+@nb.njit(parallel=True, cache=True)
+def raster_lookup(xyz, grid, x0, y0, cell, out):
+    """``out[i]``: whether point ``i`` falls in a true cell of ``grid`` (ny, nx) whose
+    corner is ``(x0, y0)``; points off the raster (or NaN) are out. Written in place."""
+    n = xyz.shape[0]
+    ny, nx = grid.shape
+    for i in nb.prange(n):
+        fx = np.floor((np.float64(xyz[i, 0]) - x0) / cell)
+        fy = np.floor((np.float64(xyz[i, 1]) - y0) / cell)
+        if fx >= 0 and fx < nx and fy >= 0 and fy < ny:
+            out[i] = grid[np.int64(fy), np.int64(fx)]
+        else:
+            out[i] = False

@@ -14,6 +14,7 @@ outer path and ``b`` the inner one.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from dataclasses import dataclass, field
@@ -337,17 +338,24 @@ def footprint_geometry(footprint: Footprint):
     return shapely.LineString(footprint.coords)
 
 
-def crop_mask(xy: np.ndarray, footprint: Footprint, *, buffer_m: float = 1.5,
-              origin_xy: np.ndarray | None = None, cell: float = 0.05) -> np.ndarray:
-    """Return a boolean mask of the points within ``buffer_m`` of the footprint.
+@dataclass(frozen=True)
+class CropRaster:
+    """The buffer zone of a footprint rasterised around the points: ``grid[iy, ix]`` says
+    whether the cell ``[x0 + ix * cell, x0 + (ix + 1) * cell) x [y0 + iy * cell, ...)``
+    (local coordinates) lies in the zone."""
 
-    A Polygon footprint keeps its interior too. The test is made on a raster of
-    ``cell``-sized squares (exact for cells wholly inside or outside the buffer zone; the
-    boundary is resolved to one cell), so it stays fast on tens of millions of points.
+    grid: np.ndarray  # (ny, nx) bool
+    x0: float
+    y0: float
+    cell: float
 
-    Parameters
-    ----------
-    xy : (N, 2) float array, local coordinates (add ``origin_xy`` to reach the CRS)
+
+def crop_raster(lo_xy, hi_xy, footprint: Footprint, *, buffer_m: float = 1.5,
+                origin_xy: np.ndarray | None = None, cell: float = 0.05) -> CropRaster | None:
+    """Rasterise the zone within ``buffer_m`` of the footprint over the points' bounds.
+
+    ``lo_xy``/``hi_xy``: the (2,) local bounds of the points (None: the whole zone).
+    Returns None when the zone and the bounds do not meet.
     """
     import shapely
 
@@ -358,13 +366,12 @@ def crop_mask(xy: np.ndarray, footprint: Footprint, *, buffer_m: float = 1.5,
     x1 -= origin_xy[0]
     y0 -= origin_xy[1]
     y1 -= origin_xy[1]
-    if len(xy):
+    if lo_xy is not None:
         # only the part of the zone where points are needs a raster
-        lo, hi = xy.min(axis=0), xy.max(axis=0)
-        x0, y0 = max(x0, float(lo[0]) - cell), max(y0, float(lo[1]) - cell)
-        x1, y1 = min(x1, float(hi[0]) + cell), min(y1, float(hi[1]) + cell)
+        x0, y0 = max(x0, float(lo_xy[0]) - cell), max(y0, float(lo_xy[1]) - cell)
+        x1, y1 = min(x1, float(hi_xy[0]) + cell), min(y1, float(hi_xy[1]) + cell)
     if not (x0 < x1 and y0 < y1):
-        return np.zeros(len(xy), dtype=bool)
+        return None
     while math.ceil((x1 - x0) / cell) * math.ceil((y1 - y0) / cell) > MAX_CROP_CELLS:
         cell *= 2
     nx = max(1, int(math.ceil((x1 - x0) / cell)))
@@ -373,21 +380,65 @@ def crop_mask(xy: np.ndarray, footprint: Footprint, *, buffer_m: float = 1.5,
     gy = y0 + (np.arange(ny) + 0.5) * cell + origin_xy[1]
     shapely.prepare(zone)
     grid = shapely.contains_xy(zone, *np.meshgrid(gx, gy))  # (ny, nx)
-    ix = np.floor((xy[:, 0] - x0) / cell).astype(np.int64)
-    iy = np.floor((xy[:, 1] - y0) / cell).astype(np.int64)
+    return CropRaster(grid=np.ascontiguousarray(grid), x0=x0, y0=y0, cell=cell)
+
+
+def crop_mask(xyz: np.ndarray, footprint: Footprint, *, buffer_m: float = 1.5,
+              origin_xy: np.ndarray | None = None, cell: float = 0.05) -> np.ndarray:
+    """Return a boolean mask of the points within ``buffer_m`` of the footprint.
+
+    A Polygon footprint keeps its interior too. The test is made on a raster of
+    ``cell``-sized squares (exact for cells wholly inside or outside the buffer zone; the
+    boundary is resolved to one cell), so it stays fast on tens of millions of points: one
+    compiled pass for the bounds and one for the lookup, with no temporary arrays.
+
+    Parameters
+    ----------
+    xyz : (N, 2) or (N, 3) float array, local coordinates (add ``origin_xy`` to reach the CRS)
+    """
+    from pirqa.mcop import _kernels  # Numba loads only when a cloud is cropped
+
+    xyz = np.asarray(xyz)
+    if xyz.ndim != 2 or xyz.shape[1] not in (2, 3):
+        raise FootprintError(f"points must be an (N, 2) or (N, 3) array, got {xyz.shape}")
+    lo = hi = None
+    if len(xyz):
+        lo, hi = _kernels.xy_bounds(xyz)
+    raster = crop_raster(lo, hi, footprint, buffer_m=buffer_m, origin_xy=origin_xy, cell=cell)
+    if raster is None:
+        return np.zeros(len(xyz), dtype=bool)
+    out = np.empty(len(xyz), dtype=bool)
+    _kernels.raster_lookup(xyz, raster.grid, raster.x0, raster.y0, raster.cell, out)
+    return out
+
+
+def crop_mask_reference(xy: np.ndarray, footprint: Footprint, *, buffer_m: float = 1.5,
+                        origin_xy: np.ndarray | None = None, cell: float = 0.05) -> np.ndarray:
+    """:func:`crop_mask` in NumPy: the reference the kernel is tested against."""
+    xy = np.asarray(xy, dtype=np.float64)[:, :2]
+    lo = hi = None
+    if len(xy):
+        lo, hi = xy.min(axis=0), xy.max(axis=0)
+    raster = crop_raster(lo, hi, footprint, buffer_m=buffer_m, origin_xy=origin_xy, cell=cell)
+    if raster is None:
+        return np.zeros(len(xy), dtype=bool)
+    ny, nx = raster.grid.shape
+    ix = np.floor((xy[:, 0] - raster.x0) / raster.cell).astype(np.int64)
+    iy = np.floor((xy[:, 1] - raster.y0) / raster.cell).astype(np.int64)
     inside = (ix >= 0) & (ix < nx) & (iy >= 0) & (iy < ny)
     out = np.zeros(len(xy), dtype=bool)
-    out[inside] = grid[iy[inside], ix[inside]]
+    out[inside] = raster.grid[iy[inside], ix[inside]]
     return out
 
 
 def crop_to_footprint(cloud, footprint: Footprint, *, buffer_m: float = 1.5):
     """Cut a structure out of a larger site cloud: its points within ``buffer_m`` of the
     footprint (and inside a Polygon). Raises FootprintError if none are there."""
-    keep = crop_mask(cloud.xyz[:, :2].astype(np.float64), footprint, buffer_m=buffer_m,
-                     origin_xy=cloud.origin[:2])
+    keep = crop_mask(cloud.xyz, footprint, buffer_m=buffer_m, origin_xy=cloud.origin[:2])
     if not keep.any():
         raise FootprintError(outside_message(cloud, footprint))
+    if keep.all():  # a structure's own cloud: nothing to cut, so nothing is copied
+        return dataclasses.replace(cloud, extra=dict(cloud.extra))
     return cloud.subset(keep)
 
 

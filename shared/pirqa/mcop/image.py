@@ -151,7 +151,12 @@ _ARRAYS = ("channels", "mask", "centers", "normals", "ground", "guide", "start_u
 
 
 def save_mcop(target, image: McopImage) -> None:
-    """Write an MCOP image to a path or binary file object (``.npz``)."""
+    """Write an MCOP image to a path or binary file object (``.npz``).
+
+    The members are stored, not deflated: zlib on float channels saves little and costs
+    seconds on a survey-sized image. :func:`load_mcop` reads both, so older compressed
+    files still load.
+    """
     meta = {
         "format": "pirqa-mcop",
         "version": FORMAT_VERSION,
@@ -170,7 +175,7 @@ def save_mcop(target, image: McopImage) -> None:
     if isinstance(target, str | Path):
         target = Path(target)
         target.parent.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(target, meta=np.array(json.dumps(meta)), **arrays)
+    np.savez(target, meta=np.array(json.dumps(meta)), **arrays)
 
 
 def load_mcop(source) -> McopImage:
