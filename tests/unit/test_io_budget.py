@@ -15,6 +15,7 @@ import laspy
 import numpy as np
 import pytest
 
+import pirqa.io.las  # noqa: F401  (read_cloud loads it lazily: loaded here, the peak is the read's)
 from pirqa.cloud import PointCloud
 from pirqa.errors import CloudReadError
 from pirqa.io import read_cloud, write_cloud
