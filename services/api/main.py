@@ -9,7 +9,7 @@ import re
 from collections.abc import AsyncIterator
 from typing import Any
 
-from fastapi import FastAPI, HTTPException
+from fastapi import FastAPI
 from fastapi.responses import JSONResponse
 from sqlalchemy import Engine
 
@@ -37,36 +37,99 @@ MAX_JSON_BODY = 16 * 1024 * 1024
 RAW_BODY_ROUTES = re.compile(r"^/v1/(uploads/[^/]+/parts/\d+|blobs/.*)$")
 
 
-class JsonBodyLimit:
-    """Refuse request bodies over ``limit`` bytes with a JSON 413, except on raw-body routes."""
+class RequestSanitiser:
+    """The API's door for hostile input, in front of every route (one place, so a new route
+    is covered): NUL and control characters in the path or the query, and in any string of
+    a JSON body (keys included), and NaN/Infinity among its numbers, are a 422 naming the
+    place; a body over ``limit`` bytes is a 413 (raw-body routes check their own length).
+    Nothing of such a request reaches a route or the database (on PostgreSQL a NUL was a
+    500). See :mod:`pirqa.sanitize`."""
 
     def __init__(self, app: Any, *, limit: int) -> None:
         self.app = app
         self.limit = limit
 
     async def __call__(self, scope: Any, receive: Any, send: Any) -> None:
-        if scope["type"] != "http" or RAW_BODY_ROUTES.match(scope["path"]):
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        problem = _url_problem(scope)
+        if problem:
+            await _refuse(scope, receive, send, 422, problem)
+            return
+        if RAW_BODY_ROUTES.match(scope["path"]):
             await self.app(scope, receive, send)
             return
         message = (f"the request body is larger than {self.limit} bytes; send files as "
                    "uploads (POST /v1/uploads)")
         declared = dict(scope.get("headers") or ()).get(b"content-length", b"")
         if declared.isdigit() and int(declared) > self.limit:
-            await JSONResponse(error_body(413, message), status_code=413)(scope, receive, send)
+            await _refuse(scope, receive, send, 413, message)
             return
+        chunks: list[bytes] = []
         seen = 0
-
-        async def limited() -> Any:
-            nonlocal seen
+        while True:
             msg = await receive()
-            if msg.get("type") == "http.request":
-                seen += len(msg.get("body", b""))
-                if seen > self.limit:
-                    # an HTTPException passes through FastAPI's body parsing unchanged
-                    raise HTTPException(status_code=413, detail=message)
-            return msg
+            if msg["type"] != "http.request":  # the client went away
+                return
+            chunk = msg.get("body", b"")
+            seen += len(chunk)
+            if seen > self.limit:
+                await _refuse(scope, receive, send, 413, message)
+                return
+            chunks.append(chunk)
+            if not msg.get("more_body"):
+                break
+        body = b"".join(chunks)
+        problem = _body_problem(body)
+        if problem:
+            await _refuse(scope, receive, send, 422, problem)
+            return
+        replayed = False
 
-        await self.app(scope, limited, send)
+        async def replay() -> Any:
+            nonlocal replayed
+            if replayed:
+                return await receive()
+            replayed = True
+            return {"type": "http.request", "body": body, "more_body": False}
+
+        await self.app(scope, replay, send)
+
+
+def _url_problem(scope: Any) -> str | None:
+    from urllib.parse import parse_qsl
+
+    from pirqa.sanitize import text_problem
+
+    problem = text_problem(scope["path"], where="the path")
+    if problem:
+        return problem
+    query = scope.get("query_string", b"").decode("latin-1")
+    for name, value in parse_qsl(query, keep_blank_values=True):
+        problem = (text_problem(name, where="a query parameter's name")
+                   or text_problem(value, where=f"query parameter {name!r}"))
+        if problem:
+            return problem
+    return None
+
+
+def _body_problem(body: bytes) -> str | None:
+    import json
+
+    from pirqa.sanitize import json_problem
+
+    if not body.strip():
+        return None
+    try:
+        document = json.loads(body)
+    except (ValueError, RecursionError):  # not JSON: the route's own parsing answers
+        return None
+    return json_problem(document, where="body")
+
+
+async def _refuse(scope: Any, receive: Any, send: Any, status: int, message: str) -> None:
+    await JSONResponse(error_body(status, message), status_code=status)(scope, receive, send)
 
 
 @contextlib.asynccontextmanager
@@ -98,7 +161,7 @@ def create_app(settings: Settings | None = None, *, store: ObjectStore | None = 
     for router in (teams_router, sites_router, structures_router, uploads_router, jobs_router,
                    artifacts_router, models_router, audit_router, blobs.router, health.router):
         app.include_router(router)
-    app.add_middleware(JsonBodyLimit, limit=MAX_JSON_BODY)
+    app.add_middleware(RequestSanitiser, limit=MAX_JSON_BODY)
     _connect_queue(settings)
     _instrument(app, settings)
     return app

@@ -174,3 +174,98 @@ def test_a_body_that_does_not_parse_is_a_documented_400(fuzz_app, world) -> None
         for method, op in ops.items():
             if path != "/healthz":
                 assert {"400", "401", "429"} <= set(op["responses"]), (method, path)
+
+
+# ------------------------------------------- NUL and NaN in the generated requests (issue 15)
+
+
+def _poison(value, *, nul: bool):
+    """A copy of ``value`` with NUL in every string, or NaN for every number."""
+    if isinstance(value, str):
+        return value + "\x00" if nul else value
+    if isinstance(value, bool) or value is None:
+        return value
+    if isinstance(value, int | float):
+        return value if nul else float("nan")
+    if isinstance(value, dict):
+        return {k: _poison(v, nul=nul) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_poison(v, nul=nul) for v in value]
+    return value
+
+
+def _nul_params(params):
+    """Path or query parameters with a NUL in each value (on the wire they are all text)."""
+    return {k: f"{v}\x00" for k, v in params.items()} if params else params
+
+
+def _has_number(value) -> bool:
+    if isinstance(value, dict):
+        return any(_has_number(v) for v in value.values())
+    if isinstance(value, list):
+        return any(_has_number(v) for v in value)
+    return isinstance(value, int | float) and not isinstance(value, bool)
+
+
+def _has_string(value) -> bool:
+    if isinstance(value, dict):
+        return any(_has_string(v) for v in value.values())
+    if isinstance(value, list):
+        return any(_has_string(v) for v in value)
+    return isinstance(value, str)
+
+
+def test_nul_and_nan_anywhere_are_never_a_5xx(api_schema, world, fuzz_app) -> None:
+    """Every route on PostgreSQL, with a NUL added to each path id, query value and body
+    string, or NaN in place of each body number: a 422 naming the place, never a 5xx (a NUL
+    in an id was a 500 with the connection reset, NaN in job params a 500)."""
+    import copy
+    import json
+
+    team, _ids = world
+    client = TestClient(fuzz_app)
+    seen: Counter[int] = Counter()
+    failures = []
+
+    def send(case, headers, label) -> int:
+        case.headers = {}
+        response = case.call(headers=headers)
+        seen[response.status_code] += 1
+        assert response.status_code < 500, (label, response.text[:300])
+        return response.status_code
+
+    def checker(op, headers):
+        @settings(max_examples=3, deadline=None, derandomize=True, database=None,
+                  suppress_health_check=list(HealthCheck))
+        @given(case=op.as_strategy())
+        def check(case):
+            path, query, body = (copy.deepcopy(case.path_parameters), copy.deepcopy(case.query),
+                                 copy.deepcopy(case.body))
+            json_body = isinstance(body, dict | list)
+            if path or query or (json_body and _has_string(body)):
+                case.path_parameters = _nul_params(path)
+                case.query = _nul_params(query)
+                case.body = _poison(body, nul=True) if json_body else body
+                assert send(case, headers, op.label) == 422, op.label
+            if json_body and _has_number(body):
+                # the client refuses to write NaN: send the bytes Python's json writes
+                case.path_parameters, case.query = path, query
+                raw = json.dumps(_poison(body, nul=False)).encode()
+                r = client.request(op.method.upper(), case.formatted_path, params=query,
+                                   content=raw, headers={**headers,
+                                                         "Content-Type": "application/json"})
+                seen[r.status_code] += 1
+                assert r.status_code == 422, (op.label, r.status_code, r.text[:300])
+
+        return check
+
+    for op in [r.ok() for r in api_schema.get_all_operations()]:
+        operator = op.path.startswith(("/v1/teams", "/v1/audit"))
+        check = checker(op, team.auth("operator" if operator else "member"))
+        try:
+            check()
+        except (Exception, BaseExceptionGroup) as exc:
+            failures.append(f"{op.label}: {exc}")
+    assert not failures, "\n\n".join(failures)
+    print("poisoned responses by status:", dict(sorted(seen.items())))
+    assert seen[422] > 30

@@ -184,3 +184,71 @@ def test_the_lineage_migration_links_existing_rotation_chains() -> None:
         assert lineage == {"a": "a", "b": "a", "c": "a", "z": "z"}
     finally:
         drop_database(url)
+
+
+# ------------------------------------------ 4. NUL and NaN: 500s on PostgreSQL, now one 422
+
+
+def _site(client, h) -> str:
+    r = client.post("/v1/sites", headers=h, json={"name": "site", "crs": "EPSG:32718"})
+    assert r.status_code == 201, r.text
+    return r.json()["id"]
+
+
+def _is_clear_422(r, *, mentions: str) -> None:
+    assert r.status_code == 422, (r.status_code, r.text)
+    message = r.json()["error"]["message"]
+    assert mentions in message, message
+
+
+ID_ROUTES = ["/v1/sites/{x}", "/v1/structures/{x}", "/v1/uploads/{x}", "/v1/jobs/{x}",
+             "/v1/jobs/{x}/artifacts", "/v1/models/{x}", "/v1/keys/{x}/revoke"]
+
+
+def test_a_nul_in_an_id_or_a_query_is_a_clear_422_on_postgresql(client, make_team) -> None:
+    team = make_team()
+    h = team.auth("operator")
+    for route in ID_ROUTES:
+        path = route.format(x="abc%00def")
+        method = "POST" if route.endswith("revoke") else "GET"
+        _is_clear_422(client.request(method, path, headers=h), mentions="NUL")
+    _is_clear_422(client.get("/v1/audit?action=%00", headers=h), mentions="action")
+    _is_clear_422(client.get("/v1/audit?target_id=x%00y", headers=h), mentions="NUL")
+    # the connection survives: the next request on it is answered
+    assert client.get("/v1/sites", headers=h).status_code == 200
+
+
+def test_a_nul_in_a_json_string_is_a_clear_422_on_postgresql(client, make_team) -> None:
+    team = make_team(roles=("member",))
+    h = team.auth()
+    site = _site(client, h)
+    cases = [
+        ("POST", "/v1/sites", {"name": "a\x00b", "crs": "EPSG:32718"}, "name"),
+        ("PATCH", f"/v1/sites/{site}", {"description": "note\x00"}, "description"),
+        ("POST", "/v1/uploads", {"filename": "c\x00.ply", "size_bytes": 1,
+                                 "sha256": "0" * 64}, "filename"),
+        ("POST", f"/v1/sites/{site}/structures",
+         {"name": "wall", "notes": "x\x00", "footprint": {"type": "FeatureCollection",
+                                                         "features": []}}, "notes"),
+    ]
+    for method, path, body, field in cases:
+        _is_clear_422(client.request(method, path, headers=h, json=body), mentions=field)
+    # a NUL in a key of a nested object is found too
+    _is_clear_422(client.post("/v1/jobs", headers=h, json={
+        "kind": "project", "params": {"pixel\x00size": 1}}), mentions="NUL")
+
+
+def test_nan_and_infinity_in_a_json_body_are_a_clear_422(client, make_team) -> None:
+    team = make_team(roles=("member",))
+    h = {**team.auth(), "Content-Type": "application/json"}
+    site = _site(client, team.auth())
+    for raw in (b'{"kind": "project", "params": {"pixel_size": NaN}}',
+                b'{"kind": "project", "params": {"pixel_size": Infinity}}',
+                b'{"kind": "project", "params": {"pixel_size": -Infinity}}',
+                b'{"kind": "project", "params": {"pixel_size": 1e999}}'):
+        _is_clear_422(client.post("/v1/jobs", headers=h, content=raw), mentions="params")
+    body = (b'{"name": "w", "expected_height_m": NaN, "footprint": {"type": '
+            b'"FeatureCollection", "features": [{"type": "Feature", "properties": {}, '
+            b'"geometry": {"type": "LineString", "coordinates": [[0, 0], [NaN, 1]]}}]}}')
+    _is_clear_422(client.post(f"/v1/sites/{site}/structures", headers=h, content=body),
+                  mentions="finite")
