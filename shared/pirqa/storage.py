@@ -417,7 +417,11 @@ class LocalStore(ObjectStore):
         with streams:
             _size, etag = self._write(self._path(key), streams, None)
         self._write_meta(key, info["content_type"], f"{etag}-{len(numbers)}")
-        shutil.rmtree(d, ignore_errors=True)
+        # one rename ends the multipart upload (as S3's complete does, all at once): a crash
+        # before it leaves every part in place, after it none; the folder is removed later
+        done = self.root / "tmp" / f"done-{upload_id}"
+        os.replace(d, done)
+        shutil.rmtree(done, ignore_errors=True)
         return self.stat(key)
 
     def abort_multipart(self, key: str, upload_id: str) -> None:

@@ -252,3 +252,84 @@ def test_nan_and_infinity_in_a_json_body_are_a_clear_422(client, make_team) -> N
             b'"geometry": {"type": "LineString", "coordinates": [[0, 0], [NaN, 1]]}}]}}')
     _is_clear_422(client.post(f"/v1/sites/{site}/structures", headers=h, content=body),
                   mentions="finite")
+
+
+# ------------------------------- 5. a crash inside a commit leaves the upload resumable
+
+
+class Crash(Exception):
+    """The API process dying at this point: the request's transaction is never committed."""
+
+
+def _crash_at(monkeypatch, store, step: str) -> None:
+    from pirqa.storage import LocalStore
+
+    real_complete = store.complete_multipart
+    if step == "before":
+        def complete(*args, **kwargs):
+            raise Crash("killed before complete_multipart")
+        monkeypatch.setattr(store, "complete_multipart", complete)
+    elif step == "inside" and isinstance(store, LocalStore):
+        # the joined object is written, the multipart folder is still there
+        real_meta = store._write_meta
+
+        def write_meta(*args, **kwargs):
+            real_meta(*args, **kwargs)
+            raise Crash("killed inside complete_multipart")
+        monkeypatch.setattr(store, "_write_meta", write_meta)
+    elif step == "inside":
+        # S3 joined the parts; the answer never reached the API
+        def complete(*args, **kwargs):
+            real_complete(*args, **kwargs)
+            raise Crash("killed while S3 completed the upload")
+        monkeypatch.setattr(store, "complete_multipart", complete)
+    else:  # after: the parts are joined and gone, the row not yet committed
+        def sha256(key):
+            raise Crash("killed after complete_multipart, before the database commit")
+        monkeypatch.setattr(store, "sha256", sha256)
+
+
+def _commit_events(client, team, upload_id: str) -> int:
+    events = client.get(f"/v1/audit?action=upload.commit&target_id={upload_id}",
+                        headers=team.auth("operator")).json()
+    return len(events)
+
+
+@pytest.mark.parametrize("backend", ["local", "s3"])
+@pytest.mark.parametrize("step", ["before", "inside", "after"])
+def test_a_commit_killed_at_any_step_ends_committed_on_the_next_try(
+        request, monkeypatch, make_team, backend, step) -> None:
+    import random
+
+    if backend == "local":
+        client = request.getfixturevalue("client")
+        store = client.app.state.store
+    else:
+        client, store = request.getfixturevalue("s3_api")
+    team = make_team(roles=("operator", "member"))
+    h = team.auth()
+    part = max(store.min_part_size, 1024)
+    data = random.Random(7).randbytes(part + 100)
+    up = client.post("/v1/uploads", headers=h, json={
+        "filename": "scan.ply", "size_bytes": len(data), "sha256": sha256_hex(data)}).json()
+    size = up["part_size"]
+    for n in (1, 2):
+        r = client.put(f"/v1/uploads/{up['id']}/parts/{n}", headers=h,
+                       content=data[(n - 1) * size:n * size])
+        assert r.status_code == 200, r.text
+    crashing = TestClient(client.app, raise_server_exceptions=False)
+    with monkeypatch.context() as m:
+        _crash_at(m, store, step)
+        assert crashing.post(f"/v1/uploads/{up['id']}/commit", headers=h).status_code == 500
+    assert client.get(f"/v1/uploads/{up['id']}", headers=h).json()["state"] == "created"
+    # the client retries a part first (it does not know the commit got far): never a 500
+    again = client.put(f"/v1/uploads/{up['id']}/parts/2", headers=h, content=data[size:])
+    assert again.status_code in (200, 409), again.text
+    # then the commit: committed, the object is the file, and committing again changes nothing
+    for _ in range(2):
+        r = client.post(f"/v1/uploads/{up['id']}/commit", headers=h)
+        assert r.status_code == 200, r.text
+        assert r.json()["state"] == "committed"
+    key = f"teams/{team.id}/uploads/{up['id']}/scan.ply"
+    assert store.get_bytes(key) == data
+    assert _commit_events(client, team, up["id"]) == 1

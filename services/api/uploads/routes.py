@@ -108,8 +108,13 @@ async def put_part(upload_id: str, n: PartNumber, request: Request, key: Current
         raise Invalid(f"part {n} must have exactly {expected} bytes, got {declared}")
     spool, size, digest = await spool_body(request, limit=expected, what=f"part {n}")
     with spool:
-        part = await run_in_threadpool(lambda: service.put_part(
-            session, upload=upload, n=n, stream=spool, length=size, sha256=digest, store=store))
+        try:
+            part = await run_in_threadpool(lambda: service.put_part(
+                session, upload=upload, n=n, stream=spool, length=size, sha256=digest,
+                store=store))
+        except service.CommitFinished:
+            await run_in_threadpool(_audit_commit, session, key, upload)
+            raise
     return PartPublic(n=part.n, size_bytes=part.size_bytes, sha256=part.sha256, etag=part.etag)
 
 
@@ -134,9 +139,13 @@ def commit_upload(upload_id: str, key: CurrentKey, session: SessionDep,
     was = upload.state
     upload = service.commit(session, upload=upload, store=store)
     if was != "committed":
-        audit.record(session, key=key, action="upload.commit", target_type="upload",
-                     target_id=upload.id, details={"sha256": upload.sha256})
+        _audit_commit(session, key, upload)
     return upload
+
+
+def _audit_commit(session, key, upload: Upload) -> None:
+    audit.record(session, key=key, action="upload.commit", target_type="upload",
+                 target_id=upload.id, details={"sha256": upload.sha256})
 
 
 @router.delete("/v1/uploads/{upload_id}", status_code=204)

@@ -10,13 +10,17 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from pirqa.db import Upload, UploadPart, new_id, utcnow
-from pirqa.storage import ObjectStore, PartInfo, upload_key
+from pirqa.storage import ObjectNotFoundError, ObjectStore, PartInfo, upload_key
 from services.api.errors import Conflict, Invalid, TooLarge
 from services.api.quotas import check_storage
 from services.api.uploads.schemas import UploadCreate
 
 MAX_PARTS = 10000  # the S3 limit
 MiB = 1024 * 1024
+
+
+class CommitFinished(Conflict):
+    """A part arrived for an upload whose interrupted commit this request finished."""
 
 
 def choose_part_size(size_bytes: int, *, part_size: int, min_part_size: int) -> int:
@@ -94,7 +98,18 @@ def put_part(session: Session, *, upload: Upload, n: int, stream: IO[bytes], len
     expected = expected_part_size(upload, n)
     if length != expected:
         raise Invalid(f"part {n} must have exactly {expected} bytes, got {length}")
-    info = store.upload_part(upload.object_key, upload.multipart_id or "", n, stream, length)
+    try:
+        info = store.upload_part(upload.object_key, upload.multipart_id or "", n, stream,
+                                 length)
+    except ObjectNotFoundError:
+        # the multipart upload is gone (a commit crashed after joining the parts): finish
+        # that commit if the joined object is the declared file, else start the parts over
+        if _recover(session, upload=upload, store=store):
+            raise CommitFinished(f"upload {upload.id} is committed already (an interrupted "
+                                 "commit was finished); its parts cannot change") from None
+        stream.seek(0)
+        info = store.upload_part(upload.object_key, upload.multipart_id or "", n, stream,
+                                 length)
     return _record_part(session, upload_id=upload.id, n=n, size=length, etag=info.etag,
                         sha256=sha256)
 
@@ -125,13 +140,53 @@ def presign_part(*, upload: Upload, n: int, store: ObjectStore,
     return url, size, utcnow() + timedelta(seconds=ttl_s)
 
 
+def _joined_object_matches(upload: Upload, store: ObjectStore) -> bool:
+    """True if the upload's object exists and is the file declared at create (size, sha256)."""
+    try:
+        info = store.stat(upload.object_key)
+    except ObjectNotFoundError:
+        return False
+    return info.size == upload.size_bytes and store.sha256(upload.object_key) == upload.sha256
+
+
+def _mark_committed(session: Session, *, upload: Upload) -> Upload:
+    upload.state = "committed"
+    upload.committed_at = utcnow()
+    upload.multipart_id = None
+    session.commit()
+    return upload
+
+
+def _recover(session: Session, *, upload: Upload, store: ObjectStore) -> bool:
+    """After the multipart upload vanished: True (and committed) if the joined object is the
+    declared file; else the object is dropped, a new multipart upload started (the recorded
+    parts are gone with the old one) and False."""
+    if _joined_object_matches(upload, store):
+        _mark_committed(session, upload=upload)
+        return True
+    _restart(session, upload=upload, store=store)
+    return False
+
+
 def commit(session: Session, *, upload: Upload, store: ObjectStore) -> Upload:
-    """Join the parts and check size and sha256; on a mismatch the parts are discarded."""
+    """Join the parts and check size and sha256; on a mismatch the parts are discarded.
+
+    Idempotent and resumable: the database row is written last, so a crash at any step
+    leaves either the parts (commit again: they are joined again) or the joined object with
+    no multipart upload (commit again: the object is checked and the row committed)."""
     if upload.state == "committed":
         return upload
     require_open(upload)
     count = upload.part_count
-    stored = {p.n: p for p in store.list_parts(upload.object_key, upload.multipart_id or "")}
+    try:
+        listed = store.list_parts(upload.object_key, upload.multipart_id or "")
+    except ObjectNotFoundError:
+        if _recover(session, upload=upload, store=store):
+            return upload
+        raise Conflict(f"the parts of upload {upload.id} were lost (an earlier commit was "
+                       "interrupted and its joined file did not match); upload every part "
+                       "again and commit", code="parts_missing") from None
+    stored = {p.n: p for p in listed}
     recorded = {p.n: p for p in upload.parts}
     missing = [n for n in range(1, count + 1) if n not in stored and n not in recorded]
     if missing:
@@ -157,11 +212,7 @@ def commit(session: Session, *, upload: Upload, store: ObjectStore) -> Upload:
                       f"the file declared when the upload was created ({upload.size_bytes} "
                       f"bytes, sha256 {upload.sha256}); the parts were discarded: upload every "
                       "part again and commit", code="checksum_mismatch")
-    upload.state = "committed"
-    upload.committed_at = utcnow()
-    upload.multipart_id = None
-    session.commit()
-    return upload
+    return _mark_committed(session, upload=upload)
 
 
 def _restart(session: Session, *, upload: Upload, store: ObjectStore) -> None:
