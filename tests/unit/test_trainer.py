@@ -186,3 +186,35 @@ def test_training_resumes_from_the_object_store(walls, tmp_path) -> None:
     assert again.resumed_from == 2 and [h["step"] for h in again.history] == [3, 4]
     assert again.history == whole.history[2:]  # as if never interrupted
     assert read_checkpoint(ckpt.read(LAST))["step"] == 4
+
+
+# ------------------------------------------------------------------ init_from checkpoints
+
+
+def test_an_unreadable_init_from_checkpoint_is_an_input_error(tmp_path) -> None:
+    from types import SimpleNamespace
+
+    from pirqa.model import GENERATOR_CONFIGS, Generator, save_generator
+    from pirqa.versions import sha256_bytes
+    from services.trainer.tasks import _read_model
+
+    store = LocalStore(tmp_path / "objects", secret_key="k")
+    ctx = SimpleNamespace(store=store)
+    good = save_generator(Generator(GENERATOR_CONFIGS["tiny"]))
+    store.put_bytes("m/good.pt", good)
+    data, generator = _read_model(ctx, "m/good.pt", sha256=sha256_bytes(good),
+                                  source="params.init_from")
+    assert data == good and generator is not None
+    with pytest.raises(PirqaInputError, match="no longer in the object store") as err:
+        _read_model(ctx, "m/gone.pt", sha256=None, source="params.init_from")
+    assert err.value.source == "params.init_from"
+    flipped = bytearray(good)
+    flipped[len(flipped) // 2] ^= 0xFF  # torch would load this: only the checksum tells
+    store.put_bytes("m/flipped.pt", bytes(flipped))
+    with pytest.raises(PirqaInputError, match="checksum mismatch"):
+        _read_model(ctx, "m/flipped.pt", sha256=sha256_bytes(good), source="params.init_from")
+    for n, bad in enumerate((good[: len(good) // 2], b"not a checkpoint at all")):
+        store.put_bytes(f"m/bad{n}.pt", bad)
+        with pytest.raises(PirqaInputError, match="corrupt") as err:
+            _read_model(ctx, f"m/bad{n}.pt", sha256=None, source="params.init_from")
+        assert err.value.source == "params.init_from" and "init_from 'none'" in err.value.message
