@@ -19,8 +19,8 @@ import sys
 from pirqa.errors import PirqaInputError
 
 # module names under pirqa.commands, in the order they appear in --help
-COMMAND_MODULES = ("synth", "project", "reproject", "preview", "complete", "inpaint", "eval",
-                   "train", "serve", "admin", "worker", "beat", "demo")
+COMMAND_MODULES = ("synth", "index", "project", "reproject", "preview", "complete", "inpaint",
+                   "eval", "train", "serve", "admin", "worker", "beat", "demo")
 # commands that another command's module registers
 _REGISTERED_BY = {"beat": "worker"}
 

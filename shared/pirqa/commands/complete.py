@@ -10,7 +10,9 @@ from pirqa.commands._args import guide
 def register(sub) -> None:
     p = sub.add_parser("complete", help="restore a structure: MCOP, inpaint, reproject, mesh")
     p.add_argument("cloud", help="point cloud of the site or structure (.ply/.las/.laz/.xyz)")
-    p.add_argument("--footprint", required=True, help="GeoJSON footprint of the structure")
+    p.add_argument("--footprint", required=True,
+                   help="GeoJSON footprint of the structure, or of several named ones "
+                        "(a 'name' property each), each completed into OUT_DIR/NAME/")
     p.add_argument("--out-dir", required=True, help="folder for the artifacts")
     p.add_argument("--model", default=None,
                    help="generator checkpoint (default: the shipped tiny demo model)")
@@ -29,13 +31,14 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from pirqa.complete import complete_structure, default_model_path, write_artifacts
-    from pirqa.io import read_cloud
-    from pirqa.mcop import load_footprint
-    from pirqa.model import load_generator
-    from pirqa.progress import step
+    from pathlib import Path
 
-    footprint = load_footprint(args.footprint)
+    from pirqa.commands._structures import structure_clouds
+    from pirqa.complete import complete_structure, default_model_path, write_artifacts
+    from pirqa.mcop.footprint import load_footprints
+    from pirqa.model import load_generator
+
+    structures = load_footprints(args.footprint)
     model = args.model or str(default_model_path())
     device = args.device
     if device is None:
@@ -43,24 +46,26 @@ def run(args) -> int:
 
         device = "cuda" if torch.cuda.is_available() else "cpu"
     generator = load_generator(model, map_location=device)
-    with step(f"reading {args.cloud}"):
-        cloud = read_cloud(args.cloud)
     tty = sys.stderr.isatty()
 
     def progress(stage: str, fraction: float) -> None:
         if tty:
             print(f"  {stage:<10} done  [{fraction:>4.0%}]", file=sys.stderr, flush=True)
 
-    result = complete_structure(cloud, footprint, generator, guide=args.guide_height,
-                                pixel_size=args.pixel_size, height_px=args.height_px,
-                                tile=args.tile or None, device=device, mesh=not args.no_mesh,
-                                mesh_depth=args.mesh_depth, progress=progress)
     from pirqa.versions import model_file_ref
 
-    paths = write_artifacts(result, args.out_dir, model=model,
-                            model_ref=model_file_ref(model, shipped=not args.model))
-    s = result.stats
-    print(f"{args.out_dir}: {s['points_observed']:,} observed + {s['points_synthesised']:,} "
-          f"synthesised points (completed.ply/.laz, property 'synthesised'), "
-          f"{len(paths)} files in {s['seconds']:.0f} s")
+    many = len(structures) > 1
+    for name, footprint, cloud in structure_clouds(args.cloud, structures, buffer_m=1.5):
+        out_dir = Path(args.out_dir) / name if many else Path(args.out_dir)
+        result = complete_structure(cloud, footprint, generator, guide=args.guide_height,
+                                    pixel_size=args.pixel_size, height_px=args.height_px,
+                                    tile=args.tile or None, device=device,
+                                    mesh=not args.no_mesh, mesh_depth=args.mesh_depth,
+                                    progress=progress)
+        paths = write_artifacts(result, out_dir, model=model,
+                                model_ref=model_file_ref(model, shipped=not args.model))
+        s = result.stats
+        print(f"{out_dir}: {s['points_observed']:,} observed + {s['points_synthesised']:,} "
+              f"synthesised points (completed.ply/.laz, property 'synthesised'), "
+              f"{len(paths)} files in {s['seconds']:.0f} s")
     return 0

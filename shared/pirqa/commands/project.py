@@ -7,9 +7,14 @@ from pirqa.commands._args import guide
 
 def register(sub) -> None:
     p = sub.add_parser("project", help="project a structure's cloud into an MCOP image")
-    p.add_argument("cloud", help="point cloud (.ply, .las, .laz, .xyz, .txt)")
-    p.add_argument("--footprint", required=True, help="GeoJSON footprint of the structure")
-    p.add_argument("--out", required=True, help="output MCOP file (.npz)")
+    p.add_argument("cloud", help="point cloud (.ply, .las, .laz, .xyz, .txt; a COPC survey "
+                                 "from `pirqa index` is read only within the footprint)")
+    p.add_argument("--footprint", required=True,
+                   help="GeoJSON footprint of the structure, or of several named ones "
+                        "(a 'name' property each)")
+    p.add_argument("--out", required=True,
+                   help="output MCOP file (.npz); for several structures a folder that "
+                        "gets NAME.npz for each")
     p.add_argument("--pixel-size", type=float, default=0.02, help="metres per pixel (0.02)")
     p.add_argument("--height-px", type=int, default=None,
                    help="image height in pixels (default: 256 or 384, whichever fits)")
@@ -29,14 +34,28 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from pirqa.io import read_cloud
-    from pirqa.mcop import crop_to_footprint, load_footprint, project_cloud, save_mcop
+    from pathlib import Path
+
+    from pirqa.commands._structures import structure_clouds
+    from pirqa.errors import PirqaInputError
+    from pirqa.mcop.footprint import load_footprints
+
+    structures = load_footprints(args.footprint)
+    out = Path(args.out)
+    if len(structures) > 1 and out.suffix.lower() == ".npz":
+        raise PirqaInputError(f"the footprint file holds {len(structures)} structures: give "
+                              f"--out a folder, which gets NAME.npz for each", source="--out")
+    for name, footprint, cloud in structure_clouds(args.cloud, structures,
+                                                   buffer_m=args.crop_buffer):
+        _project(args, footprint, cloud, out if len(structures) == 1 else out / f"{name}.npz")
+    return 0
+
+
+def _project(args, footprint, cloud, out) -> None:
+    from pirqa.mcop import crop_to_footprint, project_cloud, save_mcop
     from pirqa.mcop.project import parse_guide
     from pirqa.progress import step
 
-    footprint = load_footprint(args.footprint)
-    with step(f"reading {args.cloud}"):
-        cloud = read_cloud(args.cloud)
     with step("cropping by the footprint"):
         cloud = crop_to_footprint(cloud, footprint, buffer_m=args.crop_buffer)
     with step(f"projecting {len(cloud):,} points"):
@@ -47,13 +66,12 @@ def run(args) -> int:
         from pirqa.mcop.deshadow import deshadow
 
         image = deshadow(image, method=args.deshadow)
-    with step(f"writing {args.out}"):
-        save_mcop(args.out, image)
+    with step(f"writing {out}"):
+        save_mcop(out, image)
     if args.previews:
         from pirqa.mcop.preview import write_previews
 
         write_previews(image, args.previews)
     share = image.mask.mean()
-    print(f"{args.out}: {image.height} x {image.width} MCOP image from {len(cloud):,} points, "
+    print(f"{out}: {image.height} x {image.width} MCOP image from {len(cloud):,} points, "
           f"{share:.1%} of pixels observed")
-    return 0

@@ -55,8 +55,13 @@ def _unsupported(path, ext: str) -> str:
 
 
 def read_cloud(path: str | os.PathLike, *, chunk_points: int = DEFAULT_CHUNK_POINTS,
-               max_points: int | None = None) -> PointCloud:
+               max_points: int | None = None,
+               bounds: tuple[float, float, float, float] | None = None) -> PointCloud:
     """Read a point cloud, choosing the format by the file's extension.
+
+    With ``bounds`` (x0, y0, x1, y1 in the file's CRS), a COPC file (``pirqa index``) gives
+    only the points inside them, fetching only the octree nodes that meet the box; other
+    formats are read whole (the footprint crop cuts them).
 
     Parameters
     ----------
@@ -82,6 +87,11 @@ def read_cloud(path: str | os.PathLike, *, chunk_points: int = DEFAULT_CHUNK_POI
     reader = _READERS.get(ext)
     if reader is None:
         raise CloudReadError(_unsupported(path, ext), source=str(path))
+    if bounds is not None and ext == ".laz":
+        from .copc import is_copc, read_copc
+
+        if is_copc(path):
+            return read_copc(path, bounds, max_points=max_points)
     return reader(path, chunk_points=chunk_points, max_points=max_points)
 
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -180,6 +181,10 @@ def _check_shape(coords: np.ndarray, closed: bool) -> None:
 def load_footprint(path: str | Path) -> Footprint:
     """Read and validate a GeoJSON footprint file."""
     path = Path(path)
+    return parse_footprint(_read_json(path), source=str(path))
+
+
+def _read_json(path: Path):
     try:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
@@ -191,7 +196,60 @@ def load_footprint(path: str | Path) -> Footprint:
     except json.JSONDecodeError as exc:
         raise FootprintError(f"not valid JSON (line {exc.lineno}: {exc.msg})",
                              source=str(path)) from None
-    return parse_footprint(obj, source=str(path))
+    return obj
+
+
+def safe_name(name: str) -> str:
+    """A structure's name as a folder name: letters, digits, ``-``, ``_`` and ``.``; runs of
+    anything else (spaces, slashes) become one ``_`` ("house 1" -> "house_1")."""
+    out = re.sub(r"[^A-Za-z0-9._-]+", "_", name.strip()).strip("._")
+    return out[:100]
+
+
+def load_footprints(path: str | Path) -> list[tuple[str, Footprint]]:
+    """Read a GeoJSON file of one or many structures: ``[(folder name, Footprint), ...]``.
+
+    One Feature may go unnamed (its name is then the file's stem); with several, each needs
+    a ``name`` property, and no two may share a folder name.
+    """
+    path = Path(path)
+    obj = _read_json(path)
+    features = obj.get("features") if isinstance(obj, dict) else None
+    if not isinstance(features, list) or len(features) <= 1:
+        footprint = parse_footprint(obj, source=str(path))
+        name = footprint.geojson["features"][0].get("properties", {}) or {}
+        return [(safe_name(str(name.get("name") or path.stem)) or "structure", footprint)]
+    out: list[tuple[str, Footprint]] = []
+    seen: dict[str, str] = {}
+    for i, feature in enumerate(features):
+        props = (feature.get("properties") or {}) if isinstance(feature, dict) else {}
+        name = props.get("name") if isinstance(props, dict) else None
+        if not isinstance(name, str) or not safe_name(name):
+            raise FootprintError(f"feature {i + 1} of {len(features)} has no 'name' property; "
+                                 f"a file of several structures names each one",
+                                 source=str(path))
+        folder = safe_name(name)
+        if folder in seen:
+            raise FootprintError(f"two structures are named {seen[folder]!r} and {name!r}, "
+                                 f"which share the folder {folder!r}; give each its own name",
+                                 source=str(path))
+        seen[folder] = name
+        one = {"type": "FeatureCollection", "features": [feature]}
+        if "crs" in obj:
+            one["crs"] = obj["crs"]
+        try:
+            footprint = _parse(one)
+        except FootprintError as exc:
+            raise FootprintError(f"structure {name!r}: {exc.message}", source=str(path)) from None
+        out.append((folder, footprint))
+    return out
+
+
+def footprint_bounds(footprint: Footprint, buffer_m: float = 1.5) -> tuple[float, ...]:
+    """(x0, y0, x1, y1) of the footprint grown by ``buffer_m``, in its CRS."""
+    lo = footprint.coords.min(axis=0) - buffer_m
+    hi = footprint.coords.max(axis=0) + buffer_m
+    return float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])
 
 
 # --------------------------------------------------------------------------- base curve

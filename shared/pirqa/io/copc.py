@@ -1,0 +1,419 @@
+"""COPC sites: a survey cloud indexed once, each structure read by its bounds.
+
+A COPC file (cloud-optimised point cloud, ``SITE.copc.laz``) is a LAS 1.4 LAZ file whose
+compressed chunks are the nodes of an octree, with a hierarchy that says where each node
+lies; a reader fetches only the nodes that meet a box (from a local file, or by HTTP range
+requests from an object store).
+
+:func:`index_copc` writes one from any LAS/LAZ file in bounded memory (copclib writes the
+file; the octree is built here): the points are spilled to disk in square tiles, then each
+tile is split in memory, node by node: a node keeps up to ``node_points`` points, drawn at
+random, and hands the rest to its children, so every level is a uniform thinning of the
+one below and no node on the way to a point is empty (readers walk down from the root).
+:func:`read_copc` reads the points inside a box through laspy's ``CopcReader``.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import shutil
+import struct
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+
+import laspy
+import lazrs
+import numpy as np
+
+from pirqa.cloud import PointCloud
+from pirqa.errors import CloudReadError, PirqaInputError
+
+from ._common import check_coordinates, check_point_budget, choose_origin, fail, file_size
+from .las import LAZ_BACKEND
+
+NODE_POINTS = 50_000  # points a node keeps before its children take the rest
+MAX_LEVEL = 16  # deeper than this, a node keeps all its points (duplicates stop splitting)
+TILE_POINTS = 4_000_000  # about as many points as one tile holds in memory
+_COPC_USER_ID = b"copc"
+# laspy/lazrs errors on malformed files (the bytes come from users)
+_PARSE_ERRORS = (laspy.errors.LaspyException, lazrs.LazrsError, ValueError, EOFError, OSError,
+                 IndexError, KeyError, struct.error, RuntimeError)
+
+
+def is_copc(path: str | os.PathLike) -> bool:
+    """Whether ``path`` is a COPC file (a LAS 1.4 file whose first VLR is the 'copc' info)."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(375 + 54)
+    except OSError:
+        return False
+    return len(head) == 375 + 54 and head[:4] == b"LASF" and \
+        head[375 + 2:375 + 18].rstrip(b"\0") == _COPC_USER_ID
+
+
+def _target_format(fmt: laspy.PointFormat) -> int:
+    """The COPC point format (6, 7 or 8) that keeps the source's colours and NIR."""
+    names = set(fmt.dimension_names)
+    if "nir" in names:
+        return 8
+    return 7 if "red" in names else 6
+
+
+def _convert(chunk: laspy.ScaleAwarePointRecord, target: laspy.PointFormat,
+             header: laspy.LasHeader) -> np.ndarray:
+    """A chunk of source points as raw records of the COPC point format (same grid)."""
+    out = laspy.ScaleAwarePointRecord.zeros(len(chunk), point_format=target,
+                                            scales=header.scales, offsets=header.offsets)
+    have = set(chunk.point_format.dimension_names)
+    for name in target.dimension_names:
+        if name in have:
+            out[name] = chunk[name]
+    if "scan_angle_rank" in have and "scan_angle" in target.dimension_names:
+        out["scan_angle"] = np.round(np.asarray(chunk["scan_angle_rank"]) / 0.006)
+    return out.array
+
+
+class _Cube:
+    """The octree's root cube and the cell of a point at a level."""
+
+    def __init__(self, lo: np.ndarray, hi: np.ndarray, scale: np.ndarray, offset: np.ndarray):
+        self.center = (lo + hi) / 2
+        self.halfsize = float(max((hi - lo).max() / 2, 1e-3)) * (1 + 1e-9) + float(scale.max())
+        self.scale, self.offset = scale, offset
+
+    def cells(self, records: np.ndarray, level: int) -> np.ndarray:
+        """(N, 3) int64 cell indices at ``level`` of raw records (their X, Y, Z)."""
+        n = 1 << level
+        size = 2 * self.halfsize / n
+        corner = self.center - self.halfsize
+        out = np.empty((len(records), 3), dtype=np.int64)
+        for k, name in enumerate("XYZ"):
+            world = records[name] * self.scale[k] + self.offset[k]
+            out[:, k] = np.clip(np.floor((world - corner[k]) / size), 0, n - 1)
+        return out
+
+
+def _split(records: np.ndarray, cube: _Cube, level: int, node_points: int,
+           rng: np.random.Generator, stop_level: int | None = None):
+    """Yield ``(level, cx, cy, cz, records)`` of the nodes of ``records`` from ``level`` down.
+
+    Each cell keeps up to ``node_points`` of its points (a random draw) and hands the rest to
+    the next level. With ``stop_level``, the points left past it are yielded last as
+    ``(None, ..., rest)``.
+    """
+    idx = rng.permutation(len(records))
+    while len(idx):
+        if stop_level is not None and level > stop_level:
+            yield None, 0, 0, 0, records[idx]
+            return
+        cells = cube.cells(records[idx], level)
+        key = (cells[:, 0] << 42) | (cells[:, 1] << 21) | cells[:, 2]
+        order = np.argsort(key, kind="stable")  # stable: the random priority within a cell
+        key, idx, cells = key[order], idx[order], cells[order]
+        first = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
+        rank = np.arange(len(key)) - np.repeat(first, np.diff(np.r_[first, len(key)]))
+        take = rank < node_points if level < MAX_LEVEL else np.ones(len(key), dtype=bool)
+        kept, kept_cells = idx[take], cells[take]
+        starts = np.flatnonzero(np.r_[True, (np.diff(key[take]) != 0)])
+        ends = np.r_[starts[1:], len(kept)]
+        for a, b in zip(starts, ends, strict=True):
+            cx, cy, cz = (int(v) for v in kept_cells[a])
+            yield level, cx, cy, cz, records[np.sort(kept[a:b])]
+        idx = idx[~take]
+        level += 1
+
+
+def index_copc(source: str | os.PathLike, target: str | os.PathLike, *,
+               chunk_points: int = 2_000_000, node_points: int = NODE_POINTS,
+               max_points: int | None = None, seed: int = 0,
+               progress: Callable[[str, float], None] | None = None) -> dict:
+    """Index the LAS/LAZ survey ``source`` into the COPC file ``target``.
+
+    Memory stays bounded by one chunk of the source plus one tile (about
+    ``TILE_POINTS`` points for an even survey); the points go through a spill folder beside
+    ``target``. ``target`` appears only when complete (written under another name, then
+    renamed). Returns counts: points, nodes, levels, tiles.
+    """
+    import copclib
+
+    from .las import _check_layout, _read_crs, _wkt1
+
+    source, target = Path(source), Path(target)
+    size = file_size(source)
+    read_evlrs = _check_layout(source, size, max_points)
+    rng = np.random.default_rng(seed)
+    report = lambda stage, f: progress(stage, f) if progress else None  # noqa: E731
+    try:
+        reader = laspy.open(source, laz_backend=LAZ_BACKEND, read_evlrs=read_evlrs)
+    except _PARSE_ERRORS as exc:
+        raise fail(source, f"not a readable LAS/LAZ file ({type(exc).__name__}: {exc})") from None
+    spill = Path(tempfile.mkdtemp(prefix=".pirqa-index-", dir=target.parent))
+    partial = target.with_name(target.name + ".partial")
+    tiles: dict[int, object] = {}
+    try:
+        with reader:
+            header = reader.header
+            n = int(header.point_count)
+            check_point_budget(source, n, max_points)
+            if n == 0:
+                raise fail(source, "the file holds no points (its header declares 0)")
+            scale = np.asarray(header.scales, dtype=np.float64)
+            offset = np.asarray(header.offsets, dtype=np.float64)
+            lo = np.asarray(header.mins, dtype=np.float64)
+            hi = np.asarray(header.maxs, dtype=np.float64)
+            check_coordinates(source, 0, n, lo, hi)
+            cube = _Cube(lo, hi, scale, offset)
+            target_format = laspy.PointFormat(_target_format(header.point_format))
+            # tiles: level-`tile_level` cells, few enough to keep open, small enough to split
+            tile_level = min(4, max(0, math.ceil(math.log(max(n / TILE_POINTS, 1), 4))))
+            n_upper = sum(8 ** d for d in range(tile_level))
+            pool_share = min(1.0, 2 * node_points * n_upper / n) if tile_level else 0.0
+            counts: dict[int, int] = {}
+            pool = []
+            done = 0
+            for chunk in reader.chunk_iterator(max(int(chunk_points), 1)):
+                records = _convert(chunk, target_format, header)
+                if pool_share:
+                    upper = rng.random(len(records)) < pool_share
+                    pool.append(records[upper])
+                    records = records[~upper]
+                cells = cube.cells(records, tile_level)
+                tile = (cells[:, 0] << 8 | cells[:, 1]) << 8 | cells[:, 2]
+                order = np.argsort(tile, kind="stable")
+                tile, records = tile[order], records[order]
+                first = np.flatnonzero(np.r_[True, tile[1:] != tile[:-1]])
+                for a, b in zip(first, np.r_[first[1:], len(tile)], strict=True):
+                    t = int(tile[a])
+                    if t not in tiles:
+                        tiles[t] = open(spill / f"{t}.bin", "wb")  # noqa: SIM115
+                    tiles[t].write(records[a:b].tobytes())
+                    counts[t] = counts.get(t, 0) + int(b - a)
+                done += len(chunk)
+                report("spill", done / n)
+            for f in tiles.values():
+                f.close()
+            if done < n:
+                raise fail(source, f"truncated: header declares {n:,} points but the file "
+                                   f"holds {done:,}")
+            wkt = _read_crs(source, header)
+        dtype = target_format.dtype()
+        pool_records = np.concatenate(pool) if pool else np.empty(0, dtype=dtype)
+        config = copclib.CopcConfigWriter(
+            target_format.id, copclib.Vector3(*scale), copclib.Vector3(*offset),
+            _wkt1(target, wkt) if wkt else "")
+        writer = copclib.FileWriter(str(partial), config)
+        info = writer.copc_config.copc_info
+        info.center_x, info.center_y, info.center_z = (float(v) for v in cube.center)
+        info.halfsize = cube.halfsize
+        info.spacing = 2 * cube.halfsize / math.sqrt(node_points)
+        writer.copc_config.las_header.min = copclib.Vector3(*lo)
+        writer.copc_config.las_header.max = copclib.Vector3(*hi)
+        nodes = levels = 0
+
+        def add(level: int, cx: int, cy: int, cz: int, records: np.ndarray) -> None:
+            nonlocal nodes, levels
+            data = copclib.VectorChar(np.frombuffer(records.tobytes(), dtype=np.int8))
+            writer.AddNode(copclib.VoxelKey(level, cx, cy, cz), data)
+            nodes += 1
+            levels = max(levels, level + 1)
+
+        # the levels above the tiles, from the random pool; what it leaves goes to its tiles
+        upper: dict[tuple, list[np.ndarray]] = {}
+        leftover = np.empty(0, dtype=dtype)
+        if tile_level:
+            for level, cx, cy, cz, records in _split(pool_records, cube, 0, node_points, rng,
+                                                     stop_level=tile_level - 1):
+                if level is None:
+                    leftover = records
+                else:
+                    upper[(level, cx, cy, cz)] = [records]
+        left_tiles = cube.cells(leftover, tile_level)
+        left_key = (left_tiles[:, 0] << 8 | left_tiles[:, 1]) << 8 | left_tiles[:, 2]
+        all_tiles = sorted(set(counts) | {int(t) for t in np.unique(left_key)})
+        for i, t in enumerate(all_tiles):
+            parts = [leftover[left_key == t]]
+            if t in counts:
+                parts.append(np.fromfile(spill / f"{t}.bin", dtype=dtype))
+                (spill / f"{t}.bin").unlink()
+            records = np.concatenate(parts)
+            tx, ty, tz = t >> 16, (t >> 8) & 0xFF, t & 0xFF
+            # a node above this tile with no point yet takes one of the tile's (readers walk
+            # down from the root through every level)
+            for d in range(tile_level):
+                shift = tile_level - d
+                key = (d, tx >> shift, ty >> shift, tz >> shift)
+                if key not in upper and len(records):
+                    upper[key] = [records[:1]]
+                    records = records[1:]
+            for level, cx, cy, cz, node in _split(records, cube, tile_level, node_points, rng):
+                add(level, cx, cy, cz, node)
+            report("octree", (i + 1) / len(all_tiles))
+        for (level, cx, cy, cz), parts in upper.items():
+            add(level, cx, cy, cz, np.concatenate(parts))
+        writer.Close()
+        os.replace(partial, target)
+    except (copclib_errors() + (MemoryError,)) as exc:
+        raise fail(source, f"cannot index into COPC ({type(exc).__name__}: {exc})") from None
+    finally:
+        for f in tiles.values():
+            f.close()
+        shutil.rmtree(spill, ignore_errors=True)
+        partial.unlink(missing_ok=True)
+    return {"points": n, "nodes": nodes, "levels": levels, "tiles": len(all_tiles),
+            "tile_level": tile_level, "point_format": target_format.id}
+
+
+def copclib_errors() -> tuple[type[BaseException], ...]:
+    """What copclib raises on a write it cannot make (it reports through RuntimeError)."""
+    return (RuntimeError,)
+
+
+def read_copc(path: str | os.PathLike, bounds: tuple[float, float, float, float] | None = None,
+              *, max_points: int | None = None) -> PointCloud:
+    """Read the points of the COPC file ``path`` inside ``bounds`` (x0, y0, x1, y1 in its CRS).
+
+    Only the octree nodes that meet the box are fetched and decompressed; the points are
+    then cut to the box exactly. ``bounds`` that miss the survey raise a CloudReadError
+    naming both boxes; so does a file whose hierarchy cannot be read.
+    """
+    file_size(path)
+    try:
+        reader = laspy.CopcReader.open(str(path))
+    except _PARSE_ERRORS as exc:
+        raise fail(path, f"not a readable COPC file: its header or hierarchy is broken "
+                         f"({type(exc).__name__}: {exc}); index the survey again with "
+                         f"`pirqa index`") from None
+    with reader:
+        header = reader.header
+        _check_hierarchy(path, reader, header)
+        query = None
+        if bounds is not None:
+            check_bounds(path, bounds)
+            x0, y0, x1, y1 = (float(v) for v in bounds)
+            query = laspy.copc.Bounds(mins=np.array([x0, y0]), maxs=np.array([x1, y1]))
+        try:
+            points = reader.query(bounds=query)
+        except _PARSE_ERRORS as exc:
+            raise fail(path, f"the COPC hierarchy or a node is broken ({type(exc).__name__}: "
+                             f"{exc}); index the survey again with `pirqa index`") from None
+        crs = _copc_crs(path, header)
+    if bounds is not None:
+        x, y = np.asarray(points.x), np.asarray(points.y)
+        inside = (x >= x0) & (x <= x1) & (y >= y0) & (y <= y1)
+        points = points[inside]
+    n = len(points)
+    if n == 0:
+        raise fail(path, "no points of the survey fall inside the requested bounds")
+    check_point_budget(path, n, max_points, what="the requested bounds hold")
+    return _to_cloud(path, points, header, crs)
+
+
+def _check_hierarchy(path, reader: laspy.CopcReader, header: laspy.LasHeader) -> None:
+    """Refuse a hierarchy whose entries point outside the file or miss the header's points.
+
+    laspy walks a garbled hierarchy without complaint and returns no points; the entries are
+    small (32 bytes a node), so all of them are read and checked here first.
+    """
+    size = Path(path).stat().st_size
+    broken = "its COPC octree hierarchy is broken ({}); index the survey again with `pirqa index`"
+    pages = [reader.root_page]
+    total = 0
+    seen_root = False
+    while pages:
+        if len(pages) > 100_000:
+            raise fail(path, broken.format("too many hierarchy pages"))
+        page = pages.pop()
+        for key, entry in page.entries.items():
+            level = key.level
+            if not (0 <= level <= 32 and all(0 <= v < (1 << level) for v in
+                                              (key.x, key.y, key.z))):
+                raise fail(path, broken.format(f"a node key {key} lies outside the octree"))
+            seen_root = seen_root or (level == 0 and entry.point_count != 0)
+            if entry.point_count < -1 or (entry.point_count and not (
+                    0 < entry.byte_size and 0 <= entry.offset and
+                    entry.offset + entry.byte_size <= size)):
+                raise fail(path, broken.format(f"node {key} points outside the file"))
+            if entry.point_count == -1:
+                reader.source.seek(entry.offset)
+                pages.append(laspy.copc.HierarchyPage.from_bytes(
+                    reader.source.read(entry.byte_size)))
+            else:
+                total += entry.point_count
+    if not seen_root:
+        raise fail(path, broken.format("it has no root node"))
+    if total != header.point_count:
+        raise fail(path, broken.format(f"its nodes hold {total:,} points, the header "
+                                       f"declares {header.point_count:,}"))
+
+
+def _copc_crs(path, header: laspy.LasHeader) -> str | None:
+    """The CRS: copclib writes the WKT as an EVLR, which CopcReader's header does not load."""
+    from .las import _read_crs
+
+    crs = _read_crs(path, header)
+    if crs:
+        return crs
+    with laspy.open(str(path)) as reader:
+        for vlr in reader.header.evlrs or []:
+            if isinstance(vlr, laspy.vlrs.known.WktCoordinateSystemVlr):
+                return (vlr.string or "").strip("\x00 \n") or None
+    return None
+
+
+def check_bounds(path: str | os.PathLike, bounds, *, structure: str | None = None) -> None:
+    """Refuse ``bounds`` (x0, y0, x1, y1) that miss the COPC survey ``path`` (its header)."""
+    try:
+        with laspy.open(str(path)) as reader:
+            lo, hi = reader.header.mins, reader.header.maxs
+    except _PARSE_ERRORS as exc:
+        raise fail(path, f"not a readable COPC file ({type(exc).__name__}: {exc})") from None
+    x0, y0, x1, y1 = (float(v) for v in bounds)
+    if x1 < lo[0] or x0 > hi[0] or y1 < lo[1] or y0 > hi[1]:
+        who = f"structure {structure!r}: " if structure else ""
+        raise fail(path, f"{who}the requested bounds x {x0:.2f}..{x1:.2f}, y {y0:.2f}..{y1:.2f} "
+                         f"lie outside the survey (x {lo[0]:.2f}..{hi[0]:.2f}, y {lo[1]:.2f}.."
+                         f"{hi[1]:.2f}); check that the footprint and the survey use the "
+                         f"same CRS")
+
+
+def _to_cloud(path, points: laspy.ScaleAwarePointRecord, header: laspy.LasHeader,
+              crs: str | None) -> PointCloud:
+    scale = np.asarray(header.scales, dtype=np.float64)
+    offset = np.asarray(header.offsets, dtype=np.float64)
+    ints = np.stack([np.asarray(points[c], dtype=np.float64) for c in ("X", "Y", "Z")], axis=1)
+    world = ints * scale + offset
+    lo = world.min(axis=0)
+    check_coordinates(path, 0, len(world), lo, world.max(axis=0))
+    origin = choose_origin(lo)
+    dims = list(points.point_format.dimension_names)
+    colors = None
+    if all(c in dims for c in ("red", "green", "blue")):
+        colors = np.stack([np.asarray(points[c], dtype=np.float32)
+                           for c in ("red", "green", "blue")], axis=1)
+        top = float(colors.max()) if len(colors) else 0.0
+        colors /= np.float32(255.0 if top <= 255.0 else 65535.0)
+    extra = {}
+    for name in dims:
+        if name in ("X", "Y", "Z", "red", "green", "blue"):
+            continue
+        extra[name] = np.array(points[name])
+    from ._common import restore_flags
+
+    return PointCloud(xyz=world - origin, origin=origin, colors=colors, crs=crs, scale=scale,
+                      las_offset=offset, extra=restore_flags(extra))
+
+
+def check_index_target(source: Path, target: Path) -> None:
+    """Refuse an ``pirqa index`` target that would overwrite its source or is not COPC-named."""
+    if source.resolve() == target.resolve():
+        raise PirqaInputError("the COPC file would overwrite its source; choose another --out",
+                              source=str(target))
+    if not target.name.lower().endswith(".copc.laz"):
+        raise PirqaInputError("a COPC file's name ends in .copc.laz", source=str(target))
+    if not target.parent.is_dir():
+        raise PirqaInputError("the folder does not exist", source=str(target.parent))
+
+
+__all__ = ["CloudReadError", "index_copc", "is_copc", "read_copc"]
