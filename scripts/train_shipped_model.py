@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-TRAIN_SEEDS = range(100, 106)
+TRAIN_SEEDS = range(100, 108)
 KINDS = ("wall", "building", "tower")
 
 
@@ -49,6 +49,8 @@ def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--steps", type=int, required=True)
     ap.add_argument("--work", default="/tmp/shiptrain")
+    ap.add_argument("--method", default="ours_cpu")
+    ap.add_argument("--adv-start", type=int, default=None)
     ap.add_argument("--export-only", action="store_true",
                     help="only write the generator of the last checkpoint")
     args = ap.parse_args()
@@ -58,9 +60,11 @@ def main() -> int:
     if not args.export_only:
         make_data(data)
         cmd = [sys.executable, "-m", "pirqa.cli", "train", "--data", str(data), "--out",
-               str(ckpt), "--method", "ours_no_sim", "--config", "tiny", "--crop-width", "128",
-               "--steps", str(args.steps), "--checkpoint-every", "10", "--log-every", "5",
-               "--seed", "0"]
+               str(ckpt), "--method", args.method, "--config", "tiny",
+               "--steps", str(args.steps), "--checkpoint-every", "25", "--log-every", "5",
+               "--keep-every", "200", "--seed", "0"]
+        if args.adv_start is not None:
+            cmd += ["--adv-start", str(args.adv_start)]
         if (ckpt / "last.pt").exists():
             cmd.append("--resume")
         # one thread: on a shared 2-core machine two threads ran ~10x slower per step

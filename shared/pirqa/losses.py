@@ -63,6 +63,51 @@ def consistency_loss(out: torch.Tensor, inp: torch.Tensor, mask: torch.Tensor) -
     return ((out - inp) ** 2 * mask).sum() / mask.sum().clamp_min(1.0)
 
 
+def hidden_consistency_loss(out: torch.Tensor, inp: torch.Tensor, region: torch.Tensor, *,
+                            kind: str = "l1") -> torch.Tensor:
+    """``L_cons`` on the pixels the generator was not shown: known in the input, hidden from C.
+
+    The composite keeps every pixel C saw, so only the hidden ones teach it anything; an
+    ``L_cons`` over all known pixels spends most of its weight where the answer is given.
+    Colour and depth count alike (mean over the channels given).
+
+    Parameters
+    ----------
+    out, inp : (B, C, H, W)
+    region : (B, 1, H, W) or (B, H, W), 1 where the pixel is known and was hidden.
+    kind : ``l1`` (median-seeking: sharper edges) or ``l2``.
+    """
+    if region.dim() == 3:
+        region = region[:, None]
+    region = region.to(out.dtype).expand_as(out)
+    err = (out - inp).abs() if kind == "l1" else (out - inp) ** 2
+    return (err * region).sum() / region.sum().clamp_min(1.0)
+
+
+def local_std(x: torch.Tensor, size: int = 5) -> torch.Tensor:
+    """Standard deviation in ``size x size`` neighbourhoods, per channel: (B, C, H, W)."""
+    pad = size // 2
+    xp = F.pad(x, (pad, pad, pad, pad), mode="replicate")
+    mean = F.avg_pool2d(xp, size, stride=1)
+    sq = F.avg_pool2d(xp * xp, size, stride=1)
+    return (sq - mean * mean).clamp_min(1e-8).sqrt()
+
+
+def spread_loss(out: torch.Tensor, truth: torch.Tensor, region: torch.Tensor,
+                size: int = 5) -> torch.Tensor:
+    """Local spread term: the completion's colour variation in small neighbourhoods of the
+    hidden pixels against the truth's, so a flat fill (spread 0) is penalised even where its
+    mean is right. L1 between the ``size x size`` standard deviations, on ``region``.
+
+    out, truth : (B, 3, H, W) colour; region : (B, 1, H, W).
+    """
+    if region.dim() == 3:
+        region = region[:, None]
+    region = region.to(out.dtype).expand_as(out)
+    diff = (local_std(out, size) - local_std(truth, size)).abs()
+    return (diff * region).sum() / region.sum().clamp_min(1.0)
+
+
 def rotation_regularity_loss(rot: torch.Tensor, theta: float = math.pi) -> torch.Tensor:
     """``L_reg``: mean over columns of ``(sum_j rot[i, j] - theta)^2``.
 

@@ -19,10 +19,18 @@ ch    content                                     missing pixels
 
 and :func:`denormalise_channels` maps back with the stored :class:`DepthStats`.
 
+Generator
+---------
+The generator takes a classical fill (:func:`classical_fill`: Telea on depth, a smooth fill
+on colour) as an extra input and predicts a residual on top of it (the head starts at zero,
+so an untrained generator returns the fill), with U-Net skips from the encoder so detail next to the
+observed pixels can be copied at full resolution, while the FFC blocks at the bottleneck keep
+the image-wide reach. GroupNorm everywhere: the same statistics in training and in eval.
+
 Rotation
 --------
-The rotation channel comes from the guide and is always an input. The generator also
-*predicts* it, as a residual on top of the guide (``rot_out = rot_in + delta``, with the
+The rotation channel comes from the guide and is always an input. The first models also
+*predicted* it, as a residual on top of the guide (``rot_out = rot_in + delta``, with the
 residual layer initialised to zero so an untrained model returns the guide), because the
 paper's ``L_reg`` acts on the output's rotation channel: the network may move where a column
 turns, in the missing part only, and ``L_reg`` keeps each column's total turn at pi. Known
@@ -143,7 +151,11 @@ class GeneratorConfig:
     n_downsampling: int = 3  # stride-2 steps; widths are padded to a multiple of 2**n
     n_blocks: int = 9  # FFC residual blocks at the bottleneck
     ratio_global: float = 0.75  # share of bottleneck channels in the global (Fourier) branch
-    predict_rotation: bool = True  # see the module docstring
+    predict_rotation: bool = False  # see the module docstring
+    norm: str = "group"  # group (same in train and eval) | batch (the first models)
+    skips: bool = True  # U-Net skips: full-resolution detail next to the observed pixels
+    fill: str = "telea_depth"  # classical fill given as input, the network adds a residual:
+    # telea_depth (OpenCV Telea on depth, smooth_fill on colour) | smooth | none
 
     @classmethod
     def named(cls, name: str) -> GeneratorConfig:
@@ -156,13 +168,35 @@ class GeneratorConfig:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> GeneratorConfig:
         names = {f.name for f in fields(cls)}
-        return cls(**{k: v for k, v in d.items() if k in names})
+        d = {k: v for k, v in d.items() if k in names}
+        if "norm" not in d:  # a checkpoint of the first architecture (before skips and fill)
+            d = {"predict_rotation": True, "norm": "batch", "skips": False, "fill": "none",
+                 **d}
+        return cls(**d)
 
+    def __post_init__(self) -> None:
+        if self.norm not in ("group", "batch"):
+            raise PirqaInputError(f"unknown norm {self.norm!r}; choose group or batch",
+                                  source="config")
+        if self.fill not in FILLS:
+            raise PirqaInputError(f"unknown fill {self.fill!r}; choose one of {FILLS}",
+                                  source="config")
+
+
+FILLS = ("telea_depth", "smooth", "none")
 
 GENERATOR_CONFIGS = {
     "tiny": GeneratorConfig(ngf=16, n_downsampling=3, n_blocks=3),
     "base": GeneratorConfig(ngf=64, n_downsampling=3, n_blocks=9),
 }
+
+
+def make_norm(channels: int, kind: str = "group") -> nn.Module:
+    """GroupNorm (statistics of each sample: the same in training and in eval, whatever the
+    batch) or BatchNorm (the first architecture; its eval statistics drift from batch 4's)."""
+    if kind == "batch":
+        return nn.BatchNorm2d(channels)
+    return nn.GroupNorm(math.gcd(channels, 8), channels)
 
 
 class FourierUnit(nn.Module):
@@ -173,10 +207,10 @@ class FourierUnit(nn.Module):
     precision only takes power-of-two sizes).
     """
 
-    def __init__(self, in_channels: int, out_channels: int) -> None:
+    def __init__(self, in_channels: int, out_channels: int, norm: str = "group") -> None:
         super().__init__()
         self.conv = nn.Conv2d(2 * in_channels, 2 * out_channels, 1, bias=False)
-        self.bn = nn.BatchNorm2d(2 * out_channels)
+        self.bn = make_norm(2 * out_channels, norm)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         h, w = x.shape[-2:]
@@ -193,12 +227,12 @@ class FourierUnit(nn.Module):
 class SpectralTransform(nn.Module):
     """The global branch of an FFC: 1x1 reduce, Fourier unit with a skip, 1x1 expand."""
 
-    def __init__(self, in_channels: int, out_channels: int) -> None:
+    def __init__(self, in_channels: int, out_channels: int, norm: str = "group") -> None:
         super().__init__()
         hidden = max(out_channels // 2, 1)
         self.reduce = nn.Sequential(nn.Conv2d(in_channels, hidden, 1, bias=False),
-                                    nn.BatchNorm2d(hidden), nn.ReLU(inplace=True))
-        self.fourier = FourierUnit(hidden, hidden)
+                                    make_norm(hidden, norm), nn.ReLU(inplace=True))
+        self.fourier = FourierUnit(hidden, hidden, norm)
         self.expand = nn.Conv2d(hidden, out_channels, 1, bias=False)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -217,7 +251,8 @@ class FFC(nn.Module):
     local->local, global->local, local->global (convolutions) and global->global (spectral).
     """
 
-    def __init__(self, channels: int, ratio: float, kernel_size: int = 3) -> None:
+    def __init__(self, channels: int, ratio: float, kernel_size: int = 3,
+                 norm: str = "group") -> None:
         super().__init__()
         self.global_channels = int(channels * ratio)
         self.local_channels = channels - self.global_channels
@@ -230,9 +265,9 @@ class FFC(nn.Module):
                              padding_mode="reflect")
 
         self.l2l, self.l2g, self.g2l = conv(cl, cl), conv(cl, cg), conv(cg, cl)
-        self.g2g = SpectralTransform(cg, cg) if cg > 0 else None
-        self.bn_l = nn.BatchNorm2d(cl) if cl > 0 else None
-        self.bn_g = nn.BatchNorm2d(cg) if cg > 0 else None
+        self.g2g = SpectralTransform(cg, cg, norm) if cg > 0 else None
+        self.bn_l = make_norm(cl, norm) if cl > 0 else None
+        self.bn_g = make_norm(cg, norm) if cg > 0 else None
 
     def forward(self, x: Branches) -> Branches:
         x_l, x_g = x
@@ -251,10 +286,10 @@ class FFC(nn.Module):
 class FFCResBlock(nn.Module):
     """Two FFC layers with a residual connection on each branch."""
 
-    def __init__(self, channels: int, ratio: float) -> None:
+    def __init__(self, channels: int, ratio: float, norm: str = "group") -> None:
         super().__init__()
-        self.conv1 = FFC(channels, ratio)
-        self.conv2 = FFC(channels, ratio)
+        self.conv1 = FFC(channels, ratio, norm=norm)
+        self.conv2 = FFC(channels, ratio, norm=norm)
 
     def forward(self, x: Branches) -> Branches:
         y_l, y_g = self.conv2(self.conv1(x))
@@ -262,11 +297,99 @@ class FFCResBlock(nn.Module):
         return (None if x_l is None else x_l + y_l, None if x_g is None else x_g + y_g)
 
 
-def _conv_bn_relu(cin: int, cout: int, kernel: int, stride: int = 1) -> nn.Sequential:
+def _conv_bn_relu(cin: int, cout: int, kernel: int, stride: int = 1,
+                  norm: str = "group") -> nn.Sequential:
     return nn.Sequential(
         nn.Conv2d(cin, cout, kernel, stride=stride, padding=kernel // 2, bias=False,
                   padding_mode="reflect"),
-        nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
+        make_norm(cout, norm), nn.ReLU(inplace=True))
+
+
+@torch.no_grad()
+def smooth_fill(values: torch.Tensor, mask: torch.Tensor, iterations: int = 6) -> torch.Tensor:
+    """Fill the missing pixels of ``values`` with a smooth (harmonic) interpolation.
+
+    Coarse to fine: known pixels are averaged down a pyramid until every pixel of the
+    coarsest level is known (or it is 2 pixels small; the rest there takes the mean of the
+    known ones); each finer level starts its missing pixels from the upsampled coarser
+    solution and relaxes them with ``iterations`` Jacobi steps of the Laplace equation, the
+    known pixels held fixed. This is the classical fill the generator refines: it extends
+    the boundary smoothly into holes of any size, in a few milliseconds per crop.
+
+    Parameters
+    ----------
+    values : (B, C, H, W)
+    mask : (B, 1, H, W), 1 where known.
+
+    Returns
+    -------
+    (B, C, H, W): ``values`` where known, the fill elsewhere.
+    """
+    m = (mask > 0).to(values.dtype)
+    v = values * m
+    levels = [(v, m)]
+    while True:
+        v_k, m_k = levels[-1]
+        h, w = v_k.shape[-2:]
+        if h <= 2 or w <= 2 or bool((m_k > 0).all()):
+            break
+        s = F.avg_pool2d(v_k * m_k, 2, ceil_mode=True)
+        c = F.avg_pool2d(m_k, 2, ceil_mode=True)
+        levels.append((torch.where(c > 0, s / c.clamp_min(1e-8), torch.zeros_like(s)),
+                       (c > 0).to(values.dtype)))
+    v_k, m_k = levels[-1]
+    known = m_k.sum(dim=(-2, -1), keepdim=True)
+    mean = (v_k * m_k).sum(dim=(-2, -1), keepdim=True) / known.clamp_min(1.0)
+    u = torch.where(m_k > 0, v_k, mean.expand_as(v_k))
+    for v_k, m_k in reversed(levels[:-1]):
+        u = F.interpolate(u, size=v_k.shape[-2:], mode="bilinear", align_corners=False)
+        u = torch.where(m_k > 0, v_k, u)
+        for _ in range(iterations):
+            p = F.pad(u, (1, 1, 1, 1), mode="replicate")
+            avg = 0.25 * (p[..., :-2, 1:-1] + p[..., 2:, 1:-1] + p[..., 1:-1, :-2]
+                          + p[..., 1:-1, 2:])
+            u = torch.where(m_k > 0, v_k, avg)
+    return u
+
+
+@torch.no_grad()
+def telea_fill(values: torch.Tensor, mask: torch.Tensor, radius: float = 3.0) -> torch.Tensor:
+    """OpenCV's Telea inpainting of each sample's channels (on the CPU, 16-bit quantised over
+    the known range of each channel): first-order extrapolation, which continues a face's
+    depth gradient into a hole where a harmonic fill flattens it.
+
+    values : (B, C, H, W); mask : (B, 1, H, W), 1 where known. Returns (B, C, H, W).
+    """
+    import cv2
+
+    v = values.detach().float().cpu().numpy()
+    known = (mask[:, 0] > 0).cpu().numpy()
+    out = v.copy()
+    for b in range(v.shape[0]):
+        if known[b].all() or not known[b].any():
+            continue
+        holes = (~known[b]).astype(np.uint8)
+        for c in range(v.shape[1]):
+            vals = v[b, c][known[b]]
+            lo, hi = float(vals.min()), float(vals.max())
+            scale = 65535.0 / max(hi - lo, 1e-9)
+            src = np.where(known[b], np.rint((v[b, c] - lo) * scale), 0.0).astype(np.uint16)
+            filled = cv2.inpaint(src, holes, radius, cv2.INPAINT_TELEA) / scale + lo
+            out[b, c] = np.where(known[b], v[b, c], filled)
+    return torch.from_numpy(out).to(device=values.device, dtype=values.dtype)
+
+
+def classical_fill(x: torch.Tensor, mask: torch.Tensor, kind: str) -> torch.Tensor:
+    """The fill a generator refines: (B, 4, H, W) colour and depth of ``x`` filled.
+
+    ``telea_depth``: Telea on depth (geometry as good as OpenCV's from the first step),
+    :func:`smooth_fill` on colour (cheap; the network supplies the texture). ``smooth``:
+    :func:`smooth_fill` on both (no OpenCV; fast on a GPU).
+    """
+    fill = smooth_fill(x[:, :DEPTH + 1], mask)
+    if kind == "telea_depth":
+        fill = torch.cat([fill[:, :DEPTH], telea_fill(x[:, DEPTH:DEPTH + 1], mask)], dim=1)
+    return fill
 
 
 class Generator(nn.Module):
@@ -284,27 +407,36 @@ class Generator(nn.Module):
     def __init__(self, config: GeneratorConfig | None = None) -> None:
         super().__init__()
         self.config = config = config or GeneratorConfig()
+        norm = config.norm
         c = config.ngf
-        self.stem = _conv_bn_relu(N_CHANNELS + 1, c, 7)
+        in_channels = N_CHANNELS + 1 + (DEPTH + 1 if config.fill != "none" else 0)
+        self.stem = _conv_bn_relu(in_channels, c, 7, norm=norm)
         downs = []
         for _ in range(config.n_downsampling):
-            downs.append(_conv_bn_relu(c, 2 * c, 3, stride=2))
+            downs.append(_conv_bn_relu(c, 2 * c, 3, stride=2, norm=norm))
             c *= 2
         self.down = nn.Sequential(*downs)
         self.bottleneck_channels = c
         self.global_channels = int(c * config.ratio_global)
-        self.blocks = nn.ModuleList(FFCResBlock(c, config.ratio_global)
+        self.blocks = nn.ModuleList(FFCResBlock(c, config.ratio_global, norm)
                                     for _ in range(config.n_blocks))
-        ups = []
+        ups, fuse = [], []
         for _ in range(config.n_downsampling):
-            ups += [nn.ConvTranspose2d(c, c // 2, 3, stride=2, padding=1, output_padding=1),
-                    nn.BatchNorm2d(c // 2), nn.ReLU(inplace=True)]
+            ups.append(nn.Sequential(
+                nn.ConvTranspose2d(c, c // 2, 3, stride=2, padding=1, output_padding=1),
+                make_norm(c // 2, norm), nn.ReLU(inplace=True)))
+            if config.skips:  # the encoder's features at this resolution, concatenated
+                fuse.append(_conv_bn_relu(c, c // 2, 3, norm=norm))
             c //= 2
         self.up = nn.Sequential(*ups)
+        self.fuse = nn.ModuleList(fuse)
         self.head = nn.Conv2d(c, N_CHANNELS, 7, padding=3, padding_mode="reflect")
         with torch.no_grad():  # rotation residual starts at zero: an untrained C keeps the guide
             self.head.weight[ROT].zero_()
             self.head.bias[ROT].zero_()
+            if config.fill != "none":  # and an untrained C returns the classical fill exactly
+                self.head.weight.zero_()
+                self.head.bias.zero_()
 
     @property
     def multiple(self) -> int:
@@ -325,21 +457,37 @@ class Generator(nn.Module):
         if c != N_CHANNELS:
             raise ValueError(f"expected 5 channels, got {c}")
         known = torch.cat([x[:, :ROT] * mask, x[:, ROT:], mask], dim=1)  # (B, 6, H, W)
+        fill = None
+        if self.config.fill != "none":
+            fill = classical_fill(x, mask, self.config.fill)  # (B, 4, H, W)
+            known = torch.cat([known, fill], dim=1)  # (B, 10, H, W)
         m = self.multiple  # pad to the stride grid, and to 2 cells so reflect padding works
         pad_h, pad_w = max((-h) % m, 2 * m - h), max((-w) % m, 2 * m - w)
         if pad_h or pad_w:  # reflect where possible; replicate for inputs thinner than the pad
             mode = "reflect" if pad_h < h and pad_w < w else "replicate"
             known = F.pad(known, (0, pad_w, 0, pad_h), mode=mode)
-        y = self.down(self.stem(known))  # (B, ngf*2^n, H/2^n, W/2^n)
+        y = self.stem(known)  # (B, ngf, H, W)
+        skips = []
+        for down in self.down:
+            skips.append(y)
+            y = down(y)  # (B, ngf*2^k, H/2^k, W/2^k)
         g = self.global_channels
         branches: Branches = (y[:, : y.shape[1] - g] if g < y.shape[1] else None,
                               y[:, y.shape[1] - g:] if g > 0 else None)
         for block in self.blocks:
             branches = block(branches)
         y = torch.cat([t for t in branches if t is not None], dim=1)
-        y = self.head(self.up(y))[:, :, :h, :w]  # (B, 5, H, W)
-        rgb = torch.sigmoid(y[:, :3])
-        depth = y[:, DEPTH:DEPTH + 1]
+        for k, up in enumerate(self.up):
+            y = up(y)
+            if self.config.skips:
+                y = self.fuse[k](torch.cat([y, skips[-1 - k]], dim=1))
+        y = self.head(y)[:, :, :h, :w]  # (B, 5, H, W)
+        if fill is not None:  # a residual on the fill
+            rgb = (fill[:, :3] + y[:, :3]).clamp(0.0, 1.0)
+            depth = fill[:, DEPTH:DEPTH + 1] + y[:, DEPTH:DEPTH + 1]
+        else:
+            rgb = torch.sigmoid(y[:, :3])
+            depth = y[:, DEPTH:DEPTH + 1]
         rot = x[:, ROT:] + (y[:, ROT:] if self.config.predict_rotation else 0.0)
         return torch.cat([rgb, depth, rot], dim=1)
 
@@ -502,8 +650,15 @@ def load_generator(source: str | os.PathLike | bytes, *,
     if not (isinstance(ckpt, dict) and ckpt.get("kind") == "pirqa-generator"):
         raise PirqaInputError("not a Pirqa generator checkpoint",
                               source=None if isinstance(source, bytes) else str(source))
-    generator = Generator(GeneratorConfig.from_dict(ckpt["config"]))
-    generator.load_state_dict(ckpt["state_dict"])
+    config = GeneratorConfig.from_dict(ckpt["config"])
+    state = ckpt["state_dict"]
+    if "norm" not in ckpt["config"]:  # the first architecture's flat upsampling Sequential
+        n = config.n_downsampling
+        rename = {f"up.{3 * k + j}.": f"up.{k}.{j}." for k in range(n) for j in range(3)}
+        state = {next((new + key[len(old):] for old, new in rename.items()
+                       if key.startswith(old)), key): value for key, value in state.items()}
+    generator = Generator(config)
+    generator.load_state_dict(state)
     return generator.eval()
 
 

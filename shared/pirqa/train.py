@@ -69,11 +69,14 @@ from pirqa.losses import (
     d_loss,
     diff_augment,
     g_adv_loss,
+    hidden_consistency_loss,
     rotation_regularity_loss,
     similarity_loss,
+    spread_loss,
 )
 from pirqa.model import (
     DEPTH,
+    GENERATOR_CONFIGS,
     ROT,
     DiscriminatorConfig,
     Generator,
@@ -83,13 +86,12 @@ from pirqa.model import (
     check_channels_mask,
     composite,
     generator_state,
-    inpaint,
     load_trainable_state_dict,
     normalise_channels,
     save_generator,
     trainable_state_dict,
 )
-from pirqa.patchbank import PatchBank, large_window_bank, window_for_height
+from pirqa.patchbank import PatchBank, window_for_height
 
 log_ = logging.getLogger("pirqa.train")
 
@@ -129,6 +131,12 @@ class TrainConfig:
     lambda_reg: float = 1.0
     lambda_sim: float = 0.01  # Gram differences of deep VGG layers run into the hundreds
     holes: float = 0.25  # fraction of known pixels hidden from C per crop (0 = the paper)
+    hole_shapes: str = "stamps"  # stamps (the images' own missing regions) | boxes
+    cons_on: str = "hidden"  # hidden (known pixels hidden from C) | known (all known pixels)
+    cons_kind: str = "l1"  # l1 | l2
+    lambda_adv: float = 1.0
+    adv_start: int = 0  # steps of reconstruction warm-up before the adversarial terms
+    lambda_spread: float = 0.0  # local colour spread of hidden pixels against the truth's
     window: int | None = None  # D_w window; None: 64 for H=256, 96 for H=384, else H//4
     min_known: float = 0.95
     crop_width: int = 256  # columns of each training crop (full height)
@@ -142,6 +150,8 @@ class TrainConfig:
     seed: int = 0
     amp: bool = True  # bfloat16 autocast on CUDA; ignored on the CPU
     checkpoint_every: int = 1000
+    keep_every: int = 0  # also keep generator-<step>.pt every so many steps (0: never)
+    time_budget_s: float = 0.0  # stop after this many seconds of training (0: no limit)
     log_every: int = 50
     eval_every: int = 0  # 0: only at the end (when eval images are given)
     eval_windows: int = 16
@@ -158,6 +168,12 @@ class TrainConfig:
             "discriminator": self.discriminator in ("projected", "patch"),
             "gan_loss": self.gan_loss in ("hinge", "nonsat"),
             "holes": 0.0 <= self.holes < 1.0,
+            "hole_shapes": self.hole_shapes in ("stamps", "boxes"),
+            "cons_on": self.cons_on in ("hidden", "known"),
+            "cons_kind": self.cons_kind in ("l1", "l2"),
+            "adv_start": self.adv_start >= 0,
+            "lambda_spread": self.lambda_spread >= 0,
+            "time_budget_s": self.time_budget_s >= 0,
             "batch_size": self.batch_size >= 1,
             "max_steps": self.max_steps >= 0,
             "crop_width": self.crop_width >= 8,
@@ -187,7 +203,24 @@ class TrainConfig:
         return cls(**d)
 
 
+# The CPU-first recipe: reconstruction of hidden known pixels (holes shaped like the images'
+# own missing regions) with the local-spread term, then the paper's adversarial and L_sim
+# terms as a fine-tune from step adv_start. Its ablations are the paper's, on the same recipe.
+CPU_RECIPE = TrainConfig(holes=0.3, cons_on="hidden", cons_kind="l1", lambda_cons=1.0,
+                         lambda_spread=1.0, lambda_adv=0.05, lambda_sim=0.002, adv_start=1500,
+                         crop_width=128, use_reg=False, lr=2e-4, betas=(0.9, 0.999),
+                         augment=("translation",))
+
 METHODS = {
+    # the CPU-first recipe: reconstruction of hidden known pixels (holes shaped like the
+    # images' own missing regions) with the local-spread term, then the paper's adversarial
+    # and L_sim terms as a fine-tune from step adv_start
+    "ours_cpu": CPU_RECIPE,
+    "ours_cpu_no_sim": replace(CPU_RECIPE, use_sim=False),
+    "uair_cpu": replace(CPU_RECIPE, observation="mask"),
+    "ssii_patch_cpu": replace(CPU_RECIPE, use_sim=False, discriminator="patch"),
+    "reconstruction": replace(CPU_RECIPE, lambda_adv=0.0, lambda_spread=0.0, use_sim=False,
+                              adv_start=10**9),
     "ours": TrainConfig(),
     "uair": TrainConfig(observation="mask"),
     "ssii_patch": TrainConfig(observation="patch", use_sim=False, discriminator="patch"),
@@ -296,13 +329,13 @@ class TrainingData:
         return torch.stack(xs), torch.stack(ms).float()
 
     def bank_windows(self, bank: PatchBank, rng: np.random.Generator, n: int, *, rank: int,
-                     world_size: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """``n`` real windows from ``D_w``: x (n, 5, w, w) and mask (n, 1, w, w)."""
+                     world_size: int) -> tuple[torch.Tensor, torch.Tensor, np.ndarray]:
+        """``n`` real windows from ``D_w``: x (n, 5, w, w), mask (n, 1, w, w), top rows (n,)."""
         idx, ys, xs = bank.sample(n, rng, rank=rank, world_size=world_size)
         w = bank.window
         win = [self.x[k][:, y:y + w, x:x + w] for k, y, x in zip(idx, ys, xs, strict=True)]
         msk = [self.mask[k][None, y:y + w, x:x + w] for k, y, x in zip(idx, ys, xs, strict=True)]
-        return torch.stack(win), torch.stack(msk).float()
+        return torch.stack(win), torch.stack(msk).float(), np.asarray(ys)
 
 
 def _unpack_image(item: Any) -> tuple[str | None, Any, Any]:
@@ -333,6 +366,54 @@ def hole_masks(rng: np.random.Generator, n: int, height: int, width: int, fracti
             y, x = int(rng.integers(0, height - bh + 1)), int(rng.integers(0, width - bw + 1))
             holes[i, 0, y:y + bh, x:x + bw] = 1.0
     return torch.from_numpy(holes)
+
+
+def stamp_holes(rng: np.random.Generator, masks: Sequence[torch.Tensor], n: int, width: int,
+                fraction: float) -> torch.Tensor:
+    """Holes shaped like the images' own missing regions.
+
+    Each hole is the missing region of a random ``width``-column crop of one of ``masks``,
+    shifted by a random number of rows and mirrored left-right at random, so the generator
+    learns on the shapes erosion leaves (ragged tops, gaps between stones), not on boxes.
+    Stamps are added until about ``fraction`` of the crop is covered.
+
+    Returns (n, 1, H, width) float, 1 where a pixel is hidden.
+    """
+    height = int(masks[0].shape[0])
+    holes = np.zeros((n, 1, height, width), dtype=bool)
+    usable = [k for k, m in enumerate(masks) if m.shape[1] >= width]
+    for i in range(n):
+        for _ in range(8):  # a stamp that would hide most of the crop is passed over
+            if holes[i].mean() >= fraction:
+                break
+            k = usable[int(rng.integers(len(usable)))]
+            m = masks[k]
+            s = int(rng.integers(0, m.shape[1] - width + 1))
+            missing = ~m[:, s:s + width].numpy()
+            missing = np.roll(missing, int(rng.integers(-height // 2, height // 2 + 1)), axis=0)
+            if rng.random() < 0.5:
+                missing = missing[:, ::-1]
+            union = holes[i, 0] | missing
+            if union.mean() <= max(2 * fraction, 0.1):
+                holes[i, 0] = union
+    return torch.from_numpy(holes.astype(np.float32))
+
+
+def aligned_windows(x: torch.Tensor, rows: Sequence[int], rng: np.random.Generator, w: int
+                    ) -> torch.Tensor:
+    """One ``w x w`` window per sample of x (B, C, H, W), at the given top rows (the rows of
+    the real windows it is judged against, so position cannot tell them apart) and a random
+    column."""
+    width = x.shape[-1]
+    cols = rng.integers(0, width - w + 1, size=x.shape[0])
+    return torch.stack([x[i, :, int(y):int(y) + w, int(c):int(c) + w]
+                        for i, (y, c) in enumerate(zip(rows, cols, strict=True))])
+
+
+def hide_rotation(windows: torch.Tensor) -> torch.Tensor:
+    """The discriminator's view: the rotation channel is the guide, known in real and fake
+    alike, but its turns sit at different rows; zeroed so only content tells them apart."""
+    return torch.cat([windows[:, :ROT], torch.zeros_like(windows[:, ROT:])], dim=1)
 
 
 def random_windows(x: torch.Tensor, rng: np.random.Generator, w: int) -> torch.Tensor:
@@ -474,6 +555,7 @@ def train(config: TrainConfig, images: Iterable[Any], *,
         A generator checkpoint to fine-tune from (ignored when resuming).
     """
     # --- setup ---------------------------------------------------------------------------
+    t_start = time.perf_counter()  # a time budget covers the set-up too
     rank, world, own_group = _init_distributed()
     if config.device:
         device = torch.device(config.device)
@@ -493,7 +575,10 @@ def train(config: TrainConfig, images: Iterable[Any], *,
     if window > height or window > crop_width:
         raise PirqaInputError(f"window {window} does not fit {height}-row crops of "
                               f"{crop_width} columns", source="window")
-    if bank is None:
+    needs_bank = config.lambda_adv > 0 and config.adv_start < config.max_steps
+    if bank is None and not needs_bank:
+        bank = PatchBank(window=window, min_known=config.min_known)  # D never runs: empty
+    elif bank is None:
         bank = PatchBank.build(data.bank_items(), window=window, min_known=config.min_known)
     elif bank.window != window or set(bank.image_ids) - set(data.ids):
         raise PirqaInputError("the patch bank does not index these images with this window",
@@ -564,6 +649,8 @@ def train(config: TrainConfig, images: Iterable[Any], *,
         torch.save(state, buf)
         store.write(LAST, buf.getvalue())
         store.write(GENERATOR, save_generator(generator))
+        if config.keep_every and step % config.keep_every == 0:
+            store.write(f"generator-{step:06d}.pt", save_generator(generator))
 
     # --- loop ----------------------------------------------------------------------------
     result = TrainResult(step=step, resumed_from=resumed_from)
@@ -571,6 +658,8 @@ def train(config: TrainConfig, images: Iterable[Any], *,
     discriminator.train()
     t_last, steps_since = time.perf_counter(), 0
     while step < config.max_steps:
+        if config.time_budget_s and time.perf_counter() - t_start >= config.time_budget_s:
+            break
         rng = step_rng(config.seed, rank, step)
         aug_gen = torch.Generator().manual_seed(int(rng.integers(2 ** 62)))
 
@@ -578,50 +667,71 @@ def train(config: TrainConfig, images: Iterable[Any], *,
             return diff_augment(t, config.augment, generator=aug_gen) if config.augment else t
 
         x, mask = data.crops(rng, config.batch_size, crop_width)  # (B,5,H,cw), (B,1,H,cw)
-        holes = hole_masks(rng, config.batch_size, height, crop_width, config.holes)
+        if config.hole_shapes == "stamps":
+            holes = stamp_holes(rng, data.mask, config.batch_size, crop_width, config.holes)
+        else:
+            holes = hole_masks(rng, config.batch_size, height, crop_width, config.holes)
         x, mask, holes = x.to(device), mask.to(device), holes.to(device)
         mask_in = mask * (1.0 - holes)  # what C is shown
-        if config.observation == "patch":
-            real, real_mask = data.bank_windows(bank, rng, config.batch_size, rank=rank,
-                                                world_size=world)
+        hidden = mask * holes  # known, hidden from C: where its answer can be checked
+        adversarial = step >= config.adv_start and config.lambda_adv > 0
+        real = real_mask = None
+        if adversarial and config.observation == "patch":
+            real, real_mask, rows = data.bank_windows(bank, rng, config.batch_size, rank=rank,
+                                                      world_size=world)
             real, real_mask = real.to(device), real_mask.to(device)
-        else:  # UAIR: real masked crops; the completion is re-masked with another crop's mask
+        elif adversarial:  # UAIR: real masked crops; the completion re-masked with another's
             real, real_mask = data.crops(rng, config.batch_size, crop_width)
             real, real_mask = observe(real.to(device), real_mask.to(device)), real_mask.to(device)
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=use_amp):
             pred = generator.predict(x, mask_in)  # (B, 5, H, cw) raw
             out = composite(pred, x, mask_in)
-            if config.observation == "patch":
-                fake = observe(random_windows(out, rng, window), real_mask)
-            else:
+            fake = None
+            if adversarial and config.observation == "patch":
+                # fake windows at the real windows' rows: position tells D nothing
+                fake = observe(aligned_windows(out, rows, rng, window), real_mask)
+            elif adversarial:
                 fake = observe(out, real_mask[torch.from_numpy(
                     rng.permutation(config.batch_size)).to(device)])
 
             # discriminator step
-            loss_d = d_loss(discriminator(augment(real)).float(),
-                            discriminator(augment(fake.detach())).float(), config.gan_loss)
-        opt_d.zero_grad(set_to_none=True)
-        loss_d.backward()
-        _average_gradients(d_params, world)
-        opt_d.step()
+            if fake is not None:
+                loss_d = d_loss(discriminator(augment(hide_rotation(real))).float(),
+                                discriminator(augment(hide_rotation(fake.detach()))).float(),
+                                config.gan_loss)
+        if fake is not None:
+            opt_d.zero_grad(set_to_none=True)
+            loss_d.backward()
+            _average_gradients(d_params, world)
+            opt_d.step()
+        else:
+            loss_d = torch.zeros(())
 
         # generator step
         for p in d_params:
             p.requires_grad_(False)
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=use_amp):
-            adv = g_adv_loss(discriminator(augment(fake)).float(), config.gan_loss)
-            cons = consistency_loss(pred.float(), x, mask)
-            reg = rotation_regularity_loss(out[:, ROT].float()) if config.use_reg \
-                else out.new_zeros((), dtype=torch.float32)
-            if vgg is not None:
+            zero = out.new_zeros((), dtype=torch.float32)
+            adv = g_adv_loss(discriminator(augment(hide_rotation(fake))).float(),
+                             config.gan_loss) if fake is not None else zero
+            if config.cons_on == "hidden":
+                cons = hidden_consistency_loss(pred[:, :ROT].float(), x[:, :ROT], hidden,
+                                               kind=config.cons_kind)
+            else:
+                cons = consistency_loss(pred.float(), x, mask)
+            spread = spread_loss(pred[:, :3].float(), x[:, :3], hidden) \
+                if config.lambda_spread > 0 else zero
+            reg = rotation_regularity_loss(out[:, ROT].float()) if config.use_reg else zero
+            if vgg is not None and adversarial:
                 wa, wb = adjacent_window_pairs(out, rng, window)
                 feats_a = [f.float() for f in vgg(_vgg_inputs(wa, config.sim_on_depth))]
                 feats_b = [f.float() for f in vgg(_vgg_inputs(wb, config.sim_on_depth))]
                 sim = similarity_loss(feats_a, feats_b)
             else:
-                sim = out.new_zeros((), dtype=torch.float32)
-            loss_g = adv + config.lambda_cons * cons + config.lambda_reg * reg \
-                + config.lambda_sim * sim
+                sim = zero
+            loss_g = config.lambda_adv * adv + config.lambda_cons * cons \
+                + config.lambda_reg * reg + config.lambda_sim * sim \
+                + config.lambda_spread * spread
         opt_g.zero_grad(set_to_none=True)
         loss_g.backward()
         _average_gradients(g_params, world)
@@ -629,12 +739,14 @@ def train(config: TrainConfig, images: Iterable[Any], *,
         for p in d_params:
             p.requires_grad_(True)
         sched_g.step()
-        sched_d.step()
+        if fake is not None:  # D's schedule counts its own steps (from adv_start)
+            sched_d.step()
         step += 1
         steps_since += 1
 
         losses = {"step": step, "loss_d": loss_d.item(), "loss_g": loss_g.item(),
-                  "adv": adv.item(), "cons": cons.item(), "reg": reg.item(), "sim": sim.item()}
+                  "adv": adv.item(), "cons": cons.item(), "reg": reg.item(), "sim": sim.item(),
+                  "spread": spread.item()}
         result.history.append(losses)
         TRAIN_ITERATIONS.inc()
         if step % config.log_every == 0 or step == config.max_steps:
@@ -642,7 +754,7 @@ def train(config: TrainConfig, images: Iterable[Any], *,
             speed = steps_since / max(now - t_last, 1e-9)
             t_last, steps_since = now, 0
             lr_now = sched_g.get_last_lr()[0]
-            for term in ("loss_d", "loss_g", "adv", "cons", "reg", "sim"):
+            for term in ("loss_d", "loss_g", "adv", "cons", "reg", "sim", "spread"):
                 TRAIN_LOSS.labels(term=term).set(losses[term])
             TRAIN_STEP.set(step)
             TRAIN_SPEED.set(speed)
@@ -651,7 +763,8 @@ def train(config: TrainConfig, images: Iterable[Any], *,
                 log({**losses, "lr": lr_now, "it_per_s": speed, "world_size": world})
 
         # --- eval ------------------------------------------------------------------------
-        at_end = step == config.max_steps
+        at_end = step == config.max_steps or bool(
+            config.time_budget_s and time.perf_counter() - t_start >= config.time_budget_s)
         if eval_data and rank == 0 and (at_end or (config.eval_every
                                                     and step % config.eval_every == 0)):
             result.evaluation = evaluate(generator, eval_data, n_windows=config.eval_windows,
@@ -678,71 +791,178 @@ def train(config: TrainConfig, images: Iterable[Any], *,
 
 
 def evaluate(generator: Generator, images: Iterable[Any], *, n_windows: int = 16,
-             window: int | None = None, hole_fraction: float = 0.4, seed: int = 0,
-             tile: int | None = None, context: int | None = None) -> dict[str, float]:
-    """Masked-region error of ``generator`` where the truth is known.
+             window: int | None = None, seed: int = 0, tile: int | None = None,
+             baselines: Sequence[str] = ("telea", "mean")) -> dict[str, float]:
+    """Held-out error of ``generator`` against the classical fills, on the same pixels.
 
-    Windows of ``window`` (default 128, or half the height for small images) with >= 95 %
-    known pixels are taken from the images (:func:`pirqa.patchbank.large_window_bank`,
-    non-overlapping); inside each a random set of boxes covering ``hole_fraction`` of it is
-    hidden; the generator completes a full-height crop around the window (``context``
-    columns either side); the error is measured on the hidden, originally known pixels.
+    ``n_windows`` full-height crops of ``window`` columns (default 128) of the images, with
+    stamp-shaped holes hiding observed pixels (:mod:`pirqa.evaluation.heldout`); the
+    generator and each of ``baselines`` complete the same crops.
 
     Returns
     -------
     dict
-        ``mae_rgb`` (0..1), ``mae_depth`` (metres), ``score`` (``mae_rgb`` plus the depth error
-        in units of each image's depth spread: lower is better, what promotion compares),
-        the same three for the mean-fill baseline (``baseline_*``), and ``n_windows``.
+        ``score`` (colour error + depth error in units of each crop's depth spread: lower is
+        better), ``mae_rgb`` (0..1), ``mae_depth`` (metres), ``depth_near``, ``depth_far``,
+        ``color_bias`` (/255), ``spread_ratio``, ``ssim``; the same with the prefix of each
+        baseline (``telea_score`` ...; the mean fill is ``baseline_*``); ``vs_telea`` (mean
+        paired score difference) with ``vs_telea_lo`` / ``vs_telea_hi`` (bootstrap 95 %);
+        and ``n_windows``.
     """
+    from pirqa.evaluation.heldout import classical_methods, make_cases, model_method, score_methods
+
+    was_training = generator.training
     items = [_unpack_image(i) for i in images]
-    items = [(i if i is not None else f"eval{k}", *check_channels_mask(c, m))
-             for k, (i, c, m) in enumerate(items)]
+    items = [(i if i is not None else f"eval{k}", c, m) for k, (i, c, m) in enumerate(items)]
     if not items:
         raise PirqaInputError("no evaluation images", source="eval_images")
-    height = items[0][2].shape[0]
-    window = window or min(128, height // 2)
-    context = window if context is None else context
-    bank = large_window_bank([(i, c, m) for i, c, m in items], window=window,
-                             stride=max(window // 16, 1))
-    rng = np.random.default_rng([seed, 7])
-    if len(bank) == 0:
-        raise PirqaInputError(f"no {window}x{window} window with 95% known pixels in the "
-                              "evaluation images", source="eval_images")
-    idx, ys, xs = bank.sample_non_overlapping(n_windows, rng)
-    was_training = generator.training
-    rows: list[tuple[float, float, float, float, float]] = []
-    for k, y, x in zip(idx, ys, xs, strict=True):
-        _, channels, mask = items[int(k)]
-        lo, hi = max(int(x) - context, 0), min(int(x) + window + context, mask.shape[1])
-        ch, m = channels[:, :, lo:hi], mask[:, lo:hi].copy()
-        holes = hole_masks(rng, 1, window, window, hole_fraction)[0, 0].numpy() > 0
-        hidden = np.zeros_like(m)
-        hidden[y:y + window, x - lo:x - lo + window] = holes & m[y:y + window,
-                                                                 x - lo:x - lo + window]
-        if not hidden.any():
-            continue
-        shown = m & ~hidden
-        out = inpaint(generator, ch, shown, tile=tile)
-        truth = ch[:, hidden]
-        spread = max(float(np.std(ch[DEPTH][shown])), 1e-3)
-        mean_fill = np.array([ch[c][shown].mean() for c in range(4)])[:, None]
-        mae_rgb = float(np.abs(out[:3, hidden] - truth[:3]).mean())
-        mae_depth = float(np.abs(out[DEPTH, hidden] - truth[DEPTH]).mean())
-        base_rgb = float(np.abs(mean_fill[:3] - truth[:3]).mean())
-        base_depth = float(np.abs(mean_fill[3] - truth[DEPTH]).mean())
-        rows.append((mae_rgb, mae_depth, base_rgb, base_depth, spread))
+    cases = make_cases(items, n=n_windows, width=window or 128, seed=seed)
+    methods = {"model": model_method(generator, tile=tile), **classical_methods(baselines)}
+    scores = score_methods(cases, methods)
     generator.train(was_training)
-    if not rows:
-        raise PirqaInputError("no evaluation window had a pixel to hide", source="eval_images")
-    a = np.array(rows)
-    return {
-        "mae_rgb": float(a[:, 0].mean()), "mae_depth": float(a[:, 1].mean()),
-        "score": float((a[:, 0] + a[:, 1] / a[:, 4]).mean()),
-        "baseline_mae_rgb": float(a[:, 2].mean()), "baseline_mae_depth": float(a[:, 3].mean()),
-        "baseline_score": float((a[:, 2] + a[:, 3] / a[:, 4]).mean()),
-        "n_windows": float(len(rows)),
-    }
+    names = {"rgb_mae": "mae_rgb", "depth_mae": "mae_depth"}
+    out: dict[str, float] = {"n_windows": float(len(cases))}
+    for method in scores.methods:
+        prefix = "" if method == "model" else ("baseline_" if method == "mean"
+                                               else f"{method}_")
+        for metric, value in scores.summary()[method].items():
+            if metric != "n_cases":
+                out[prefix + names.get(metric, metric)] = value
+    if "telea" in scores.methods:
+        diff = scores.paired("model", "telea", "score", seed=seed)
+        out.update(vs_telea=diff["mean"], vs_telea_lo=diff["lo"], vs_telea_hi=diff["hi"])
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Site adaptation: the paper's self-supervision, on the structure being completed
+# ---------------------------------------------------------------------------------------------
+
+ADAPT_BLOCK = 128  # columns per block; every HELD_OUT_EVERY-th block is held out for scoring
+HELD_OUT_EVERY = 4
+MIN_TRAIN_S = 5.0
+
+
+@dataclass
+class AdaptResult:
+    """What :func:`adapt` did: the generator to inpaint with and the evidence for it."""
+
+    generator: Generator
+    adopted: bool
+    steps: int
+    seconds: float
+    score_before: float | None
+    score_after: float | None
+    reason: str = ""
+    n_windows: int = 0
+
+    def to_dict(self) -> dict[str, Any]:
+        gain = (self.score_before - self.score_after
+                if self.score_before is not None and self.score_after is not None else None)
+        return {"adopted": self.adopted, "steps": self.steps, "seconds": round(self.seconds, 2),
+                "score_before": self.score_before, "score_after": self.score_after,
+                "gain": gain, "n_windows": self.n_windows, "reason": self.reason}
+
+
+def _named_config(generator: Generator) -> str:
+    for name, cfg in GENERATOR_CONFIGS.items():
+        if cfg == generator.config:
+            return name
+    raise PirqaInputError(f"adaptation needs a named generator config (one of "
+                          f"{sorted(GENERATOR_CONFIGS)}), got {generator.config}",
+                          source="model")
+
+
+def adapt(generator: Generator, image: Any, *, budget_s: float,
+          progress: Callable[[float], None] | None = None, seed: int = 0,
+          config: TrainConfig | None = None) -> AdaptResult:
+    """Fine-tune ``generator`` on one structure's own observed pixels within ``budget_s``.
+
+    The image's columns are cut into blocks of ``ADAPT_BLOCK``; every ``HELD_OUT_EVERY``-th
+    block is held out (never trained on) and scored with stamp-shaped holes before and after
+    (:func:`evaluate`'s ``score``: lower is better); the rest is the training data (the
+    reconstruction recipe: hidden known pixels, stamp holes, the local-spread term). The
+    fine-tuned generator is adopted only if it scores better on the held-out blocks.
+    The budget covers the scoring as well as the training.
+
+    Parameters
+    ----------
+    generator : the starting model (not modified).
+    image : McopImage-like (``channels``, ``mask``) or ``(channels, mask)``.
+    budget_s : seconds for everything; 0 disables.
+    progress : called with the fraction of the budget used.
+
+    Returns
+    -------
+    AdaptResult
+    """
+    from pirqa.evaluation.heldout import make_cases, model_method, score_methods
+
+    t0 = time.perf_counter()
+    if budget_s < 0:
+        raise PirqaInputError(f"the adaptation budget must be >= 0 minutes, got {budget_s}",
+                              source="adapt_minutes")
+
+    def skipped(reason: str, before: float | None = None, n: int = 0) -> AdaptResult:
+        return AdaptResult(generator, False, 0, time.perf_counter() - t0, before, None,
+                           reason, n)
+
+    if budget_s == 0:
+        return skipped("disabled")
+    _, channels, mask = _unpack_image(image)
+    channels, mask = check_channels_mask(channels, mask)
+    width = mask.shape[1]
+    n_blocks = width // ADAPT_BLOCK
+    held = [b for b in range(n_blocks) if b % HELD_OUT_EVERY == 1]
+    if n_blocks < 3 or not held:
+        return skipped(f"too narrow to hold out columns: {width} columns "
+                       f"(needs {3 * ADAPT_BLOCK})")
+    held_items = [(f"held{b}", channels[:, :, b * ADAPT_BLOCK:(b + 1) * ADAPT_BLOCK],
+                   mask[:, b * ADAPT_BLOCK:(b + 1) * ADAPT_BLOCK]) for b in held]
+    segments, lo = [], 0
+    for b in [*held, None]:
+        hi = width if b is None else b * ADAPT_BLOCK
+        if hi - lo >= ADAPT_BLOCK:
+            segments.append((f"cols{lo}", channels[:, :, lo:hi], mask[:, lo:hi]))
+        lo = hi + ADAPT_BLOCK if b is not None else hi
+    try:
+        cases = make_cases(held_items, n=8, width=ADAPT_BLOCK, seed=seed, min_known=0.08)
+    except PirqaInputError:
+        return skipped("no held-out column block has enough observed pixels to score")
+
+    def score(g: Generator) -> float:
+        return float(score_methods(cases, {"m": model_method(g)}).mean("m", "score"))
+
+    t_score = time.perf_counter()
+    before = score(generator)
+    t_score = time.perf_counter() - t_score
+    # the scoring after training costs what the first did; a step may finish past the limit
+    remaining = budget_s - (time.perf_counter() - t0) - 1.3 * t_score - 2.0
+    if remaining < MIN_TRAIN_S:
+        return skipped(f"budget too small: scoring alone takes {t_score:.0f} s", before,
+                       len(cases))
+    base = config or replace(CPU_RECIPE, lambda_adv=0.0, use_sim=False, batch_size=2,
+                             lr=1e-4, max_steps=10**9, checkpoint_every=10**9, log_every=5,
+                             seed=seed)
+    cfg = replace(base, generator=_named_config(generator), time_budget_s=remaining,
+                  crop_width=min(base.crop_width, min(s[2].shape[1] for s in segments)))
+    t_train = time.perf_counter()
+
+    def log(record: dict[str, Any]) -> None:
+        if progress is not None:
+            progress(min((time.perf_counter() - t0) / budget_s, 1.0))
+
+    result = train(cfg, segments, log=log, init_from=save_generator(generator))
+    tuned = result.generator.eval()
+    after = score(tuned)
+    seconds = time.perf_counter() - t0
+    log_.info("adaptation: %d steps in %.0f s of training, held-out score %.4f -> %.4f",
+              result.step, time.perf_counter() - t_train, before, after)
+    adopted = after < before
+    return AdaptResult(tuned if adopted else generator, adopted, result.step, seconds, before,
+                       after, "better on the held-out columns" if adopted
+                       else "not better on the held-out columns: kept the starting model",
+                       len(cases))
 
 
 def read_checkpoint(data: bytes) -> dict[str, Any]:
@@ -753,5 +973,6 @@ def read_checkpoint(data: bytes) -> dict[str, Any]:
     return ckpt
 
 
-__all__ = ["METHODS", "CheckpointIO", "DirectoryCheckpoints", "TrainConfig", "TrainResult",
-           "TrainingData", "evaluate", "hole_masks", "read_checkpoint", "train"]
+__all__ = ["CPU_RECIPE", "METHODS", "AdaptResult", "CheckpointIO", "DirectoryCheckpoints",
+           "TrainConfig", "TrainResult", "TrainingData", "adapt", "evaluate", "hole_masks",
+           "read_checkpoint", "stamp_holes", "train"]

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import asdict
+
 import numpy as np
 import pytest
 import torch
@@ -22,16 +24,21 @@ from pirqa.model import (
     _blend_weights,
     _efficientnet_lite0_state,
     _vgg_normalised_state,
+    classical_fill,
     count_parameters,
     denormalise_channels,
     inpaint,
     load_generator,
     normalise_channels,
     save_generator,
+    smooth_fill,
     tile_spans,
 )
 
-LOCAL = GeneratorConfig(ngf=8, n_downsampling=3, n_blocks=1, ratio_global=0.0)
+# no global branch, no classical fill and BatchNorm in eval (the FFC's spectral branch, the
+# fill and GroupNorm's statistics all see the whole tile): a purely local network
+LOCAL = GeneratorConfig(ngf=8, n_downsampling=3, n_blocks=1, ratio_global=0.0, fill="none",
+                        norm="batch")
 
 
 @pytest.fixture(autouse=True)
@@ -140,7 +147,7 @@ def slow_fourier_unit(x: np.ndarray, weight: np.ndarray, bn: torch.nn.BatchNorm2
 @pytest.mark.parametrize("shape", [(6, 8), (5, 7), (4, 10)])
 def test_fourier_unit_matches_slow_reference(shape):
     h, w = shape
-    fu = FourierUnit(3, 2)
+    fu = FourierUnit(3, 2, norm="batch")  # the first architecture's BN, whose eval is explicit
     with torch.no_grad():  # non-trivial BN statistics and affine parameters
         fu.bn.running_mean.uniform_(-0.3, 0.3)
         fu.bn.running_var.uniform_(0.5, 2.0)
@@ -173,6 +180,8 @@ def test_ffc_res_block_keeps_branch_shapes(ratio):
 
 def _corner_effect(config: GeneratorConfig, h: int, w: int) -> float:
     g = warm_batchnorm(Generator(config), h, w)
+    with torch.no_grad():  # a residual head that is not zero: the network's own reach
+        g.head.weight.normal_(0, 0.1)
     x = torch.rand(1, 5, h, w)
     mask = torch.ones(1, 1, h, w)
     x2 = x.clone()
@@ -204,12 +213,13 @@ def test_generator_any_width_keeps_known_pixels(width):
 def test_parameter_counts():
     base = count_parameters(Generator(GeneratorConfig.named("base")))
     tiny = count_parameters(Generator(GeneratorConfig.named("tiny")))
-    assert 26_500_000 < base < 27_500_000  # LaMa-fourier: ~27 M
+    # LaMa-fourier (~27 M) plus the U-Net skip fusions (~1.5 M) and the fill's 4 input channels
+    assert 28_000_000 < base < 29_000_000
     assert tiny < 1_000_000  # a few MB on disk
 
 
 def test_untrained_generator_returns_the_guide_rotation():
-    g = Generator(GeneratorConfig.named("tiny")).eval()
+    g = Generator(GeneratorConfig(ngf=8, n_blocks=1, predict_rotation=True)).eval()
     x = torch.randn(1, 5, 16, 24)
     with torch.no_grad():
         assert torch.equal(g.predict(x, torch.zeros(1, 1, 16, 24))[:, 4], x[:, 4])
@@ -218,6 +228,67 @@ def test_untrained_generator_returns_the_guide_rotation():
         frozen.head.weight.normal_()
         frozen.head.bias.normal_()
         assert torch.equal(frozen.predict(x, torch.zeros(1, 1, 16, 24))[:, 4], x[:, 4])
+
+
+def test_untrained_generator_returns_the_classical_fill():
+    # the residual head starts at zero: before any training the generator is Telea on depth
+    # and the smooth fill on colour, so training starts from a classical fill, not from noise
+    g = Generator(GeneratorConfig.named("tiny")).eval()
+    ch, mask = synthetic_image(32, 64)
+    x, _ = normalise_channels(ch, mask)
+    xt, mt = torch.from_numpy(x)[None], torch.from_numpy(mask)[None, None].float()
+    with torch.no_grad():
+        pred = g.predict(xt, mt)
+    fill = classical_fill(xt, mt, "telea_depth")
+    torch.testing.assert_close(pred[:, 3], fill[:, 3])
+    torch.testing.assert_close(pred[:, :3], fill[:, :3].clamp(0, 1))
+    assert float(fill[0, 3][~torch.from_numpy(mask)].std()) > 0  # not a constant fill
+
+
+def test_smooth_fill_is_harmonic_and_keeps_known_pixels():
+    # a linear ramp is harmonic: filling a hole in it must give the ramp back (nearly), and
+    # known pixels are returned exactly
+    h, w = 32, 48
+    ramp = torch.linspace(0, 1, w).expand(h, w)[None, None].clone()
+    known = torch.ones(1, 1, h, w)
+    known[..., 8:24, 10:30] = 0
+    filled = smooth_fill(ramp * known, known, iterations=200)
+    assert torch.equal(filled[known > 0], ramp[known > 0])
+    assert float((filled - ramp).abs().max()) < 0.02
+
+
+def test_group_norm_generator_is_the_same_in_train_and_eval():
+    # the first models' BatchNorm with batch 4 behaved very differently in eval mode; with
+    # GroupNorm a sample's output does not depend on the mode or on the rest of its batch
+    g = Generator(GeneratorConfig(ngf=8, n_blocks=1))
+    with torch.no_grad():
+        g.head.weight.normal_(0, 0.1)  # a non-trivial residual
+    x, mask = torch.randn(3, 5, 32, 64), (torch.rand(3, 1, 32, 64) > 0.4).float()
+    with torch.no_grad():
+        train_out = g.train().predict(x, mask)
+        eval_out = g.eval().predict(x, mask)
+        alone = g.predict(x[:1], mask[:1])
+    torch.testing.assert_close(train_out, eval_out)
+    torch.testing.assert_close(alone, eval_out[:1], atol=1e-5, rtol=1e-5)
+
+
+def test_first_architecture_checkpoints_still_load(tmp_path):
+    legacy = GeneratorConfig(ngf=8, n_blocks=1, predict_rotation=True, norm="batch",
+                             skips=False, fill="none")
+    g = Generator(legacy)
+    flat = {}  # the first architecture stored its upsampling as one flat Sequential: up.0..8
+    for k, v in g.state_dict().items():
+        if k.startswith("up."):
+            _, blk, j, rest = k.split(".", 3)
+            k = f"up.{3 * int(blk) + int(j)}.{rest}"
+        flat[k] = v
+    cfg = {k: v for k, v in asdict(legacy).items() if k not in ("norm", "skips", "fill")}
+    path = tmp_path / "old.pt"
+    torch.save({"kind": "pirqa-generator", "config": cfg, "state_dict": flat}, path)
+    loaded = load_generator(path)
+    assert loaded.config == legacy
+    for k, v in g.state_dict().items():
+        assert torch.equal(loaded.state_dict()[k], v)
 
 
 # --- inference ----------------------------------------------------------------------------

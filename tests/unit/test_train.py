@@ -14,6 +14,7 @@ from prometheus_client import REGISTRY
 from wall_arrays import wall_image
 
 from pirqa.errors import PirqaInputError
+from pirqa.evaluation.heldout import classical_methods, make_cases, model_method, score_methods
 from pirqa.model import Generator, GeneratorConfig, inpaint, load_generator
 from pirqa.train import (
     GENERATOR,
@@ -79,23 +80,36 @@ def test_checkpoints_carry_config_and_manifest(walls, tmp_path):
     assert (tmp_path / GENERATOR).stat().st_size < 4_000_000
 
 
-def test_consistency_loss_decreases_in_a_short_run(walls):
-    result = train(replace(FAST, max_steps=16, lr=1e-3, checkpoint_every=100), walls)
-    cons = [r["cons"] for r in result.history]
-    assert np.mean(cons[-4:]) < 0.6 * np.mean(cons[:4])
-    assert all(np.isfinite(r["loss_d"]) and np.isfinite(r["loss_g"]) for r in result.history)
+def test_a_short_run_lowers_the_held_out_error(walls):
+    # 40 steps of the reconstruction recipe on three walls; scored on two walls it never saw,
+    # on the same stamp-shaped hidden pixels, against its own untrained start (which is
+    # Telea on depth) and OpenCV Telea: the trained generator must be better than both, with
+    # the bootstrap interval of the paired difference below zero
+    config = replace(FAST, max_steps=40, lr=1e-3, adv_start=10**9, holes=0.3,
+                     betas=(0.9, 0.999))
+    result = train(config, walls)
+    held = [(f"held{i}", *wall_image(32, 160, seed=50 + i)) for i in range(2)]
+    cases = make_cases(held, n=12, width=64, seed=0)
+    scores = score_methods(cases, {
+        "trained": model_method(result.generator),
+        "untrained": model_method(Generator(GeneratorConfig.named("tiny"))),
+        **classical_methods(("telea", "mean"))})
+    for other in ("untrained", "telea", "mean"):
+        diff = scores.paired("trained", other, "score")
+        assert diff["hi"] < 0, (other, diff)
+    assert scores.mean("trained", "depth_mae") < scores.mean("telea", "depth_mae")
 
 
-@pytest.mark.parametrize("method", ["uair", "ssii_patch"])
+@pytest.mark.parametrize("method", ["uair", "ssii_patch", "uair_cpu", "ssii_patch_cpu"])
 def test_baselines_are_configurations_of_the_same_trainer(walls, method):
     config = TrainConfig.for_method(method, **{k: getattr(FAST, k) for k in (
         "window", "crop_width", "batch_size", "log_every", "sim_layers", "disc_ndf")},
-        max_steps=1)
+        max_steps=1, adv_start=0)
     assert config.observation == METHODS[method].observation
     result = train(config, walls)
     (record,) = result.history
     assert all(np.isfinite(v) for v in record.values())
-    if method == "ssii_patch":
+    if method.startswith("ssii_patch"):
         assert config.discriminator == "patch" and not config.use_sim
         assert record["sim"] == 0.0
     else:

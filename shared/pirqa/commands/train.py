@@ -19,8 +19,10 @@ def register(sub) -> None:
     p.add_argument("--out", required=True, help="checkpoint folder (last.pt, generator.pt)")
     p.add_argument("--config", default="tiny", choices=["tiny", "base"],
                    help="generator size (default: tiny)")
-    p.add_argument("--method", default="ours",
-                   help="ours (= patch), uair (= mask), ssii_patch, ours_no_sim, ours_no_reg")
+    p.add_argument("--method", default="ours_cpu",
+                   help="ours_cpu (default: the CPU-first recipe), ours_cpu_no_sim, uair_cpu, "
+                        "ssii_patch_cpu, reconstruction; the paper's schedule: ours (= patch), "
+                        "uair (= mask), ssii_patch, ours_no_sim, ours_no_reg")
     p.add_argument("--steps", "--iterations", dest="steps", type=int, default=10_000,
                    help="train up to this iteration (default: 10000)")
     p.add_argument("--resume", nargs="?", const="", default=None, metavar="CKPT",
@@ -29,10 +31,16 @@ def register(sub) -> None:
     p.add_argument("--eval-data", action="append",
                    help="held-out MCOP files (folder or glob) scored at the end")
     p.add_argument("--batch-size", type=int, default=4)
-    p.add_argument("--crop-width", type=int, default=256)
+    p.add_argument("--crop-width", type=int, default=None,
+                   help="columns per training crop (default: the method's)")
+    p.add_argument("--adv-start", type=int, default=None,
+                   help="reconstruction warm-up steps before the adversarial terms "
+                        "(default: the method's)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--checkpoint-every", type=int, default=1000)
     p.add_argument("--log-every", type=int, default=50)
+    p.add_argument("--keep-every", type=int, default=0,
+                   help="also keep generator-<step>.pt every so many steps (quality curves)")
     p.add_argument("--device", help="cpu, cuda, cuda:1 ... (default: cuda if available)")
     p.set_defaults(func=run)
 
@@ -82,10 +90,13 @@ def run(args) -> int:
     from pirqa.train import LAST, DirectoryCheckpoints, TrainConfig, train
 
     method = METHOD_ALIASES.get(args.method, args.method)
+    optional = {k: v for k, v in (("crop_width", args.crop_width),
+                                  ("adv_start", args.adv_start)) if v is not None}
     config = TrainConfig.for_method(
         method, generator=args.config, max_steps=args.steps, batch_size=args.batch_size,
-        crop_width=args.crop_width, seed=args.seed, checkpoint_every=args.checkpoint_every,
-        log_every=args.log_every, device=args.device)
+        seed=args.seed, checkpoint_every=args.checkpoint_every, log_every=args.log_every,
+        keep_every=args.keep_every,
+        device=args.device, **optional)
     out = DirectoryCheckpoints(args.out)
     store = out
     if args.resume is None and (Path(args.out) / LAST).exists():
