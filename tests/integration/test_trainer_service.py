@@ -293,3 +293,40 @@ def test_shared_model_plan_takes_the_opted_in_teams_images(stack: Stack, engine,
     assert [i.id for i in plan.images] == newest and len(newest) == 2
     assert plan.idempotency_key == idempotency_key("shared", plan.images)
     assert plan.idempotency_key != idempotency_key("team", plan.images)
+
+
+def test_over_http_a_from_scratch_candidate_is_rejected_and_cannot_be_promoted(
+        stack: Stack, engine, team: dict, live_api: str) -> None:
+    """Over the API: a member's 2-step ``init_from: none`` training is judged by the gate,
+    rejected, and an operator cannot promote it either; the completion model stays put."""
+    import httpx
+
+    from pirqa.commands.admin import create_key
+    from pirqa.db import Team
+
+    with Session(engine) as session:
+        name = session.get(Team, team["id"]).name
+    keys = {role: create_key(stack.database_url, team=name, role=role)[1]
+            for role in ("member", "operator")}
+    before = _choose(team["id"]).key
+    with httpx.Client(base_url=live_api, timeout=30) as http:
+        def auth(role: str) -> dict:
+            return {"Authorization": f"Bearer {keys[role]}"}
+
+        r = http.post("/v1/jobs", headers=auth("member"), json={
+            "kind": "train", "params": {**FAST, "steps": 2, "init_from": "none", "seed": 5}})
+        assert r.status_code == 202, r.text
+        job_id = r.json()["id"]
+        job = wait_for(lambda: (j := http.get(f"/v1/jobs/{job_id}", headers=auth("member"))
+                                .json())["state"] in ("succeeded", "failed") and j,
+                       timeout=300, interval=0.5, what="the training over HTTP")
+        assert job["state"] == "succeeded", job["error"]
+        models = http.get("/v1/models", headers=auth("member")).json()
+        mine = [m for m in models if m["job_id"] == job_id]
+        assert len(mine) == 1 and mine[0]["state"] == "rejected"
+        gate = mine[0]["metrics"]["gate"]
+        assert gate["promote"] is False and gate["n_windows"] >= 16
+        assert {c["reference"] for c in gate["comparisons"]} >= {"shipped", "telea"}
+        r = http.post(f"/v1/models/{mine[0]['id']}/promote", headers=auth("operator"))
+        assert r.status_code == 409 and "gate rejected" in r.json()["error"]["message"]
+    assert _choose(team["id"]).key == before
