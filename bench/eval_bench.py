@@ -31,7 +31,7 @@ N_POINTS = 120_000
 TRAIN = {"generator": "tiny", "batch_size": 2, "crop_width": 128}
 
 
-def structures(seeds=SEEDS, *, n_points: int = N_POINTS, pixel_size: float = 0.02,
+def structures(seeds=SEEDS, *, n_points: int = N_POINTS, pixel_size: float | None = None,
                height_px: int = 256) -> list[tuple[str, object]]:
     """(id, McopImage) of the eroded inputs of synthetic structures of every kind."""
     from pirqa.mcop import parse_footprint, project_cloud

@@ -3,16 +3,24 @@
 :func:`complete_structure` is the library call the ``complete`` job and ``pirqa complete``
 share; :func:`write_artifacts` writes the files both deliver. Provenance is kept throughout:
 every output point and mesh vertex says whether it was observed or synthesised.
+
+The stages (DESIGN.md §4): crop, project (the image sized to hold the guide), the evidence
+gate (:func:`observed_share` of the faces; refused below ``min_observed``), site adaptation
+of the model (``pirqa.train.adapt`` within a time budget), inpainting by the chosen
+``method`` (:data:`METHODS`: the model, or a classical fill), reprojection with the guide's
+rotation, merge, mesh.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -29,8 +37,12 @@ from pirqa.mesh import Mesh, estimate_normals, poisson_mesh, write_glb, write_me
 
 Progress = Callable[[str, float], None]
 
-# where each stage ends, as a share of the whole job
-STAGES = {"crop": 0.05, "project": 0.20, "inpaint": 0.60, "reproject": 0.70, "mesh": 0.95}
+# where each stage ends, as a share of the whole job ("adapt" only runs for the model)
+STAGES = {"crop": 0.05, "project": 0.10, "adapt": 0.45, "inpaint": 0.60, "reproject": 0.70,
+          "mesh": 0.95}
+METHODS = ("model", "telea", "ns", "patchmatch")  # what ``method`` may name
+DEFAULT_MIN_OBSERVED = 0.10  # share of the faces below the guide that must have been observed
+DEFAULT_ADAPT_MINUTES = 3.0  # the CLI's and the job's site-adaptation budget
 
 
 @dataclass
@@ -43,14 +55,43 @@ class Completion:
     cloud: PointCloud  # observed points unchanged + synthesised ones, extra["synthesised"]
     mesh: Mesh | None
     stats: dict = field(default_factory=dict)
+    adapted: Any = None  # the site-adapted generator, when adaptation adopted new weights
 
 
 def _no_progress(stage: str, fraction: float) -> None:
     pass
 
 
-def complete_structure(cloud: PointCloud, footprint: Footprint, generator, *,
-                       guide=None, pixel_size: float = 0.02, height_px: int | None = None,
+def check_method(method: str) -> str:
+    """``method`` if it is one of :data:`METHODS`, else a PirqaInputError naming them."""
+    if method not in METHODS:
+        raise PirqaInputError(f"unknown method {method!r}; use one of {', '.join(METHODS)}",
+                              source="method")
+    return method
+
+
+def check_adapt_minutes(minutes: float) -> float:
+    """A site-adaptation budget in minutes: finite and not negative (0 disables it)."""
+    if isinstance(minutes, bool) or not isinstance(minutes, int | float) \
+            or not math.isfinite(minutes) or minutes < 0:
+        raise PirqaInputError(f"the adaptation budget must be 0 or more minutes (0: no "
+                              f"adaptation), got {minutes!r}", source="adapt_minutes")
+    return float(minutes)
+
+
+def check_min_observed(share: float) -> float:
+    """An evidence threshold: a share of the faces between 0 and 1."""
+    if isinstance(share, bool) or not isinstance(share, int | float) \
+            or not math.isfinite(share) or not 0 <= share <= 1:
+        raise PirqaInputError(f"the minimum observed share must be between 0 and 1 (e.g. "
+                              f"{DEFAULT_MIN_OBSERVED}), got {share!r}", source="min_observed")
+    return float(share)
+
+
+def complete_structure(cloud: PointCloud, footprint: Footprint, generator=None, *,
+                       method: str = "model", guide=None, pixel_size: float | None = None,
+                       height_px: int | None = None, min_observed: float = DEFAULT_MIN_OBSERVED,
+                       adapt_minutes: float = 0.0, adapt: Callable | None = None,
                        crop_buffer: float = 1.5, tile: int | None = 1024,
                        device: str | None = None, mesh: bool = True, mesh_depth: int = 9,
                        progress: Progress = _no_progress) -> Completion:
@@ -61,17 +102,38 @@ def complete_structure(cloud: PointCloud, footprint: Footprint, generator, *,
     cloud : PointCloud
         The site or structure cloud (it is cropped by the footprint).
     footprint : Footprint
-    generator : pirqa.model.Generator
+    generator : pirqa.model.Generator, optional
+        The completion model; needed for ``method="model"`` only.
+    method : str
+        ``"model"`` (the generator), or a classical fill: ``"telea"``, ``"ns"`` (OpenCV) or
+        ``"patchmatch"`` (see :mod:`pirqa.evaluation.baselines`). Same artifacts either way.
     guide : optional
         A target height: one number, heights along the footprint, or an outline
         (see :func:`pirqa.mcop.project.parse_guide`). It places the rotation channel's
         turns before inpainting, so the restoration reaches that height.
+    pixel_size, height_px : optional
+        The image's pixel size (metres) and rows; what is left out is chosen so that the
+        whole guided height fits (:func:`pirqa.mcop.project.size_image`). Both given and
+        too small for the guide: PirqaInputError naming the limit.
+    min_observed : float
+        The evidence gate: refuse (PirqaInputError) when less than this share of the
+        structure's faces below the guide was observed (:func:`observed_share`).
+    adapt_minutes : float
+        Site adaptation budget for ``method="model"``: fine-tune the generator on this
+        structure's own observed windows first (``pirqa.train.adapt``); 0 disables it (the
+        library default; the CLI and the job use :data:`DEFAULT_ADAPT_MINUTES`).
+    adapt : callable, optional
+        ``adapt(generator, image, *, budget_s, progress)``; default ``pirqa.train.adapt``.
     tile : int or None
         Columns per inference tile (bounded memory); None for whole-image inference.
     progress : callable(stage, fraction)
         Called as each stage ends, with the share of the job done.
     """
-    from pirqa.model import inpaint
+    check_method(method)
+    adapt_minutes = check_adapt_minutes(adapt_minutes)
+    min_observed = check_min_observed(min_observed)
+    if method == "model" and generator is None:
+        raise PirqaInputError("the model method needs a generator", source="generator")
 
     t0 = time.perf_counter()
     timings: dict[str, float] = {}
@@ -86,8 +148,21 @@ def complete_structure(cloud: PointCloud, footprint: Footprint, generator, *,
     t = done("crop", t)
     image_in = project_cloud(observed, footprint, pixel_size=pixel_size, height_px=height_px,
                              guide=parse_guide(guide))
+    share = observed_share(image_in)
+    if share < min_observed:
+        raise PirqaInputError(evidence_message(share, min_observed), source="min_observed")
     t = done("project", t)
-    channels = inpaint(generator, image_in.channels, image_in.mask, tile=tile, device=device)
+    adaptation, adapted = None, None
+    if method == "model" and adapt_minutes > 0:
+        adaptation, adapted = adapt_generator(
+            generator, image_in, budget_s=60.0 * adapt_minutes, adapt=adapt,
+            progress=lambda f: progress("adapt", STAGES["project"] + min(max(f, 0.0), 1.0)
+                                        * (STAGES["adapt"] - STAGES["project"])))
+        if adapted is not None:
+            generator = adapted
+        t = done("adapt", t)
+    channels = inpaint_channels(image_in, method=method, generator=generator, tile=tile,
+                                device=device)
     image_out = completed_image(image_in, channels)
     t = done("inpaint", t)
     synth_xyz, synth_rgb, synth_cam, stats = synthesised_points(image_in, image_out, observed)
@@ -98,17 +173,100 @@ def complete_structure(cloud: PointCloud, footprint: Footprint, generator, *,
         result_mesh = mesh_completion(image_in, image_out, observed, synth_xyz, synth_cam,
                                       synth_rgb, depth=mesh_depth)
         done("mesh", t)
-    stats.update(points_observed=int(len(observed)), points_out=int(len(merged)),
+    stats.update(method=method, observed_share=round(share, 4), min_observed=min_observed,
+                 image_size=image_in.meta.get("image_size"),
+                 points_observed=int(len(observed)), points_out=int(len(merged)),
                  pixels=int(image_in.mask.size), pixels_observed=int(image_in.mask.sum()),
                  timings_s=timings, seconds=round(time.perf_counter() - t0, 3),
                  guide_max_m=float(image_in.guide.max()), guide_min_m=float(image_in.guide.min()))
+    if adaptation is not None:
+        stats["adaptation"] = adaptation
     if result_mesh is not None:
         stats.update(mesh_vertices=int(len(result_mesh.vertices)),
                      mesh_faces=int(len(result_mesh.faces)),
                      mesh_synthesised_vertices=int(result_mesh.synthesised.sum()),
                      mesh_watertight=result_mesh.watertight_edges)
     return Completion(observed=observed, image_in=image_in, image_out=image_out, cloud=merged,
-                      mesh=result_mesh, stats=stats)
+                      mesh=result_mesh, stats=stats, adapted=adapted)
+
+
+def inpaint_channels(image: McopImage, *, method: str, generator=None, tile: int | None = 1024,
+                     device: str | None = None) -> np.ndarray:
+    """(5, H, W) float32 channels of ``image`` with every pixel filled by ``method``."""
+    if check_method(method) == "model":
+        from pirqa.model import inpaint
+
+        return inpaint(generator, image.channels, image.mask, tile=tile, device=device)
+    from pirqa.evaluation.baselines import classical_inpaint
+
+    return classical_inpaint(image.channels, image.mask, method)
+
+
+def adapt_generator(generator, image: McopImage, *, budget_s: float, adapt: Callable | None,
+                    progress: Callable[[float], None]) -> tuple[dict, Any]:
+    """Fine-tune ``generator`` on ``image``'s own observed windows within ``budget_s``.
+
+    Returns the report (budget, steps, seconds, scores before and after, adopted) and the
+    adapted generator, or None when the adaptation did not improve on the model.
+    """
+    if adapt is None:
+        from pirqa import train
+
+        adapt = getattr(train, "adapt", None)
+        if adapt is None:  # until the site-adaptation recipe lands in pirqa.train
+            return {"budget_s": budget_s, "adopted": False,
+                    "skipped": "this installation's pirqa.train has no adapt()"}, None
+    result = adapt(generator, image, budget_s=budget_s, progress=progress)
+    report = {"budget_s": budget_s, "adopted": bool(result.adopted), "steps": int(result.steps),
+              "seconds": round(float(result.seconds), 3),
+              "score_before": _plain(result.score_before),
+              "score_after": _plain(result.score_after)}
+    return report, (result.generator if result.adopted else None)
+
+
+def _plain(value):
+    """A score as JSON can hold it (a number, or a dict of numbers)."""
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items()}
+    return None if value is None else float(value)
+
+
+def face_pixels(image: McopImage) -> np.ndarray:
+    """(H, W) bool: the pixels of the structure's faces, below the guide (the rows before
+    each column's first turn) in the columns along the footprint."""
+    rot = image.channels[ROT]
+    turn = np.where((rot > 0).any(axis=0), np.argmax(rot > 0, axis=0), image.height)
+    rows = np.arange(image.height)[:, None] < turn[None, :]
+    return rows & within_footprint(image)[None, :]
+
+
+def observed_share(image: McopImage, *, cell_m: float = 0.1) -> float:
+    """The share of the structure's faces (:func:`face_pixels`) that was observed.
+
+    Counted in cells of about ``cell_m`` (square blocks of pixels): a face pixel counts as
+    observed when its cell holds an observed pixel, so that a sparse scan of a whole face
+    (points farther apart than a pixel, say 4 cm at 2 cm pixels) is not mistaken for a
+    missing one; erosion and unscanned faces are far larger than a cell.
+    """
+    faces = face_pixels(image)
+    if not faces.any():
+        return 0.0
+    k = max(1, int(round(cell_m / image.pixel_size)))
+    h, w = faces.shape
+    hp, wp = -(-h // k) * k, -(-w // k) * k
+    seen = np.zeros((hp, wp), dtype=bool)
+    seen[:h, :w] = image.mask & faces
+    cells = seen.reshape(hp // k, k, wp // k, k).any(axis=(1, 3))
+    covered = np.repeat(np.repeat(cells, k, axis=0), k, axis=1)[:h, :w]
+    return float(covered[faces].mean())
+
+
+def evidence_message(share: float, minimum: float) -> str:
+    """The one line that refuses a structure with too little evidence."""
+    return (f"only {share:.1%} of the structure's faces below the guide were observed, under "
+            f"the minimum of {minimum:.1%}: the restoration would be mostly invented (an aerial "
+            f"scan sees roofs, not walls); to restore it anyway, lower min_observed "
+            f"(--min-observed {math.floor(share * 1000) / 1000:g} on the command line)")
 
 
 def completed_image(image_in: McopImage, channels: np.ndarray) -> McopImage:
@@ -267,9 +425,12 @@ def write_artifacts(result: Completion, out_dir: str | Path, *, model: str = "",
     Image.fromarray(before_after_picture(result.image_in, result.image_out)).save(
         out / "before_after.png")
     paths["before_after.png"] = out / "before_after.png"
-    report = {"model": model, "model_ref": model_ref, "crs": result.cloud.crs, **result.stats,
-              "provenance": "points and mesh vertices with synthesised=1 were restored by the "
-                            "model; they are not evidence"}
+    method = result.stats.get("method", "model")
+    learned = method == "model"
+    report = {"model": model if learned else "", "model_ref": model_ref if learned else "",
+              "crs": result.cloud.crs, **result.stats,
+              "provenance": "points and mesh vertices with synthesised=1 were restored by "
+                            f"{'the model' if learned else method}; they are not evidence"}
     (out / "report.json").write_text(json.dumps(report, indent=2))
     paths["report.json"] = out / "report.json"
     return paths

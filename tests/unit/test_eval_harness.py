@@ -33,7 +33,8 @@ def _one_thread():
 
 
 def _synthetic(kind: str, seed: int):
-    sample = make_structure(kind, seed, n_points=30_000)
+    # 64 rows of 6 cm for speed: they hold 2.16 m, so the walls are 1.8 m high
+    sample = make_structure(kind, seed, n_points=30_000, height_m=1.8)
     return project_cloud(sample.input, parse_footprint(sample.footprint), pixel_size=0.06,
                          height_px=64)
 
@@ -223,7 +224,8 @@ def test_every_method_is_scored_on_the_same_removed_pixels(quick_run, walls):
         truth = reproject_arrays(item.original, item.removed)[0]
         cd.append(100 * chamfer(pred, truth)["CD"])  # centimetres
         counts.append(len(truth))
-    assert rows["telea"]["texture"]["mae"] == pytest.approx(abs_err / n, rel=1e-9)
+    # float32 errors summed in another order: equal to ~1e-8
+    assert rows["telea"]["texture"]["mae"] == pytest.approx(abs_err / n, rel=1e-7)
     assert rows["telea"]["chamfer_cm"]["CD"] == pytest.approx(np.average(cd, weights=counts))
     assert report["protocol"]["removed_pixels"] == n
 
@@ -235,7 +237,7 @@ def test_cli_eval_projects_synthetic_samples(tmp_path, capsys):
                      "--out-dir", str(data / f"wall{seed}")]) == 0
     out = tmp_path / "out"
     code = main(["eval", "--data", str(data), "--out-dir", str(out), "--methods", "telea,ns",
-                 "--windows", "0", "--pixel-size", "0.06", "--height-px", "64"])
+                 "--windows", "0", "--height-px", "64"])  # pixels sized to hold each wall
     assert code == 0
     report = json.loads((out / "results.json").read_text())
     rows = {m["key"]: m for m in report["methods"]}

@@ -20,7 +20,12 @@ def test_ign_house_projects_and_reprojects():
     world = house.world()
     assert world[:, 0].min() > 870281.5 - 1.6 and world[:, 0].max() < 870290.5 + 1.6
     image = project_cloud(house, fp)
-    assert image.height == 384 and image.crs == house.crs
+    assert image.crs == house.crs
+    # the roof ridge stands 4.4 m high: 384 rows of 2 cm would cut it; 448 hold it
+    assert image.height == 448 and image.pixel_size == 0.02
+    first_turn = np.argmax(image.rotation > 0, axis=0)
+    expected = np.rint((image.guide - 0.01) / 0.02)
+    assert np.array_equal(first_turn, expected)  # every column turns at its guide: no cut
     assert np.abs(image.rotation.sum(axis=0) - np.pi).max() < 1e-5
     assert image.mask.sum() > 200
     out = reproject(image)

@@ -16,12 +16,24 @@ def register(sub) -> None:
     p.add_argument("--out-dir", required=True, help="folder for the artifacts")
     p.add_argument("--model", default=None,
                    help="generator checkpoint (default: the shipped tiny demo model)")
+    p.add_argument("--method", default="model",
+                   help="how the missing pixels are filled: model (the generator, default), "
+                        "telea or ns (OpenCV), patchmatch (exemplar patches)")
+    # defaults: pirqa.complete's (not imported here, so that --help stays quick)
+    p.add_argument("--adapt-minutes", type=float, default=None,
+                   help="fine-tune the model on this structure's own observed windows for "
+                        "up to this many minutes first (default 3; 0: no adaptation)")
+    p.add_argument("--min-observed", type=float, default=None,
+                   help="refuse when less than this share of the faces below the guide was "
+                        "observed (default 0.1)")
     p.add_argument("--guide-height", type=guide, default=None,
                    help="target height in metres; or heights along the footprint "
                         "'2.0,2.4,2.6'; or JSON {\"per_metre\": [...]} / "
                         "{\"outline\": [[distance_m, height_m], ...]}")
-    p.add_argument("--pixel-size", type=float, default=0.02)
-    p.add_argument("--height-px", type=int, default=None)
+    p.add_argument("--pixel-size", type=float, default=None,
+                   help="metres per pixel (default 0.02, coarser if the guide needs it)")
+    p.add_argument("--height-px", type=int, default=None,
+                   help="image rows (default: enough to hold the guide and the turn)")
     p.add_argument("--tile", type=int, default=1024,
                    help="columns per inference tile (0: whole image at once)")
     p.add_argument("--device", default=None, help="cpu or cuda (default: cuda if present)")
@@ -34,38 +46,57 @@ def run(args) -> int:
     from pathlib import Path
 
     from pirqa.commands._structures import structure_clouds
-    from pirqa.complete import complete_structure, default_model_path, write_artifacts
+    from pirqa.complete import (
+        DEFAULT_ADAPT_MINUTES,
+        DEFAULT_MIN_OBSERVED,
+        check_adapt_minutes,
+        check_method,
+        check_min_observed,
+        complete_structure,
+        default_model_path,
+        write_artifacts,
+    )
     from pirqa.mcop.footprint import load_footprints
-    from pirqa.model import load_generator
 
+    # bad settings are refused before anything is read
+    method = check_method(args.method)
+    adapt_minutes = check_adapt_minutes(DEFAULT_ADAPT_MINUTES if args.adapt_minutes is None
+                                        else args.adapt_minutes)
+    min_observed = check_min_observed(DEFAULT_MIN_OBSERVED if args.min_observed is None
+                                      else args.min_observed)
     structures = load_footprints(args.footprint)
-    model = args.model or str(default_model_path())
     device = args.device
-    if device is None:
+    generator, model, ref = None, "", ""
+    if method == "model":
         import torch
 
-        device = "cuda" if torch.cuda.is_available() else "cpu"
-    generator = load_generator(model, map_location=device)
+        from pirqa.model import load_generator
+        from pirqa.versions import model_file_ref
+
+        device = device or ("cuda" if torch.cuda.is_available() else "cpu")
+        model = args.model or str(default_model_path())
+        generator = load_generator(model, map_location=device)
+        ref = model_file_ref(model, shipped=not args.model)
     tty = sys.stderr.isatty()
 
     def progress(stage: str, fraction: float) -> None:
         if tty:
             print(f"  {stage:<10} done  [{fraction:>4.0%}]", file=sys.stderr, flush=True)
 
-    from pirqa.versions import model_file_ref
-
     many = len(structures) > 1
     for name, footprint, cloud in structure_clouds(args.cloud, structures, buffer_m=1.5):
         out_dir = Path(args.out_dir) / name if many else Path(args.out_dir)
-        result = complete_structure(cloud, footprint, generator, guide=args.guide_height,
-                                    pixel_size=args.pixel_size, height_px=args.height_px,
-                                    tile=args.tile or None, device=device,
-                                    mesh=not args.no_mesh, mesh_depth=args.mesh_depth,
-                                    progress=progress)
-        paths = write_artifacts(result, out_dir, model=model,
-                                model_ref=model_file_ref(model, shipped=not args.model))
+        result = complete_structure(cloud, footprint, generator, method=method,
+                                    guide=args.guide_height, pixel_size=args.pixel_size,
+                                    height_px=args.height_px, min_observed=min_observed,
+                                    adapt_minutes=adapt_minutes, tile=args.tile or None,
+                                    device=device, mesh=not args.no_mesh,
+                                    mesh_depth=args.mesh_depth, progress=progress)
+        paths = write_artifacts(result, out_dir, model=model, model_ref=ref)
         s = result.stats
         print(f"{out_dir}: {s['points_observed']:,} observed + {s['points_synthesised']:,} "
               f"synthesised points (completed.ply/.laz, property 'synthesised'), "
-              f"{len(paths)} files in {s['seconds']:.0f} s")
+              f"{len(paths)} files in {s['seconds']:.0f} s; {s['observed_share']:.0%} of the "
+              f"faces observed, {s['image_size']['height_px']} rows of "
+              f"{s['image_size']['pixel_size']:g} m, method {method}")
     return 0

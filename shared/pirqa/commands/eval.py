@@ -38,14 +38,16 @@ def register(sub) -> None:
     p.add_argument("--batch-size", type=int, default=4)
     p.add_argument("--crop-width", type=int, default=256)
     p.add_argument("--device", help="cpu, cuda, ... (default: cuda if available)")
-    p.add_argument("--pixel-size", type=float, default=0.02,
-                   help="pixel size when projecting synthetic samples (default: 0.02 m)")
+    p.add_argument("--pixel-size", type=float, default=None,
+                   help="pixel size when projecting synthetic samples (default: 0.02 m, "
+                        "coarser where a structure's guide needs it)")
     p.add_argument("--height-px", type=int, default=None,
-                   help="image height when projecting synthetic samples (default: 256 or 384)")
+                   help="image height when projecting synthetic samples (default: 256 or 384, "
+                        "more where a structure's guide needs it)")
     p.set_defaults(func=run)
 
 
-def load_eval_images(folder: Path, *, pixel_size: float = 0.02,
+def load_eval_images(folder: Path, *, pixel_size: float | None = None,
                      height_px: int | None = None) -> list[tuple[str, object]]:
     """(id, McopImage) for every MCOP file and every synthetic sample under ``folder``."""
     from pirqa.errors import PirqaInputError

@@ -117,6 +117,86 @@ def opencv_inpaint(channels: np.ndarray, mask: np.ndarray, *, method: str = "tel
 
 
 # ---------------------------------------------------------------------------------------------
+# PatchMatch
+# ---------------------------------------------------------------------------------------------
+
+
+def patchmatch_inpaint(channels: np.ndarray, mask: np.ndarray, *, patch_size: int = 3,
+                       seed: int = 0) -> np.ndarray:
+    """Fill every unobserved pixel with PatchMatch (Barnes et al. 2009; ``pypatchmatch``).
+
+    The exemplar baseline: holes are filled with patches copied from the observed pixels.
+    The library takes 8-bit, 3-channel images, so colour is filled as one RGB image
+    (quantised to 1/255) and depth as a second one, the depth spread over 0..255 between
+    its observed 0.5 % and 99.5 % quantiles (steps of a millimetre or so on a wall's
+    image); the two searches are separate, so a hole's colour and depth may come from
+    different places.
+
+    Parameters
+    ----------
+    channels : (5, H, W) float array (MCOP units)
+    mask : (H, W) bool, True where observed
+    patch_size : int
+        Patch radius in pixels (patches of ``2 * patch_size + 1`` squared).
+    seed : int
+        Seed of the randomised search: equal inputs give equal results.
+
+    Returns
+    -------
+    (5, H, W) float32
+        Observed pixels bit for bit; R, G, B in 0..1 and depth >= 0 elsewhere; rotation
+        unchanged.
+    """
+    try:
+        from patchmatch import patch_match
+    except ImportError as exc:  # pragma: no cover - depends on the machine
+        raise PirqaInputError(f"the PatchMatch method needs pypatchmatch ({exc})",
+                              source="method") from None
+    if not patch_match.patchmatch_available:  # pragma: no cover - a broken install
+        raise PirqaInputError("pypatchmatch is installed but its native library does not "
+                              "load; reinstall it (pip install --force-reinstall pypatchmatch)",
+                              source="method")
+    channels = np.asarray(channels, dtype=np.float32)
+    mask = np.asarray(mask, dtype=bool)
+    known = mask & np.isfinite(channels[DEPTH])
+    if not known.any():
+        raise PirqaInputError("nothing observed to inpaint from", source="mask")
+    holes = (~known).astype(np.uint8)
+    out = channels.copy()
+    if holes.any():
+        patch_match.set_random_seed(seed)
+        rgb = np.rint(np.clip(np.nan_to_num(channels[:DEPTH]), 0, 1) * 255).astype(np.uint8)
+        rgb = np.where(known[None], rgb, 0).transpose(1, 2, 0)
+        filled = patch_match.inpaint(np.ascontiguousarray(rgb), holes, patch_size=patch_size)
+        out[:DEPTH] = np.where(known[None], channels[:DEPTH],
+                               filled.transpose(2, 0, 1).astype(np.float32) / 255.0)
+        lo, hi = (float(q) for q in np.quantile(channels[DEPTH][known], [0.005, 0.995]))
+        scale = 255.0 / max(hi - lo, 1e-6)
+        depth = np.where(known, np.rint((np.clip(channels[DEPTH], lo, hi) - lo) * scale), 0)
+        depth = np.repeat(depth.astype(np.uint8)[..., None], 3, axis=2)
+        filled = patch_match.inpaint(np.ascontiguousarray(depth), holes, patch_size=patch_size)
+        depth = filled.astype(np.float64).mean(axis=2) / scale + lo
+        out[DEPTH] = np.where(known, channels[DEPTH], np.maximum(depth, 0.0).astype(np.float32))
+    out[ROT] = channels[ROT]
+    return out
+
+
+CLASSICAL = ("telea", "ns", "patchmatch")  # the classical fills, as ``classical_inpaint`` names
+
+
+def classical_inpaint(channels: np.ndarray, mask: np.ndarray, method: str) -> np.ndarray:
+    """Fill every unobserved pixel with one of the classical methods (:data:`CLASSICAL`):
+    OpenCV's Telea or Navier-Stokes (:func:`opencv_inpaint`), or PatchMatch
+    (:func:`patchmatch_inpaint`). Shapes as in those functions."""
+    if method == "patchmatch":
+        return patchmatch_inpaint(channels, mask)
+    if method in OPENCV:
+        return opencv_inpaint(channels, mask, method=method)
+    raise PirqaInputError(f"unknown classical method {method!r}; use one of "
+                          f"{', '.join(CLASSICAL)}", source="method")
+
+
+# ---------------------------------------------------------------------------------------------
 # Projecting free points with an image's own camera
 # ---------------------------------------------------------------------------------------------
 

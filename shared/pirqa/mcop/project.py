@@ -243,18 +243,66 @@ class Camera:
     pixel_size: float
     height_px: int
     faces: tuple[float, float]
+    sizing: str = "none"  # what plan_camera chose to hold the guide (ImageSize.chosen)
 
 
-def plan_camera(cloud: PointCloud, footprint: Footprint, *, pixel_size: float = 0.02,
+def plan_camera(cloud: PointCloud, footprint: Footprint, *, pixel_size: float | None = None,
                 height_px: int | None = None, guide=None, camera_distance: float = 0.25,
                 corner_radius: float = 0.5) -> Camera:
-    """Build the base curve and lookup, estimate ground, faces and guide, size the image."""
-    if not (0.002 <= pixel_size <= 0.5):
-        raise PirqaInputError(f"pixel size must be between 0.002 and 0.5 m, got {pixel_size}",
-                              source="--pixel-size")
-    if height_px is not None and not (32 <= int(height_px) <= 4096):
-        raise PirqaInputError(f"image height must be 32..4096 pixels, got {height_px}",
-                              source="--height-px")
+    """Build the base curve and lookup, estimate ground, faces and guide, size the image.
+
+    The image holds the whole guided height, up the face and over the top; what is left
+    unset is chosen so that it does (:func:`size_image`), and a size the caller set that
+    cannot hold it is refused. The choice is kept in ``Camera.sizing``.
+    """
+    if pixel_size is not None and not (MIN_PIXEL_SIZE <= pixel_size <= MAX_PIXEL_SIZE):
+        raise PirqaInputError(f"pixel size must be between {MIN_PIXEL_SIZE} and "
+                              f"{MAX_PIXEL_SIZE} m, got {pixel_size}", source="--pixel-size")
+    if height_px is not None and not (MIN_HEIGHT_PX <= int(height_px) <= MAX_HEIGHT_PX):
+        raise PirqaInputError(f"image height must be {MIN_HEIGHT_PX}..{MAX_HEIGHT_PX} pixels, "
+                              f"got {height_px}", source="--height-px")
+    p = DEFAULT_PIXEL_SIZE if pixel_size is None else float(pixel_size)
+    for _ in range(4):
+        est = _estimate(cloud, footprint, pixel_size=p, guide=guide,
+                        corner_radius=corner_radius)
+        shape = turn_shape(pixel_size=p, camera_distance=camera_distance,
+                           top_width=est.faces[0] + est.faces[1])
+        guide2 = np.concatenate([est.heights, est.heights[::-1]])
+        size = size_image(float(np.max(guide2)), pixel_size=p,
+                          height_px=None if height_px is None else int(height_px),
+                          pixel_size_given=pixel_size is not None, shape=shape,
+                          camera_distance=camera_distance,
+                          top_width=est.faces[0] + est.faces[1])
+        if size.pixel_size == p:
+            break
+        # a coarser pixel: the curve, the lookup and the estimates are redone at that size
+        p = size.pixel_size
+    else:  # pragma: no cover - each round coarsens the pixel; the estimates settle at once
+        raise PirqaInputError("no image size holds this structure's guide; set --pixel-size "
+                              "and --height-px", source="--pixel-size")
+    rows = turn_rows_for_heights(guide2, pixel_size=p, height_px=size.height_px, shape=shape)
+    start_u = np.concatenate([np.full(est.curve.width, est.faces[0] + shape.radius),
+                              np.full(est.curve.width, est.faces[1] + shape.radius)])
+    return Camera(lookup=est.lookup, curve=est.curve, ground=est.ground, guide=guide2,
+                  turn_rows=rows, start_u=start_u, shape=shape, pixel_size=p,
+                  height_px=size.height_px, faces=est.faces,
+                  sizing="+".join(name for name, value in (("pixel_size", pixel_size),
+                                                           ("height_px", height_px))
+                                  if value is None) or "given")
+
+
+@dataclass(frozen=True)
+class _Estimates:
+    curve: BaseCurve
+    lookup: Lookup
+    ground: np.ndarray
+    faces: tuple[float, float]
+    heights: np.ndarray
+
+
+def _estimate(cloud: PointCloud, footprint: Footprint, *, pixel_size: float, guide,
+              corner_radius: float) -> _Estimates:
+    """The base curve and lookup at ``pixel_size``; ground, faces and guide heights."""
     curve = base_curve(footprint, cloud.origin[:2], pixel_size=pixel_size,
                        corner_radius=corner_radius)
     lookup = build_lookup(curve)
@@ -283,20 +331,119 @@ def plan_camera(cloud: PointCloud, footprint: Footprint, *, pixel_size: float = 
         observed = estimate_guide(col, u, v, curve.width, spacing=curve.spacing,
                                   closed=curve.closed, face=max(faces))
         heights = observed if heights is None else np.maximum(heights, observed)
-    shape = turn_shape(pixel_size=pixel_size, camera_distance=camera_distance,
-                       top_width=faces[0] + faces[1])
-    guide2 = np.concatenate([heights, heights[::-1]])
-    if height_px is None:
-        need = int(np.ceil(guide2.max() / pixel_size)) + shape.turn_rows + 2
-        height_px = next((h for h in STANDARD_HEIGHTS if need <= h), STANDARD_HEIGHTS[-1])
-    height_px = int(height_px)
-    rows = turn_rows_for_heights(guide2, pixel_size=pixel_size, height_px=height_px,
-                                 shape=shape)
-    start_u = np.concatenate([np.full(curve.width, faces[0] + shape.radius),
-                              np.full(curve.width, faces[1] + shape.radius)])
-    return Camera(lookup=lookup, curve=curve, ground=ground, guide=guide2, turn_rows=rows,
-                  start_u=start_u, shape=shape, pixel_size=pixel_size, height_px=height_px,
-                  faces=faces)
+    return _Estimates(curve=curve, lookup=lookup, ground=ground, faces=faces,
+                      heights=np.asarray(heights, dtype=np.float64))
+
+
+# --------------------------------------------------------------------------- image size
+
+DEFAULT_PIXEL_SIZE = 0.02
+MIN_PIXEL_SIZE, MAX_PIXEL_SIZE = 0.002, 0.5
+MIN_HEIGHT_PX, MAX_HEIGHT_PX = 32, 4096
+# the tallest image chosen unasked at the default pixel size; a taller guide coarsens the
+# pixel instead (rows and columns both shrink, so the image stays about this size)
+AUTO_MAX_HEIGHT_PX = 1024
+
+
+@dataclass(frozen=True)
+class ImageSize:
+    """The pixel size (metres) and rows of an image."""
+
+    pixel_size: float
+    height_px: int
+
+
+def guide_fits(top_m: float, *, pixel_size: float, height_px: int, shape: TurnShape) -> bool:
+    """Whether an image ``height_px`` rows high turns over the top at ``top_m`` (the first
+    turn's row, as :func:`turn_rows_for_heights` places it, leaves room for the turn)."""
+    row = int(np.rint((top_m - 0.5 * pixel_size) / pixel_size))
+    return row <= height_px - 1 - shape.turn_rows
+
+
+def held_height(*, pixel_size: float, height_px: int, shape: TurnShape) -> float:
+    """The highest guide, metres, that ``height_px`` rows of ``pixel_size`` hold."""
+    return max(0.0, (height_px - shape.turn_rows) * pixel_size)
+
+
+def _rows_needed(top_m: float, pixel_size: float, shape: TurnShape) -> int:
+    """Rows a guide ``top_m`` high takes, the turn over the top and a row or two to spare."""
+    return int(np.ceil(top_m / pixel_size)) + shape.turn_rows + 2
+
+
+def _rows_for(top_m: float, pixel_size: float, shape: TurnShape) -> int:
+    """Rows to choose for a guide ``top_m`` high: the standard heights first, then steps of
+    64 rows."""
+    need = _rows_needed(top_m, pixel_size, shape)
+    fit = next((h for h in STANDARD_HEIGHTS if need <= h), None)
+    return fit if fit is not None else -(-need // 64) * 64
+
+
+def size_image(top_m: float, *, pixel_size: float, height_px: int | None,
+               pixel_size_given: bool, shape: TurnShape, camera_distance: float,
+               top_width: float) -> ImageSize:
+    """Choose what is left unset so that a guide ``top_m`` high fits (see the module text).
+
+    ``shape`` is the turn at ``pixel_size``. Returns the size to use; when a coarser pixel
+    is needed, ``pixel_size`` differs from the one given and the caller plans again at it.
+    Raises :class:`PirqaInputError` naming the limit and the fix when the sizes the user
+    set cannot hold the guide.
+    """
+    if not math.isfinite(top_m) or top_m <= 0:
+        top_m = 0.0
+    if height_px is not None:
+        if guide_fits(top_m, pixel_size=pixel_size, height_px=height_px, shape=shape):
+            return ImageSize(pixel_size, height_px)
+        if pixel_size_given:
+            rows = _rows_for(top_m, pixel_size, shape)
+            coarser = _pixel_for(top_m, height_px, camera_distance, top_width)
+            fixes = [f"--height-px {rows}" if rows <= MAX_HEIGHT_PX else None,
+                     f"--pixel-size {coarser:g}" if coarser <= MAX_PIXEL_SIZE else None]
+            fixes = [f for f in fixes if f]
+            raise PirqaInputError(
+                f"the guide reaches {top_m:.2f} m but {height_px} rows of {pixel_size:g} m "
+                f"hold {held_height(pixel_size=pixel_size, height_px=height_px, shape=shape):.2f}"
+                f" m up the face before the turn over the top; use "
+                f"{' or '.join(fixes) or 'a lower guide'}, or leave --pixel-size or "
+                f"--height-px out to have it chosen", source="--height-px")
+        coarser = _pixel_for(top_m, height_px, camera_distance, top_width)
+        if coarser > MAX_PIXEL_SIZE:
+            raise PirqaInputError(
+                f"the guide reaches {top_m:.2f} m: {height_px} rows cannot hold it at any "
+                f"pixel size up to {MAX_PIXEL_SIZE} m; use a larger --height-px",
+                source="--height-px")
+        return ImageSize(max(coarser, pixel_size), height_px)
+    rows = _rows_for(top_m, pixel_size, shape)
+    if rows <= (MAX_HEIGHT_PX if pixel_size_given else AUTO_MAX_HEIGHT_PX):
+        return ImageSize(pixel_size, rows)
+    if pixel_size_given:
+        coarser = _pixel_for(top_m, MAX_HEIGHT_PX, camera_distance, top_width)
+        raise PirqaInputError(
+            f"the guide reaches {top_m:.2f} m: at {pixel_size:g} m a pixel that takes {rows} "
+            f"rows, more than the {MAX_HEIGHT_PX} an image may have; use a --pixel-size of "
+            f"at least {coarser:g}, or leave it out to have it chosen", source="--pixel-size")
+    coarser = _pixel_for(top_m, AUTO_MAX_HEIGHT_PX, camera_distance, top_width)
+    if coarser > MAX_PIXEL_SIZE:
+        raise PirqaInputError(
+            f"the guide reaches {top_m:.2f} m, more than an image of {AUTO_MAX_HEIGHT_PX} rows "
+            f"holds at any pixel size up to {MAX_PIXEL_SIZE} m; check the guide "
+            "(--guide-height) and the footprint's expected height", source="guide")
+    return ImageSize(coarser, AUTO_MAX_HEIGHT_PX)
+
+
+def _pixel_for(top_m: float, height_px: int, camera_distance: float, top_width: float
+               ) -> float:
+    """The finest pixel size (a whole millimetre) at which ``height_px`` rows hold a guide
+    ``top_m`` high: face, quarter arcs and top all shrink in rows as the pixel grows."""
+    # rows ~ top / p + pi * d / p + w / p (+ rounding): a first guess, then millimetre steps
+    p = (top_m + math.pi * camera_distance + top_width) / max(height_px - 4, 1)
+    p = math.ceil(p * 1000) / 1000
+    while p <= MAX_PIXEL_SIZE:
+        shape = turn_shape(pixel_size=p, camera_distance=camera_distance, top_width=top_width)
+        if _rows_needed(top_m, p, shape) <= height_px and guide_fits(
+                top_m, pixel_size=p, height_px=height_px, shape=shape):
+            return p
+        p = round(p + 0.001, 3)
+    return p
 
 
 def _check_cloud(cloud: PointCloud) -> None:
@@ -316,7 +463,7 @@ def _refuse_nonfinite(bad: int) -> None:
                               "remove them before projecting", source="cloud")
 
 
-def project_cloud(cloud: PointCloud, footprint: Footprint, *, pixel_size: float = 0.02,
+def project_cloud(cloud: PointCloud, footprint: Footprint, *, pixel_size: float | None = None,
                   height_px: int | None = None, guide=None, camera_distance: float = 0.25,
                   corner_radius: float = 0.5, fill_holes: bool = True,
                   reference: bool = False) -> McopImage:
@@ -327,10 +474,14 @@ def project_cloud(cloud: PointCloud, footprint: Footprint, *, pixel_size: float 
     cloud : PointCloud
         The structure's points (crop a site first with ``crop_to_footprint``).
     footprint : Footprint
-    pixel_size : float
-        Column spacing and turtle step, metres (default 2 cm).
+    pixel_size : float, optional
+        Column spacing and turtle step, metres. By default 2 cm, coarser when the guide
+        is too tall for :data:`AUTO_MAX_HEIGHT_PX` rows (or for ``height_px``, if given).
     height_px : int, optional
-        Image height; by default 256 or 384, whichever holds the guide and the turn.
+        Image height. By default 256 or 384, whichever holds the guide and the turn over
+        the top, or more rows (in steps of 64) for a taller guide. When both are given and
+        cannot hold the guide, :class:`PirqaInputError` says so: the image never cuts the
+        structure short. ``meta["image_size"]`` records the size and what was chosen.
     guide : float or sequence of float, optional
         Expected height above ground: one number or heights along the footprint, used as
         given. Without it, the footprint's ``expected_height_m`` is used where the points
@@ -413,7 +564,9 @@ def assemble(cloud: PointCloud, footprint: Footprint, cam: Camera, depth: np.nda
         origin=cloud.origin.copy(), crs=cloud.crs, footprint=footprint.geojson, shadow=shadow,
         meta={"points_in": int(len(cloud)), "pixels_observed": int(mask.sum()),
               "pixels_gap_filled": filled, "end_extension_m": cam.curve.extension,
-              "face_offsets_m": list(cam.faces)},
+              "face_offsets_m": list(cam.faces),
+              "image_size": {"pixel_size": cam.pixel_size, "height_px": height,
+                             "chosen": cam.sizing, "guide_max_m": float(cam.guide.max())}},
     )
 
 
