@@ -6,8 +6,9 @@ imports, so that building the CLI parser does not load the harness (and torch).
 
 LEARNED = ("ours", "no_sim", "ssii_patch", "ssii", "uair")
 OPENCV = ("telea", "ns")
+EXEMPLAR = ("patchmatch",)  # the exemplar baseline (pypatchmatch)
 POINT = ("point",)
-METHODS = (*LEARNED, *OPENCV, *POINT)  # what ``--methods`` may name
+METHODS = (*LEARNED, *OPENCV, *EXEMPLAR, *POINT)  # what ``--methods`` may name
 
 PAPER_WINDOWS = 500  # the paper's 500 windows (``--windows 500``)
 N_WINDOWS = 20  # default: Inception at 299 x 299 costs ~0.5 s a window per method on a CPU

@@ -13,6 +13,8 @@ ssii          MCOP + SSII: *our reading* -- SSII(Patch) with the masked full-cro
               instead of windows (the trainer has no separate SSII code)
 uair          MCOP + UAIR: masked full-crop observation (``TrainConfig(observation="mask")``)
 telea, ns     MCOP + OpenCV inpainting (Telea; Navier-Stokes), per channel, in float32
+patchmatch    MCOP + PatchMatch (pypatchmatch): the exemplar baseline, patches copied from
+              the observed pixels (colour and depth as two 8-bit images)
 point         Points: screened Poisson (Open3D) of the incomplete cloud, without MCOP; the
               mesh is sampled and z-buffered into the image's own MCOP camera for scoring
 acl_spc, p2c  the paper's learned point baselines: not reimplemented (see ``NOT_RUN``)
@@ -34,7 +36,13 @@ from typing import Any
 import numpy as np
 
 from pirqa.errors import PirqaInputError
-from pirqa.evaluation import LEARNED, METHODS, OPENCV, POINT  # noqa: F401  (re-exported)
+from pirqa.evaluation import (  # noqa: F401  (re-exported)
+    EXEMPLAR,
+    LEARNED,
+    METHODS,
+    OPENCV,
+    POINT,
+)
 from pirqa.mcop.image import DEPTH, ROT, McopImage
 
 NOT_RUN = {
@@ -45,12 +53,13 @@ NOT_RUN = {
 }
 LABELS = {
     "acl_spc": "ACL-SPC", "p2c": "P2C", "point": "Points: screened Poisson (Open3D)",
-    "telea": "MCOP+OpenCV Telea", "ns": "MCOP+OpenCV NS", "ssii": "MCOP+SSII",
+    "telea": "MCOP+OpenCV Telea", "ns": "MCOP+OpenCV NS", "patchmatch": "MCOP+PatchMatch",
+    "ssii": "MCOP+SSII",
     "uair": "MCOP+UAIR", "ssii_patch": "MCOP+SSII(Patch)", "no_sim": "Ours w/o L_sim",
     "ours": "Ours", "given": "Ours (given model)",
 }
-ROW_ORDER = ("acl_spc", "p2c", "point", "telea", "ns", "ssii", "uair", "ssii_patch", "no_sim",
-             "ours", "given")
+ROW_ORDER = ("acl_spc", "p2c", "point", "telea", "ns", "patchmatch", "ssii", "uair",
+             "ssii_patch", "no_sim", "ours", "given")
 
 
 def train_config(method: str, **overrides: Any):
@@ -181,14 +190,14 @@ def patchmatch_inpaint(channels: np.ndarray, mask: np.ndarray, *, patch_size: in
     return out
 
 
-CLASSICAL = ("telea", "ns", "patchmatch")  # the classical fills, as ``classical_inpaint`` names
+CLASSICAL = (*OPENCV, *EXEMPLAR)  # the classical fills, as ``classical_inpaint`` names
 
 
 def classical_inpaint(channels: np.ndarray, mask: np.ndarray, method: str) -> np.ndarray:
     """Fill every unobserved pixel with one of the classical methods (:data:`CLASSICAL`):
     OpenCV's Telea or Navier-Stokes (:func:`opencv_inpaint`), or PatchMatch
     (:func:`patchmatch_inpaint`). Shapes as in those functions."""
-    if method == "patchmatch":
+    if method in EXEMPLAR:
         return patchmatch_inpaint(channels, mask)
     if method in OPENCV:
         return opencv_inpaint(channels, mask, method=method)
@@ -322,6 +331,7 @@ def sample_mesh(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray, *,
     return points, np.clip(cols, 0.0, 1.0)
 
 
-__all__ = ["LABELS", "LEARNED", "METHODS", "NOT_RUN", "OPENCV", "POINT", "ROW_ORDER",
+__all__ = ["CLASSICAL", "EXEMPLAR", "LABELS", "LEARNED", "METHODS", "NOT_RUN", "OPENCV", "POINT",
+           "ROW_ORDER", "classical_inpaint", "patchmatch_inpaint",
            "PoissonBaseline", "image_camera", "opencv_inpaint", "project_into", "sample_mesh",
            "train_config"]

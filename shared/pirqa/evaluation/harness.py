@@ -281,10 +281,10 @@ def _run_method(key: str, inc: IncompleteSet, *, steps: int, seed: int,
         generator = load_generator(given_model)
         t = time.perf_counter()
         preds = _complete_learned(generator, inc, train_overrides.get("crop_width", 256))
-    elif key in bl.OPENCV:
+    elif key in bl.CLASSICAL:
         t = time.perf_counter()
-        preds = [Prediction(channels=bl.opencv_inpaint(item.incomplete.channels,
-                                                       item.incomplete.mask, method=key),
+        preds = [Prediction(channels=bl.classical_inpaint(item.incomplete.channels,
+                                                          item.incomplete.mask, key),
                             covered=item.removed.copy()) for item in inc.items]
     elif key == "point":
         t = time.perf_counter()
