@@ -1,9 +1,12 @@
-"""Dependencies as ``Annotated`` aliases, so that routes stay short."""
+"""Dependencies as ``Annotated`` aliases, so that routes stay short.
+
+:class:`Principal` (who calls) is the auth service's; it is re-exported here for the routes.
+"""
 
 from __future__ import annotations
 
 from collections.abc import AsyncIterator
-from dataclasses import dataclass
+from dataclasses import replace
 from typing import Annotated
 
 from fastapi import Depends, Request
@@ -12,6 +15,8 @@ from sqlalchemy.orm import Session
 
 from pirqa.config import Settings
 from pirqa.storage import ObjectStore
+from services.api.auth import service as auth
+from services.api.auth.service import Principal
 from services.api.errors import ApiError, Forbidden, Unauthorized
 
 # Dependencies that do no I/O are ``async def``: FastAPI runs a plain ``def`` dependency in
@@ -48,41 +53,12 @@ SettingsDep = Annotated[Settings, Depends(get_settings_dep)]
 StoreDep = Annotated[ObjectStore, Depends(get_store)]
 
 
-@dataclass(frozen=True)
-class Principal:
-    """Who is calling: the key's id, prefix and role, and its team."""
-
-    key_id: str
-    prefix: str
-    role: str
-    team_id: str
-    team_name: str
-    client_addr: str | None = None
-
-    @property
-    def actor(self) -> str:
-        """How the audit log names this caller."""
-        return f"key:{self.prefix}"
-
-    @property
-    def can_write(self) -> bool:
-        return self.role in ("operator", "member")
-
-    @property
-    def is_operator(self) -> bool:
-        return self.role == "operator"
-
-
 def client_address(request: Request) -> str:
     """The caller's address (uvicorn puts the proxy's X-Forwarded-For here when trusted)."""
     return request.client.host if request.client is not None else "unknown"
 
 
 def current_key(request: Request, session: SessionDep) -> Principal:
-    from dataclasses import replace
-
-    from services.api.auth import service as auth
-
     header = request.headers.get("authorization", "")
     scheme, _, token = header.partition(" ")
     if not header.strip():
@@ -134,3 +110,6 @@ async def operator_key(key: CurrentKey) -> Principal:
 
 WriterKey = Annotated[Principal, Depends(writer_key)]
 OperatorKey = Annotated[Principal, Depends(operator_key)]
+
+__all__ = ["CurrentKey", "OperatorKey", "Principal", "SessionDep", "SettingsDep", "StoreDep",
+           "WriterKey", "client_address", "require_operator", "require_writer"]

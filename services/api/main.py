@@ -185,33 +185,13 @@ def _pool(settings: Settings) -> dict[str, Any]:
 
 
 def _connect_queue(settings: Settings) -> None:
-    try:
-        from pirqa import queue
-    except ImportError:
-        log.warning("pirqa.queue is not installed: submitted jobs stay queued")
-        return
-    queue.configure(settings)
+    from pirqa.queue.app import configure
+
+    configure(settings)
 
 
 def _instrument(app: FastAPI, settings: Settings) -> None:
-    try:
-        from pirqa import metrics
-    except ImportError:
-        metrics = None
-    if metrics is not None:
-        depth: Any = None
-        try:
-            from pirqa import queue
+    from pirqa import metrics
+    from pirqa.queue.broker import queue_depths
 
-            def depth() -> dict[str, int]:
-                return queue.queue_depths(settings)
-        except ImportError:
-            pass
-        metrics.instrument_app(app, queue_depth=depth)
-        return
-    from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
-    from starlette.responses import Response
-
-    @app.get("/metrics", include_in_schema=False)
-    def _metrics() -> Response:
-        return Response(generate_latest(), media_type=CONTENT_TYPE_LATEST)
+    metrics.instrument_app(app, queue_depth=lambda: queue_depths(settings))

@@ -10,17 +10,16 @@ is recorded in the job (``result.model_ref``, ``model_version_id``) and in repor
 
 from __future__ import annotations
 
-import math
 import shutil
 from dataclasses import dataclass
-from typing import Any
 
 from pirqa.errors import PirqaInputError
-from pirqa.queue import JobContext, db_session, job_task
-from services.inferencer.runtime import cached_model, device
-from services.projector.tasks import fetch_cloud, load_input
+from pirqa.params import CompleteParams, parse_params
+from pirqa.queue.app import db_session
+from pirqa.queue.task import JobContext, job_task
+from pirqa.worker.inputs import fetch_cloud, load_input
+from pirqa.worker.runtime import cached_model, device
 
-PARAMS = {"guide", "pixel_size", "height_px", "tile", "mesh", "mesh_depth", "crop_buffer_m"}
 _KEEP_MODELS = 2
 
 
@@ -31,36 +30,6 @@ class ModelChoice:
     checkpoint_key: str | None  # object-store key; None for the shipped model
     ref: str = ""  # the trace: the version id, or shipped:<sha256 prefix>
     version_id: str | None = None
-
-
-def completion_params(params: dict[str, Any]) -> dict[str, Any]:
-    """Validate a completion job's params; raise PirqaInputError naming the bad one."""
-    from pirqa.mcop.project import parse_guide
-
-    unknown = sorted(set(params) - PARAMS)
-    if unknown:
-        raise PirqaInputError(f"unknown parameter(s) {', '.join(unknown)} for a completion; "
-                              f"use {', '.join(sorted(PARAMS))}", source="params")
-
-    def number(name, default, lo, hi, kind=float):
-        value = params.get(name, default)
-        if value is None:
-            return None
-        if isinstance(value, bool) or not isinstance(value, int | float) \
-                or not math.isfinite(value) or not lo <= value <= hi:
-            raise PirqaInputError(f"must be a number between {lo} and {hi}, got {value!r}",
-                                  source=f"params.{name}")
-        return kind(value)
-
-    mesh = params.get("mesh", True)
-    if not isinstance(mesh, bool):
-        raise PirqaInputError("must be true or false", source="params.mesh")
-    return {"guide": parse_guide(params.get("guide")),
-            "pixel_size": number("pixel_size", 0.02, 0.002, 0.5),
-            "height_px": number("height_px", None, 32, 4096, int),
-            "tile": number("tile", 1024, 64, 1 << 20, int),
-            "mesh": mesh, "mesh_depth": number("mesh_depth", 9, 5, 11, int),
-            "crop_buffer_m": number("crop_buffer_m", 1.5, 0.0, 50.0)}
 
 
 def choose_model(team_id: str, version_id: str | None) -> ModelChoice:
@@ -103,7 +72,6 @@ def load_model(ctx: JobContext, choice: ModelChoice):
     """The generator for ``choice``, from this process's cache or the object store."""
     from pirqa.complete import default_model_path
     from pirqa.model import load_generator
-    from services.inferencer import runtime
 
     def load(dev):
         if choice.checkpoint_key is None:
@@ -114,10 +82,7 @@ def load_model(ctx: JobContext, choice: ModelChoice):
         finally:
             path.unlink(missing_ok=True)
 
-    generator = cached_model(f"generator:{choice.key}", load)
-    models = runtime._state.get("models", {})
-    while len(models) > _KEEP_MODELS:  # drop the oldest versions (insertion order)
-        models.pop(next(iter(models)))
+    generator = cached_model(f"generator:{choice.key}", load, keep=_KEEP_MODELS)
     return generator.to(device())
 
 
@@ -126,21 +91,23 @@ def complete(ctx: JobContext) -> None:
     """Restore one structure and store its clouds, mesh, MCOP files and pictures."""
     from pirqa.complete import ARTIFACTS, complete_structure, write_artifacts
     from pirqa.mcop import parse_footprint
+    from pirqa.mcop.project import parse_guide
 
-    params = completion_params(ctx.job.params)
-    job = load_input(ctx.job.id, ctx.job.upload_id, ctx.job.structure_id)
+    params: CompleteParams = parse_params("complete", ctx.job.params)
+    job = load_input(ctx.job.upload_id, ctx.job.structure_id)
     footprint = parse_footprint(job.footprint, source="structure footprint")
     with ctx.stage("model", until=0.05):
         choice = choose_model(ctx.job.team_id, ctx.job.model_version_id)
         generator = load_model(ctx, choice)
     cloud = fetch_cloud(ctx, job, downloaded=0.12, read=0.2)
-    guide = params["guide"] if params["guide"] is not None else job.expected_height_m
+    guide = (parse_guide(params.guide_height) if params.guide_height is not None
+             else job.expected_height_m)
     with ctx.stage("complete", until=0.85) as stage:
         result = complete_structure(
-            cloud, footprint, generator, guide=guide, pixel_size=params["pixel_size"],
-            height_px=params["height_px"], crop_buffer=params["crop_buffer_m"],
-            tile=params["tile"], device=str(device()), mesh=params["mesh"],
-            mesh_depth=params["mesh_depth"],
+            cloud, footprint, generator, guide=guide, pixel_size=params.pixel_size,
+            height_px=params.height_px, crop_buffer=params.crop_buffer_m,
+            tile=params.tile, device=str(device()), mesh=params.mesh,
+            mesh_depth=params.mesh_depth,
             progress=lambda name, fraction: stage.progress(fraction))
     with ctx.stage("store", until=1.0):
         out = ctx.workdir / "out"

@@ -4,7 +4,7 @@ The beat entry (``pirqa.maintenance.schedule_training``) calls :func:`submit_due
 for each scope (every team, and the institution's shared model when teams opted in) whose
 structures have at least ``min_new`` projections its last model has not seen, it submits one
 ``train`` job that fine-tunes from the active version, through :func:`pirqa.jobs.create_job`
-with an Idempotency-Key made from the data manifest and :func:`pirqa.queue.enqueue_job`. Two
+with an Idempotency-Key made from the data manifest and :func:`pirqa.queue.send.enqueue_job`. Two
 beats that see the same data find the first one's job by its key and send nothing; a scope
 with a training still queued or running gets no second one. A training that failed, was
 cancelled or was lost freed its key and its version failed (:mod:`pirqa.versions`), so the
@@ -98,7 +98,7 @@ def submit_due_trainings(session: Session, *, min_new: int, shared_teams: Sequen
                          teams: Sequence[str] | None = None) -> list[str]:
     """Submit one ``train`` job per due scope; return the ids of the jobs sent now."""
     from pirqa.jobs import create_job, find_by_idempotency_key, mark_enqueued
-    from pirqa.queue import enqueue_job
+    from pirqa.queue.send import enqueue_job
 
     sent: list[str] = []
     lost = versions.settle_lost(session)  # their images and keys are free again

@@ -20,7 +20,7 @@ Its stages:
    than the parent's.
 
 Like the inferencer, the trainer holds a GPU per worker process and initialises it lazily in
-the pool child (:mod:`services.inferencer.runtime`): no torch import at module level.
+the pool child (:mod:`pirqa.worker.runtime`): no torch import at module level.
 """
 
 from __future__ import annotations
@@ -34,18 +34,18 @@ from dataclasses import dataclass
 from typing import Any
 
 from pirqa.errors import PirqaInputError
-from pirqa.queue import TRAIN_SCHEDULE_TASK, JobContext, app, db_session, job_task
-from services.inferencer.runtime import device_info
+from pirqa.params import TrainParams, parse_params
+from pirqa.queue.app import TRAIN_SCHEDULE_TASK, app, current_settings, db_session
+from pirqa.queue.task import JobContext, job_task
+from pirqa.worker.runtime import device_info
 from services.trainer.training import (
     BANK_CONTENT_TYPE,
     ImageSource,
     StoreCheckpoints,
-    TrainerSettings,
-    TrainParams,
     bank_key,
     manifest_digest,
+    scheduled_job_params,
     split_columns,
-    train_params,
     update_bank,
 )
 
@@ -67,9 +67,9 @@ def torch_device() -> Any:
     (the first visible GPU, else the CPU)."""
     import torch
 
-    from services.inferencer.runtime import device
+    from pirqa.worker.runtime import device
 
-    configured = TrainerSettings.from_env().device
+    configured = current_settings().train_device
     if not configured:
         return device()
     if configured.startswith("cuda") and not torch.cuda.is_available():
@@ -108,7 +108,7 @@ def _scope_teams(job_team: str, params: TrainParams) -> tuple[str | None, list[s
     """(owner of the version, teams whose images it trains on)."""
     if params.scope == "team":
         return job_team, [job_team]
-    shared = list(TrainerSettings.from_env().shared_teams)
+    shared = list(current_settings().train_shared_teams)
     if job_team not in shared:
         raise PirqaInputError("this team has not opted in to the institution's shared model "
                               "(PIRQA_TRAIN_SHARED_TEAMS); train with scope 'team'",
@@ -267,7 +267,7 @@ def train_job(ctx: JobContext) -> None:
     from pirqa.model import save_generator
     from pirqa.train import TrainConfig, train
 
-    params = train_params(ctx.job.params)
+    params: TrainParams = parse_params("train", ctx.job.params)
     t0 = time.monotonic()
     with ctx.stage("data", until=0.05):
         version = prepare_version(ctx, params)
@@ -444,15 +444,14 @@ def evaluate_candidate(ctx: JobContext, version: VersionInfo, generator: Any,
 @app.task(name=SCHEDULE_TASK, ignore_result=True, acks_late=False)
 def schedule_training() -> list[str]:
     """Submit a fine-tuning job for each scope with enough new structures (see schedule.py)."""
-    from pirqa.queue import current_settings
     from services.trainer.schedule import submit_due_trainings
 
-    trainer = TrainerSettings.from_env()
+    settings = current_settings()
     with db_session() as session:
-        return submit_due_trainings(session, min_new=trainer.min_new_structures,
-                                    shared_teams=trainer.shared_teams,
-                                    params=trainer.job_params(),
-                                    max_attempts=current_settings().job_max_attempts)
+        return submit_due_trainings(session, min_new=settings.train_min_new_structures,
+                                    shared_teams=settings.train_shared_teams,
+                                    params=scheduled_job_params(settings),
+                                    max_attempts=settings.job_max_attempts)
 
 
 __all__ = ["SCHEDULE_TASK", "TRAIN_TASK", "schedule_training", "train_job"]

@@ -3,7 +3,7 @@
 The ``train`` job (:mod:`services.trainer.tasks`) and the beat entry that submits it share
 these pieces, each small enough to test alone:
 
-- :class:`TrainParams`: the job's params, validated (a bad one is named in the job's error);
+- the job's params are :class:`pirqa.params.TrainParams`, the model the API checked them with;
 - the **data manifest**: the team's MCOP images are the ``mcop.npz`` artifacts of its
   succeeded ``project`` jobs, the newest per structure. An image's id is the projection job's
   id (a re-projection is a new image), its checksum the artifact's sha256. The manifest's
@@ -22,186 +22,41 @@ these pieces, each small enough to test alone:
 Scopes. A version belongs to a team (``team_id``), or to the institution (``team_id`` NULL)
 when it is trained with ``scope: shared`` on the images of the teams listed in
 ``PIRQA_TRAIN_SHARED_TEAMS`` (the opt-in: a comma-separated list of team ids; see
-:class:`TrainerSettings`). The inference side uses a team's own active version first, then the
-shared one (:func:`services.inferencer.completion.choose_model`).
+``train_shared_teams`` in :class:`pirqa.config.Settings`). The inference side uses a team's
+own active version first, then the shared one.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-import math
-import os
-import re
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from pirqa.config import Settings
 from pirqa.errors import PirqaInputError
 
-if TYPE_CHECKING:  # pirqa.patchbank imports torch: only the training child loads it
+if TYPE_CHECKING:
     from pirqa.patchbank import PatchBank
 
 MCOP_NAME = "mcop.npz"
 BANK_CONTENT_TYPE = "application/x-pirqa-patchbank+npz"
 CHECKPOINT_CONTENT_TYPE = "application/x-pirqa-checkpoint"
-SCOPES = ("team", "shared")
 
 
 # ---------------------------------------------------------------------------------------------
-# settings of the service (PIRQA_TRAIN_*), read once per process
+# the jobs the beat submits
 
 
-@dataclass(frozen=True)
-class TrainerSettings:
-    """The trainer's own knobs, from ``PIRQA_TRAIN_*`` environment variables.
-
-    ``min_new_structures``: the beat submits a fine-tuning job for a scope once this many of
-    its structures have a projection the scope's last model was not trained on.
-    ``shared_teams``: team ids opted in to the institution-wide model (empty: none).
-    ``steps``, ``batch_size``, ``crop_width``, ``generator``, ``method``: the params of the jobs
-    the beat submits. ``device``: where the trainer trains and evaluates (``cpu``, ``cuda``,
-    ``cuda:N``; empty: the first visible GPU, else the CPU).
-    """
-
-    min_new_structures: int = 20
-    shared_teams: tuple[str, ...] = ()
-    steps: int = 2000
-    batch_size: int = 4
-    crop_width: int = 256
-    generator: str = "tiny"
-    method: str = "ours"
-    device: str = ""  # cpu, cuda, cuda:N; empty: the first visible GPU, else the CPU
-
-    @classmethod
-    def from_env(cls, env: Mapping[str, str] | None = None) -> TrainerSettings:
-        env = os.environ if env is None else env
-
-        def integer(name: str, default: int) -> int:
-            raw = env.get(f"PIRQA_TRAIN_{name.upper()}", "").strip()
-            if not raw:
-                return default
-            try:
-                value = int(raw)
-            except ValueError:
-                raise PirqaInputError(f"expected a whole number, got {raw!r}",
-                                      source=f"PIRQA_TRAIN_{name.upper()}") from None
-            if value < 1:
-                raise PirqaInputError(f"must be positive, got {value}",
-                                      source=f"PIRQA_TRAIN_{name.upper()}")
-            return value
-
-        teams = tuple(t.strip() for t in env.get("PIRQA_TRAIN_SHARED_TEAMS", "").split(",")
-                      if t.strip())
-        device = env.get("PIRQA_TRAIN_DEVICE", "").strip()
-        if device and not re.fullmatch(r"cpu|cuda(:\d+)?", device):
-            raise PirqaInputError(f"expected cpu, cuda or cuda:N, got {device!r}",
-                                  source="PIRQA_TRAIN_DEVICE")
-        return cls(min_new_structures=integer("min_new_structures", cls.min_new_structures),
-                   shared_teams=teams, steps=integer("steps", cls.steps),
-                   batch_size=integer("batch_size", cls.batch_size),
-                   crop_width=integer("crop_width", cls.crop_width),
-                   generator=env.get("PIRQA_TRAIN_GENERATOR", "").strip() or cls.generator,
-                   method=env.get("PIRQA_TRAIN_METHOD", "").strip() or cls.method,
-                   device=device)
-
-    def job_params(self) -> dict[str, Any]:
-        """Params of a job the beat submits (fine-tune from the active version)."""
-        return {"method": self.method, "steps": self.steps, "batch_size": self.batch_size,
-                "crop_width": self.crop_width, "generator": self.generator,
-                "init_from": "active"}
-
-
-# ---------------------------------------------------------------------------------------------
-# job params
-
-
-@dataclass(frozen=True)
-class TrainParams:
-    """A ``train`` job's params. ``None`` means: the method's (or the parent's) choice."""
-
-    method: str = "ours"
-    steps: int = 2000
-    crop_width: int = 256
-    batch_size: int = 4
-    seed: int = 0
-    generator: str | None = None  # None: the parent's configuration, else tiny
-    discriminator: str | None = None  # projected | patch
-    disc_ndf: int | None = None  # discriminator width (None: the default 64)
-    use_sim: bool | None = None
-    use_reg: bool | None = None
-    checkpoint_every: int | None = None  # None: about 20 checkpoints per run
-    held_out: float = 0.25  # fraction of each image's columns kept for evaluation
-    eval_windows: int = 16
-    init_from: str = "active"  # active | none | a model version id
-    scope: str = "team"  # team | shared
-    data: tuple[str, ...] | None = None  # projection job ids; None: all current images
-
-    @property
-    def checkpoint_interval(self) -> int:
-        return self.checkpoint_every or max(1, self.steps // 20)
-
-
-_INT_PARAMS = {"steps": (1, 1_000_000), "crop_width": (16, 1 << 16), "batch_size": (1, 256),
-               "seed": (0, 2 ** 31 - 1), "checkpoint_every": (1, 1_000_000),
-               "eval_windows": (1, 1024), "disc_ndf": (4, 512)}
-
-
-def train_params(params: Mapping[str, Any]) -> TrainParams:
-    """Validate a ``train`` job's params; raise PirqaInputError naming the bad one."""
-    from pirqa.model import GENERATOR_CONFIGS
-    from pirqa.train import METHODS
-
-    names = list(TrainParams.__dataclass_fields__)
-    unknown = sorted(set(params) - set(names))
-    if unknown:
-        raise PirqaInputError(f"unknown parameter(s) {', '.join(unknown)} for a training; "
-                              f"use {', '.join(names)}", source="params")
-    out: dict[str, Any] = {}
-    for name, (lo, hi) in _INT_PARAMS.items():
-        if params.get(name) is None:
-            continue
-        value = params[name]
-        if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
-            raise PirqaInputError(f"must be a whole number between {lo} and {hi}, got "
-                                  f"{value!r}", source=f"params.{name}")
-        out[name] = value
-    choices = {"method": tuple(METHODS), "generator": tuple(GENERATOR_CONFIGS),
-               "discriminator": ("projected", "patch"), "scope": SCOPES}
-    for name, allowed in choices.items():
-        if params.get(name) is None:
-            continue
-        if params[name] not in allowed:
-            raise PirqaInputError(f"must be one of {', '.join(allowed)}, got {params[name]!r}",
-                                  source=f"params.{name}")
-        out[name] = params[name]
-    for name in ("use_sim", "use_reg"):
-        if params.get(name) is not None:
-            if not isinstance(params[name], bool):
-                raise PirqaInputError("must be true or false", source=f"params.{name}")
-            out[name] = params[name]
-    if params.get("held_out") is not None:
-        value = params["held_out"]
-        if isinstance(value, bool) or not isinstance(value, int | float) \
-                or not math.isfinite(value) or not 0.05 <= value <= 0.5:
-            raise PirqaInputError(f"must be a fraction between 0.05 and 0.5, got {value!r}",
-                                  source="params.held_out")
-        out["held_out"] = float(value)
-    if params.get("init_from") is not None:
-        if not isinstance(params["init_from"], str) or not params["init_from"]:
-            raise PirqaInputError("must be 'active', 'none' or a model version id",
-                                  source="params.init_from")
-        out["init_from"] = params["init_from"]
-    if params.get("data") is not None:
-        data = params["data"]
-        if not isinstance(data, list) or not data \
-                or not all(isinstance(i, str) and i for i in data):
-            raise PirqaInputError("must be a non-empty list of projection job ids",
-                                  source="params.data")
-        out["data"] = tuple(data)
-    return TrainParams(**out)
+def scheduled_job_params(settings: Settings) -> dict[str, Any]:
+    """Params of a job the beat submits (fine-tune from the active version), from the
+    ``train_*`` settings (``PIRQA_TRAIN_*``)."""
+    return {"method": settings.train_method, "steps": settings.train_steps,
+            "batch_size": settings.train_batch_size, "crop_width": settings.train_crop_width,
+            "generator": settings.train_generator, "init_from": "active"}
 
 
 # ---------------------------------------------------------------------------------------------

@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import os
+import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -88,6 +89,22 @@ class Settings:
     # the team whose operators manage the institution's shared model (empty: nobody over
     # the API); other teams' operators manage only their own team's versions
     institution_team: str = ""
+    # the trainer: the beat submits a fine-tuning job for a scope once this many of its
+    # structures have a projection the scope's last model was not trained on, checking every
+    # train_schedule_interval_s; the jobs it submits use the steps, batch size, crop width,
+    # generator and method below
+    train_min_new_structures: int = 20
+    # team ids opted in to the institution-wide model (comma-separated; empty: none)
+    train_shared_teams: tuple[str, ...] = ()
+    train_schedule_interval_s: int = 3600
+    train_steps: int = 2000
+    train_batch_size: int = 4
+    train_crop_width: int = 256
+    train_generator: str = "tiny"
+    train_method: str = "ours"
+    # where the trainer trains and evaluates: cpu, cuda, cuda:N; empty: the first visible
+    # GPU, else the CPU
+    train_device: str = ""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "data_dir", Path(self.data_dir).expanduser().resolve())
@@ -97,13 +114,19 @@ class Settings:
                      "max_job_points",
                      "visibility_timeout_s", "task_soft_time_limit_s", "task_time_limit_s",
                      "upload_retention_s", "retention_interval_s", "auth_fail_burst",
-                     "auth_fail_per_minute", "quota_retry_after_s", "api_workers", "db_pool_size"):
+                     "auth_fail_per_minute", "quota_retry_after_s", "api_workers", "db_pool_size",
+                     "train_min_new_structures", "train_schedule_interval_s", "train_steps",
+                     "train_batch_size", "train_crop_width"):
             if getattr(self, name) <= 0:
                 raise PirqaInputError(f"must be positive, got {getattr(self, name)}",
                                       source=ENV_PREFIX + name.upper())
         if self.presign_ttl_s > MAX_PRESIGN_TTL_S:
             raise PirqaInputError(f"presigned URLs must expire within {MAX_PRESIGN_TTL_S} s, "
                                   f"got {self.presign_ttl_s}", source=ENV_PREFIX + "PRESIGN_TTL_S")
+        object.__setattr__(self, "train_shared_teams", tuple(self.train_shared_teams))
+        if self.train_device and not re.fullmatch(r"cpu|cuda(:\d+)?", self.train_device):
+            raise PirqaInputError(f"expected cpu, cuda or cuda:N, got {self.train_device!r}",
+                                  source=ENV_PREFIX + "TRAIN_DEVICE")
         if self.task_soft_time_limit_s > self.task_time_limit_s:
             raise PirqaInputError("the soft time limit must not exceed the hard one",
                                   source=ENV_PREFIX + "TASK_SOFT_TIME_LIMIT_S")
@@ -168,7 +191,18 @@ def _parse(name: str, type_name: Any, raw: str) -> Any:
             raise PirqaInputError(f"expected a whole number, got {raw!r}", source=source) from None
     if kind == "Path":
         return Path(raw)
-    return raw
+    if kind == "tuple[str, ...]":
+        return tuple(t.strip() for t in raw.split(",") if t.strip())
+    return raw.strip() if name == "train_device" else raw
+
+
+def env_text(value: Any) -> str:
+    """A settings value as its ``PIRQA_*`` variable's text (the inverse of the parsing)."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, tuple):
+        return ",".join(value)
+    return str(value)
 
 
 @functools.lru_cache(maxsize=1)

@@ -27,8 +27,9 @@ from sqlalchemy import and_, func, or_, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from pirqa.db.models import JOB_FINISHED, JOB_KINDS, Artifact, Job, Team, utcnow
+from pirqa.db.models import JOB_FINISHED, Artifact, Job, Team, utcnow
 from pirqa.errors import PirqaInputError
+from pirqa.params import JOB_KINDS
 
 
 class JobStateError(PirqaInputError):

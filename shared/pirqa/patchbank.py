@@ -23,8 +23,8 @@ from typing import Any
 
 import numpy as np
 
+from pirqa.channels import DEPTH, MIN_DEPTH_STD, check_channels_mask
 from pirqa.errors import PirqaInputError
-from pirqa.model import DEPTH, MIN_DEPTH_STD, check_channels_mask
 
 FORMAT = "pirqa-patchbank"
 VERSION = 1

@@ -31,6 +31,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from pirqa.db import AuditEvent, Job, Upload, utcnow
+from pirqa.queue.app import app, current_settings, db_session, open_store
 from pirqa.storage import ObjectStore
 
 log = logging.getLogger("pirqa.retention")
@@ -151,21 +152,10 @@ def run_retention(session: Session, store: ObjectStore, *, upload_retention_s: f
     return report
 
 
-def _register_task() -> Any:
-    """The beat entry, on the worker side's Celery app (routed to the maintenance queue)."""
-    from pirqa import queue
-
-    @queue.app.task(name=RETENTION_TASK, ignore_result=True, acks_late=False)
-    def retention() -> dict[str, list[str]]:
-        settings = queue.current_settings()
-        with queue.db_session() as session:
-            return run_retention(session, queue.open_store(settings),
-                                 upload_retention_s=float(settings.upload_retention_s)).as_dict()
-
-    return retention
-
-
-try:
-    retention_task = _register_task()
-except ImportError:  # the API alone, without Celery installed
-    retention_task = None
+@app.task(name=RETENTION_TASK, ignore_result=True, acks_late=False)
+def retention_task() -> dict[str, list[str]]:
+    """The beat entry (routed to the maintenance queue): :func:`run_retention` once."""
+    settings = current_settings()
+    with db_session() as session:
+        return run_retention(session, open_store(settings),
+                             upload_retention_s=float(settings.upload_retention_s)).as_dict()

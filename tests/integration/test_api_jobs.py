@@ -169,3 +169,81 @@ def test_concurrent_submits_with_one_key_make_one_job(client, inputs) -> None:
     assert {r.status_code for r in answers} <= {200, 202}
     assert len({r.json()["id"] for r in answers}) == 1
     assert len(client.get("/v1/jobs", headers=team.auth()).json()) == 1
+
+
+# every kind refuses each bad params case at the door, naming the field; nothing is queued
+BAD_PARAMS = [
+    ("project", {"pixel_size": 5}, "project.params.pixel_size"),
+    ("project", {"pixel_size": "0.02"}, "project.params.pixel_size"),
+    ("project", {"guide_height": "tall"}, "project.params.guide_height"),
+    ("project", {"guide": 2.0}, "project.params.guide"),
+    ("complete", {"guide": "tall"}, "complete.params.guide"),
+    ("complete", {"guide_height": 500}, "complete.params.guide_height"),
+    ("complete", {"mesh": "yes"}, "complete.params.mesh"),
+    ("complete", {"tile": 1.5}, "complete.params.tile"),
+    ("complete", {"method": "paint"}, "complete.params.method"),
+    ("complete", {"adapt_minutes": -1}, "complete.params.adapt_minutes"),
+    ("complete", {"min_observed": 1.5}, "complete.params.min_observed"),
+    ("train", {"steps": 0}, "train.params.steps"),
+    ("train", {"method": "gan"}, "train.params.method"),
+    ("train", {"scope": "world"}, "train.params.scope"),
+    ("train", {"learning_rate": 0.1}, "train.params.learning_rate"),
+]
+
+
+@pytest.mark.parametrize(("kind", "params", "field"), BAD_PARAMS)
+def test_bad_params_are_refused_at_submission(client, inputs, kind, params, field) -> None:
+    team, st, up = inputs
+    body = {"kind": kind, "params": params}
+    if kind != "train":
+        body |= {"structure_id": st, "upload_id": up}
+    r = client.post("/v1/jobs", headers=team.auth(), json=body)
+    assert r.status_code == 422, r.text
+    assert field in r.json()["error"]["message"]
+    assert client.get("/v1/jobs", headers=team.auth()).json() == []
+
+
+@pytest.mark.parametrize(("kind", "missing"), [("project", "upload_id"),
+                                               ("complete", "upload_id"),
+                                               ("complete", "structure_id")])
+def test_a_job_without_its_inputs_is_refused_at_submission(client, inputs, kind,
+                                                           missing) -> None:
+    team, st, up = inputs
+    body = {"kind": kind, "structure_id": st, "upload_id": up}
+    del body[missing]
+    r = client.post("/v1/jobs", headers=team.auth(), json=body)
+    assert r.status_code == 422
+    assert f"{kind}.{missing}" in r.json()["error"]["message"]
+    assert client.get("/v1/jobs", headers=team.auth()).json() == []
+
+
+def test_good_params_of_each_kind_are_stored_as_given(client, inputs) -> None:
+    team, st, up = inputs
+    guide = {"outline": [[0, 1.5], [4, 2.5]]}
+    r = client.post("/v1/jobs", headers=team.auth(), json={
+        "kind": "complete", "structure_id": st, "upload_id": up,
+        "params": {"guide_height": guide, "method": "telea", "adapt_minutes": 0,
+                   "min_observed": 0.2}})
+    assert r.status_code == 202, r.text
+    assert r.json()["params"] == {"guide_height": {"outline": [[0.0, 1.5], [4.0, 2.5]]},
+                                  "method": "telea", "adapt_minutes": 0.0, "min_observed": 0.2}
+    # the command line's text forms are accepted too, and stored as values
+    r = _submit(client, team, st, up, params={"guide_height": "1.2,1.5"})
+    assert r.status_code == 202 and r.json()["params"] == {"guide_height": [1.2, 1.5]}
+    r = client.post("/v1/jobs", headers=team.auth(), json={"kind": "train",
+                                                           "params": {"steps": 10}})
+    assert r.status_code == 202 and r.json()["params"] == {"steps": 10}
+
+
+def test_the_openapi_schema_shows_each_kinds_params(client) -> None:
+    schema = client.get("/openapi.json").json()
+    body = schema["paths"]["/v1/jobs"]["post"]["requestBody"]["content"]["application/json"]
+    union = body["schema"]
+    assert set(union["discriminator"]["mapping"]) == {"project", "complete", "train"}
+    components = schema["components"]["schemas"]
+    assert {"pixel_size", "guide_height", "camera_distance"} <= set(
+        components["ProjectParams"]["properties"])
+    assert {"method", "adapt_minutes", "min_observed", "guide_height", "mesh"} <= set(
+        components["CompleteParams"]["properties"])
+    assert {"steps", "scope", "init_from"} <= set(components["TrainParams"]["properties"])
+    assert components["CompleteParams"]["additionalProperties"] is False

@@ -11,6 +11,7 @@ from fixtures_services import wait_for, write_wall
 from sqlalchemy.orm import Session
 
 import pirqa.queue as q
+from pirqa.commands.worker import WORKER_APPS
 from pirqa.config import Settings
 from pirqa.db import Site, Structure, Team, Upload, init_db, make_engine, new_id
 from pirqa.jobs import create_job, get_job, list_artifacts, mark_enqueued
@@ -51,7 +52,7 @@ def test_embedded_workers_run_a_job_and_recover_a_lost_message(tmp_path: Path) -
         mark_enqueued(session, jobs[0], task_id=q.enqueue_job(jobs[0], "project"))
         mark_enqueued(session, jobs[1], task_id=q.new_task_id())
 
-    workers = q.start_embedded_workers(settings)
+    workers = q.start_embedded_workers(settings, apps=WORKER_APPS)
     try:
         t0 = time.monotonic()
 

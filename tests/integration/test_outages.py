@@ -38,6 +38,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 import pirqa.queue as q
+from pirqa.commands.worker import WORKER_APPS
 from pirqa.db import Artifact, Job, init_db, make_engine
 from pirqa.jobs import create_job, get_job, mark_enqueued
 
@@ -182,8 +183,8 @@ def test_a_job_that_always_crashes_its_worker_fails_and_does_not_block_the_queue
     old = stack.procs["projection"]
     old.stop()
     env = {**stack.env, "PYTHONPATH": str(REPO / "tests" / "integration")}
-    argv = [*q.worker_argv(["projection"], hostname=f"crash-{uuid.uuid4().hex[:6]}@test"),
-            "--include", "crash_tasks"]
+    argv = q.worker_argv(["projection"], app=WORKER_APPS["projection"],
+                         hostname=f"crash-{uuid.uuid4().hex[:6]}@test", include=("crash_tasks",))
     worker = Proc("projection", argv, stack.root / "crash-worker.log").start(env)
     stack.procs["projection"] = worker
     try:

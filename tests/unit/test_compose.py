@@ -86,7 +86,7 @@ def test_gpu_inferencer_reserves_a_gpu_under_its_profile(services: dict) -> None
 
 def test_gpu_trainer_reserves_a_gpu_and_trainer_settings_reach_trainer_and_beat(
         services: dict) -> None:
-    from services.trainer.training import TrainerSettings
+    from pirqa.config import Settings
 
     gpu = services["trainer-gpu"]
     assert gpu["profiles"] == ["gpu"] and gpu["build"]["target"] == "gpu"
@@ -106,9 +106,9 @@ def test_gpu_trainer_reserves_a_gpu_and_trainer_settings_reach_trainer_and_beat(
         assert "@postgres:5432/" in env["PIRQA_DATABASE_URL"], name  # the common env too
         defaults = {k: re.sub(r"^\$\{[A-Z_]+:-(.*)\}$", r"\1", str(v)) for k, v in env.items()
                     if k.startswith("PIRQA_TRAIN_")}
-        settings = TrainerSettings.from_env(defaults)
-        assert (settings.min_new_structures, settings.steps) == (20, 2000), name
-    assert TrainerSettings.from_env({"PIRQA_TRAIN_DEVICE": "cuda"}).device == "cuda"
+        settings = Settings.from_env(defaults)
+        assert (settings.train_min_new_structures, settings.train_steps) == (20, 2000), name
+    assert Settings.from_env({"PIRQA_TRAIN_DEVICE": "cuda"}).train_device == "cuda"
     assert services["trainer"]["environment"]["PIRQA_TRAIN_DEVICE"] == "cpu"
 
 

@@ -55,12 +55,16 @@ def test_empty_broker_url_selects_the_filesystem_broker_under_data_dir(tmp_path:
     ("pirqa.training.device", "training"),
     (q.RECONCILE_TASK, "maintenance"),
 ])
-def test_tasks_are_routed_by_name(task: str, queue: str) -> None:
+def test_tasks_are_routed_by_name(task: str, queue: str, tmp_path: Path) -> None:
+    q.configure(Settings.from_env({}, data_dir=tmp_path))
     assert q.app.amqp.router.route({}, task)["queue"].name == queue
 
 
 def test_every_job_kind_task_is_registered() -> None:
-    q.app.loader.import_default_modules()
+    import services.inferencer.completion
+    import services.projector.tasks
+    import services.trainer.tasks  # noqa: F401 - the task modules of the three workers
+
     for kind, name in q.JOB_TASKS.items():
         assert name in q.app.tasks, kind
         assert isinstance(q.app.tasks[name], q.PirqaTask)
@@ -138,7 +142,9 @@ def embedded(tmp_path: Path):
     engine = make_engine(settings.database_url)
     yield settings, engine
     engine.dispose()
-    q._resources.reset()
+    from pirqa.queue.app import _resources
+
+    _resources.reset()
 
 
 def _write_wall(path: Path) -> dict:
@@ -250,6 +256,26 @@ def test_rerun_overwrites_the_same_artifacts(embedded, tmp_path: Path) -> None:
     keys = [o.key for o in store_from_settings(settings).list(
         f"teams/{seeded['team_id']}/jobs/{job_id}/")]
     assert len(keys) == 5
+
+
+def test_the_worker_reads_the_params_with_the_submission_model(embedded,
+                                                               tmp_path: Path) -> None:
+    """A job whose params bypassed the API fails in the worker with the error the API's
+    model gives: the same model (pirqa.params), no second validator."""
+    import services.projector.tasks as pt
+    from pirqa.params import parse_params
+
+    settings, engine = embedded
+    seeded = _seed(settings, engine, tmp_path / "wall.ply", _write_wall(tmp_path / "wall.ply"))
+    for params in ({"pixel_size": 5}, {"guide": 2.0}, {"guide_height": "tall"}):
+        job_id = _job(engine, seeded, params=params)
+        assert pt.project.apply(args=[job_id]).get()["outcome"] == "failed"
+        with pytest.raises(PirqaInputError) as err:
+            parse_params("project", params)
+        expected = f"{err.value.source}: {err.value.message}"
+        assert _state(engine, job_id).error.rstrip(".") == expected.rstrip(".")
+    ok = _job(engine, seeded, params={"guide_height": "1.5", "pixel_size": 0.03})
+    assert pt.project.apply(args=[ok]).get()["outcome"] == "succeeded"
 
 
 def test_bad_input_fails_at_once_with_a_sentence(embedded, tmp_path: Path) -> None:
@@ -368,7 +394,9 @@ def test_reconciler_resends_a_lost_message_and_leaves_waiting_ones(embedded,
     assert q.queue_depths(settings)["projection"] == 2
     # lose one message: delete its file from the embedded broker's queue folder
     lost_task = _state(engine, lost).task_id
-    for path in q._fs_messages(settings, "projection"):
+    from pirqa.queue.broker import _fs_messages
+
+    for path in _fs_messages(settings, "projection"):
         if lost_task in path.read_text():
             path.unlink()
     assert q.waiting_task_ids(settings) == {_state(engine, waiting).task_id}
@@ -514,14 +542,25 @@ def test_worker_command_refuses_bad_arguments(argv: list[str], message: str,
 
 
 def test_worker_command_line_names_the_queues_and_limits() -> None:
-    argv = q.worker_argv(["inference"], concurrency=1, hostname="inference@gpu0",
-                         metrics_port=9101)
-    assert argv[1:5] == ["-m", "celery", "-A", "pirqa.queue"]
+    argv = q.worker_argv(["inference"], app="services.inferencer.worker", concurrency=1,
+                         hostname="inference@gpu0", metrics_port=9101)
+    assert argv[1:6] == ["-m", "celery", "-A", "services.inferencer.worker", "worker"]
     assert argv[argv.index("-Q") + 1] == "inference"
     assert argv[argv.index("--concurrency") + 1] == "1"
     assert argv[argv.index("--metrics-port") + 1] == "9101"
-    beat = q.worker_argv([q.MAINTENANCE_QUEUE], beat=True, schedule="/x/beat-schedule")
+    beat = q.worker_argv([q.MAINTENANCE_QUEUE], app="services.trainer.worker", beat=True,
+                         schedule="/x/beat-schedule")
     assert "--beat" in beat and beat[beat.index("--schedule") + 1] == "/x/beat-schedule"
+
+
+def test_a_worker_of_several_queues_includes_each_queues_entry_point() -> None:
+    from pirqa.commands.worker import worker_apps
+
+    app, include = worker_apps(["projection", "inference", "training"])
+    assert app == "services.projector.worker"
+    assert include == ("services.inferencer.worker", "services.trainer.worker")
+    argv = q.worker_argv(["projection", "inference"], app=app, include=include[:1])
+    assert argv[argv.index("--include") + 1] == "services.inferencer.worker"
 
 
 def test_reconfiguring_moves_sending_to_the_new_broker(tmp_path: Path) -> None:

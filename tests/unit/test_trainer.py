@@ -11,23 +11,29 @@ import pytest
 import torch
 from wall_arrays import wall_image
 
+from pirqa.config import Settings
 from pirqa.errors import PirqaInputError
+from pirqa.params import parse_params
 from pirqa.patchbank import PatchBank
 from pirqa.storage import LocalStore
 from pirqa.train import LAST, TrainConfig, read_checkpoint, train
 from services.trainer.training import (
     ImageSource,
     StoreCheckpoints,
-    TrainerSettings,
     bank_key,
     idempotency_key,
     latest_images,
     manifest_digest,
     new_structures,
+    scheduled_job_params,
     split_columns,
-    train_params,
     update_bank,
 )
+
+
+def train_params(params: dict):
+    """What the training worker reads: the job's params through the one model of its kind."""
+    return parse_params("train", params)
 
 
 def _img(i: str, sha: str = "", structure: str | None = None) -> ImageSource:
@@ -46,7 +52,7 @@ def test_params_defaults_and_values() -> None:
     p = train_params({"steps": 7, "discriminator": "patch", "use_sim": False,
                       "generator": "tiny", "data": ["a", "b"], "held_out": 0.3})
     assert (p.steps, p.discriminator, p.use_sim, p.generator, p.data, p.held_out) == (
-        7, "patch", False, "tiny", ("a", "b"), 0.3)
+        7, "patch", False, "tiny", ["a", "b"], 0.3)
     assert p.checkpoint_interval == 1
 
 
@@ -56,7 +62,8 @@ def test_params_defaults_and_values() -> None:
     ({"generator": "huge"}, "params.generator"), ({"use_sim": "no"}, "params.use_sim"),
     ({"held_out": 0.9}, "params.held_out"), ({"held_out": float("nan")}, "params.held_out"),
     ({"data": []}, "params.data"), ({"data": "job"}, "params.data"),
-    ({"scope": "world"}, "params.scope"), ({"learning_rate": 1}, "params"),
+    ({"scope": "world"}, "params.scope"), ({"learning_rate": 1}, "params.learning_rate"),
+    ({"steps": "7"}, "params.steps"), ({"data": ["a", ""]}, "params.data.1"),
 ])
 def test_bad_params_are_named(params: dict, source: str) -> None:
     with pytest.raises(PirqaInputError) as err:
@@ -65,14 +72,29 @@ def test_bad_params_are_named(params: dict, source: str) -> None:
 
 
 def test_trainer_settings_from_env() -> None:
-    s = TrainerSettings.from_env({"PIRQA_TRAIN_MIN_NEW_STRUCTURES": "3",
-                                  "PIRQA_TRAIN_SHARED_TEAMS": " a, b ,,", "PIRQA_TRAIN_STEPS": "9"})
-    assert (s.min_new_structures, s.shared_teams, s.steps) == (3, ("a", "b"), 9)
-    assert s.job_params()["init_from"] == "active" and s.job_params()["steps"] == 9
-    assert TrainerSettings.from_env({}).min_new_structures == 20
+    s = Settings.from_env({"PIRQA_TRAIN_MIN_NEW_STRUCTURES": "3",
+                           "PIRQA_TRAIN_SHARED_TEAMS": " a, b ,,", "PIRQA_TRAIN_STEPS": "9",
+                           "PIRQA_TRAIN_DEVICE": " cuda:1 "})
+    assert (s.train_min_new_structures, s.train_shared_teams, s.train_steps,
+            s.train_device) == (3, ("a", "b"), 9, "cuda:1")
+    params = scheduled_job_params(s)
+    assert params["init_from"] == "active" and params["steps"] == 9
+    assert parse_params("train", params).steps == 9  # the beat's jobs pass the job contract
+    assert Settings.from_env({}).train_min_new_structures == 20
     with pytest.raises(PirqaInputError) as err:
-        TrainerSettings.from_env({"PIRQA_TRAIN_MIN_NEW_STRUCTURES": "0"})
+        Settings.from_env({"PIRQA_TRAIN_MIN_NEW_STRUCTURES": "0"})
     assert err.value.source == "PIRQA_TRAIN_MIN_NEW_STRUCTURES"
+    with pytest.raises(PirqaInputError) as err:
+        Settings.from_env({"PIRQA_TRAIN_DEVICE": "gpu"})
+    assert err.value.source == "PIRQA_TRAIN_DEVICE"
+
+
+def test_the_params_lists_match_the_trainer_and_the_model() -> None:
+    from pirqa.model import GENERATOR_CONFIGS
+    from pirqa.params import GENERATORS, TRAIN_METHODS
+    from pirqa.train import METHODS
+
+    assert TRAIN_METHODS == tuple(METHODS) and GENERATORS == tuple(GENERATOR_CONFIGS)
 
 
 # ----------------------------------------------------------------- manifest, idempotency

@@ -10,7 +10,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from pirqa.db import AuditEvent, utcnow
-from services.api.deps import Principal
+from services.api.auth.service import Principal
 
 
 def record(session: Session, *, key: Principal | None, action: str,

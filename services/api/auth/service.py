@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import hashlib
 import secrets
+from dataclasses import dataclass
 from datetime import datetime, timedelta
 
 from sqlalchemy import select
@@ -26,7 +27,6 @@ from sqlalchemy.orm import Session
 
 from pirqa.db import ROLES, ApiKey, Team, new_id, utcnow
 from pirqa.errors import PirqaInputError
-from services.api.deps import Principal
 
 TOKEN_PREFIX = "pq_"
 PREFIX_LEN = 11  # "pq_" + 8 characters: enough to tell keys apart in a listing
@@ -34,6 +34,31 @@ PREFIX_LEN = 11  # "pq_" + 8 characters: enough to tell keys apart in a listing
 LAST_USED_RESOLUTION = timedelta(seconds=60)
 MAX_ROTATION_OVERLAP_S = 24 * 3600
 MAX_KEY_LIFETIME = timedelta(days=3650)
+
+
+@dataclass(frozen=True)
+class Principal:
+    """Who is calling: the key's id, prefix and role, and its team."""
+
+    key_id: str
+    prefix: str
+    role: str
+    team_id: str
+    team_name: str
+    client_addr: str | None = None
+
+    @property
+    def actor(self) -> str:
+        """How the audit log names this caller."""
+        return f"key:{self.prefix}"
+
+    @property
+    def can_write(self) -> bool:
+        return self.role in ("operator", "member")
+
+    @property
+    def is_operator(self) -> bool:
+        return self.role == "operator"
 
 
 def hash_token(token: str) -> str:

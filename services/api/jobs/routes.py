@@ -5,6 +5,7 @@ from typing import Annotated, Literal
 from fastapi import APIRouter, BackgroundTasks, Header, Query, Response
 
 from pirqa.db import Job
+from pirqa.params import JobKind
 from services.api.audit import service as audit
 from services.api.deps import CurrentKey, SessionDep, SettingsDep, WriterKey, require_writer
 from services.api.errors import COMMON_ERRORS, MAX_OFFSET, error_responses, not_found
@@ -38,7 +39,7 @@ def submit_job(body: JobCreate, key: WriterKey, session: SessionDep, settings: S
                      details={"kind": job.kind, "structure_id": job.structure_id,
                               "upload_id": job.upload_id}, commit=False)
 
-    job, created = service.submit(session, team_id=key.team_id, body=body,
+    job, created = service.submit(session, team_id=key.team_id, request=body,
                                   idempotency_key=idempotency_key,
                                   max_attempts=settings.job_max_attempts,
                                   retry_after_s=settings.quota_retry_after_s,
@@ -52,7 +53,7 @@ def submit_job(body: JobCreate, key: WriterKey, session: SessionDep, settings: S
 def list_jobs(key: CurrentKey, session: SessionDep,
               state: Literal["queued", "running", "succeeded", "failed", "cancelled"]
               | None = None,
-              kind: Literal["project", "complete", "train"] | None = None,
+              kind: JobKind | None = None,
               limit: Annotated[int, Query(ge=1, le=1000)] = 100,
               offset: Annotated[int, Query(ge=0, le=MAX_OFFSET)] = 0) -> list[Job]:
     """List the team's jobs, newest first."""

@@ -1,32 +1,64 @@
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from pirqa.params import CompleteParams, JobKind, ProjectParams, TrainParams
 
-class JobCreate(BaseModel):
+Id = Annotated[str, Field(max_length=36)]
+
+
+class _JobCreate(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    kind: Literal["project", "complete", "train"]
-    structure_id: str | None = Field(default=None, max_length=36)
-    upload_id: str | None = Field(default=None, max_length=36)
-    model_version_id: str | None = Field(default=None, max_length=36)
-    params: dict[str, Any] | None = None
+
+
+class ProjectJobCreate(_JobCreate):
+    """A projection: the structure's part of a committed upload, to an MCOP image."""
+
+    kind: Literal["project"]
+    structure_id: Id = Field(description="the structure whose footprint to cut out")
+    upload_id: Id = Field(description="the committed cloud upload")
+    params: ProjectParams = Field(default_factory=ProjectParams)
+
+
+class CompleteJobCreate(_JobCreate):
+    """A completion: project, inpaint, reproject, merge and mesh one structure."""
+
+    kind: Literal["complete"]
+    structure_id: Id = Field(description="the structure whose footprint to restore")
+    upload_id: Id = Field(description="the committed cloud upload")
+    model_version_id: Id | None = Field(default=None, description="default: the team's active "
+                                                                  "model, else the shared one")
+    params: CompleteParams = Field(default_factory=CompleteParams)
+
+
+class TrainJobCreate(_JobCreate):
+    """A training: fine-tune the team's (or the shared) model on its projections."""
+
+    kind: Literal["train"]
+    params: TrainParams = Field(default_factory=TrainParams)
+
+
+# one schema per job kind, told apart by ``kind`` (the OpenAPI schema shows each one's params)
+JobCreate = Annotated[ProjectJobCreate | CompleteJobCreate | TrainJobCreate,
+                      Field(discriminator="kind")]
 
 
 class JobPublic(BaseModel):
     model_config = ConfigDict(from_attributes=True)
     id: str
     team_id: str
-    kind: str
+    kind: JobKind
     state: Literal["queued", "running", "succeeded", "failed", "cancelled"]
     stage: str | None
     progress: float = Field(ge=0, le=1)
     attempts: int
     max_attempts: int
     error: str | None = Field(description="what went wrong, as a sentence a user can act on")
-    params: dict[str, Any]
+    params: dict[str, Any] = Field(description="the params the client set (the others take "
+                                               "their defaults)")
     structure_id: str | None
     upload_id: str | None
     model_version_id: str | None = Field(

@@ -10,6 +10,8 @@ from sqlalchemy.orm import Session
 from pirqa import jobs
 from pirqa.db import Job, Structure, Team, Upload
 from pirqa.errors import PirqaInputError
+from pirqa.params import stored_params
+from pirqa.queue import send
 from services.api.errors import Conflict, Invalid, not_found
 from services.api.jobs.schemas import JobCreate
 from services.api.models import service as models
@@ -18,13 +20,22 @@ from services.api.quotas import check_jobs
 log = logging.getLogger("pirqa.api.jobs")
 
 
-def _queue():
-    """The worker side's queue module, or None where it is not installed."""
-    try:
-        from pirqa import queue
-    except ImportError:
-        return None
-    return queue
+@dataclass(frozen=True)
+class _Request:
+    """A submission, whatever its kind: the row's columns and the params the client set."""
+
+    kind: str
+    structure_id: str | None
+    upload_id: str | None
+    model_version_id: str | None
+    params: dict
+
+    @classmethod
+    def of(cls, body: JobCreate) -> _Request:
+        return cls(kind=body.kind, structure_id=getattr(body, "structure_id", None),
+                   upload_id=getattr(body, "upload_id", None),
+                   model_version_id=getattr(body, "model_version_id", None),
+                   params=stored_params(body.params))
 
 
 def get(session: Session, *, team_id: str, job_id: str) -> Job | None:
@@ -52,7 +63,7 @@ class _Preflight:
     quota_queued_jobs: int | None
 
 
-def _preflight(session: Session, *, team_id: str, body: JobCreate,
+def _preflight(session: Session, *, team_id: str, body: _Request,
                idempotency_key: str | None) -> _Preflight:
     def sub(stmt):
         return stmt.limit(1).scalar_subquery()
@@ -74,10 +85,7 @@ def _preflight(session: Session, *, team_id: str, body: JobCreate,
                       upload_state=row[2], quota_queued_jobs=row[3])
 
 
-def _check_inputs(session: Session, *, team_id: str, body: JobCreate, pre: _Preflight) -> None:
-    if body.kind == "project" and (body.structure_id is None or body.upload_id is None):
-        raise Invalid("a project job needs structure_id (what to cut out) and upload_id (the "
-                      "committed cloud)")
+def _check_inputs(session: Session, *, team_id: str, body: _Request, pre: _Preflight) -> None:
     if body.structure_id is not None and not pre.structure_found:
         raise not_found("structure", body.structure_id)
     if body.upload_id is not None:
@@ -89,27 +97,25 @@ def _check_inputs(session: Session, *, team_id: str, body: JobCreate, pre: _Pref
     if body.model_version_id is not None and models.get(
             session, team_id=team_id, model_id=body.model_version_id) is None:
         raise not_found("model version", body.model_version_id)
-    queue = _queue()
-    tasks = getattr(queue, "JOB_TASKS", None)
-    if tasks is not None and body.kind not in tasks:
+    if body.kind not in send.JOB_TASKS:
         raise Invalid(f"jobs of kind {body.kind!r} cannot run on this installation yet; "
-                      f"available: {', '.join(sorted(tasks))}")
+                      f"available: {', '.join(sorted(send.JOB_TASKS))}")
 
 
-def _same_request(job: Job, body: JobCreate) -> bool:
+def _same_request(job: Job, body: _Request) -> bool:
     return (job.kind, job.structure_id, job.upload_id, job.model_version_id,
             job.params or {}) == (body.kind, body.structure_id, body.upload_id,
-                                  body.model_version_id, body.params or {})
+                                  body.model_version_id, body.params)
 
 
-def _twin(job: Job, body: JobCreate, idempotency_key: str | None) -> tuple[Job, bool]:
+def _twin(job: Job, body: _Request, idempotency_key: str | None) -> tuple[Job, bool]:
     if not _same_request(job, body):
         raise Conflict(f"the Idempotency-Key {idempotency_key!r} was used for a different job "
                        f"({job.id}); use a new key for a new job")
     return job, False
 
 
-def submit(session: Session, *, team_id: str, body: JobCreate, idempotency_key: str | None,
+def submit(session: Session, *, team_id: str, request: JobCreate, idempotency_key: str | None,
            max_attempts: int, retry_after_s: int = 30,
            on_create: Callable[[Job], None] | None = None,
            send_later: Callable[..., None] | None = None) -> tuple[Job, bool]:
@@ -122,6 +128,7 @@ def submit(session: Session, *, team_id: str, body: JobCreate, idempotency_key: 
     ``send_later(fn, *args, **kwargs)`` (a route's background tasks) it goes out after the
     answer, so the client does not wait for the broker.
     """
+    body = _Request.of(request)
     if idempotency_key is not None:
         idempotency_key = idempotency_key.strip()
         if not 1 <= len(idempotency_key) <= 255 or not idempotency_key.isprintable():
@@ -134,8 +141,7 @@ def submit(session: Session, *, team_id: str, body: JobCreate, idempotency_key: 
     _check_inputs(session, team_id=team_id, body=body, pre=pre)
     if pre.quota_queued_jobs is not None:  # locks the team row, reads the quota again
         check_jobs(session, team_id=team_id, retry_after_s=retry_after_s)
-    queue = _queue()
-    task_id = queue.new_task_id() if queue is not None else None
+    task_id = send.new_task_id()
     ours: list[str] = []
 
     def created(job: Job) -> None:
@@ -150,24 +156,17 @@ def submit(session: Session, *, team_id: str, body: JobCreate, idempotency_key: 
                           check_existing=False, before_commit=created, task_id=task_id)
     if job.id not in ours:  # a concurrent request with the same key made it first
         return _twin(job, body, idempotency_key)
-    if task_id is None:
-        log.warning("pirqa.queue is not installed: job %s stays queued", job.id)
-    elif send_later is not None:  # the kind was checked against the queue's tasks above
-        send_later(queue.send_job, job.id, job.kind, task_id=task_id)
+    if send_later is not None:  # the kind was checked against the queue's tasks above
+        send_later(send.send_job, job.id, job.kind, task_id=task_id)
     else:
-        queue.send_job(job.id, job.kind, task_id=task_id)
+        send.send_job(job.id, job.kind, task_id=task_id)
     return job, True
 
 
 def enqueue(session: Session, *, job: Job) -> None:
-    """Send the queued job to its worker queue; without a queue module it stays queued and
-    the reconciler sends it once one runs."""
-    queue = _queue()
-    if queue is None:
-        log.warning("pirqa.queue is not installed: job %s stays queued", job.id)
-        return
+    """Send the queued job to its worker queue (a broker fault leaves it to the reconciler)."""
     try:
-        task_id = queue.enqueue_job(job.id, job.kind)
+        task_id = send.enqueue_job(job.id, job.kind)
     except PirqaInputError as exc:
         jobs.fail(session, job.id, error=exc.message)
         return

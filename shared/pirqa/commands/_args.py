@@ -3,23 +3,15 @@
 from __future__ import annotations
 
 import argparse
-import json
 
 
 def guide(text: str):
     """A height, comma-separated heights along the footprint, or a JSON guide object
-    (``{"per_metre": [...]}`` or ``{"outline": [[distance_m, height_m], ...]}``)."""
-    text = text.strip()
-    if text.startswith("{"):
-        try:
-            return json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise argparse.ArgumentTypeError(f"the guide is not valid JSON: {exc}") from None
+    (``{"per_metre": [...]}`` or ``{"outline": [[distance_m, height_m], ...]}``): the forms
+    a job's ``guide_height`` accepts (:func:`pirqa.params.guide_value`)."""
+    from pirqa.params import guide_value
+
     try:
-        values = [float(x) for x in text.split(",") if x.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"{text!r} is not a height, a list of heights or a JSON guide") from None
-    if not values:
-        raise argparse.ArgumentTypeError("give at least one height")
-    return values[0] if len(values) == 1 else values
+        return guide_value(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None

@@ -93,7 +93,7 @@ def run(args) -> int:
                                              expected_height_m=props.get("expected_height_m"))
             upload = api.upload_file(data / "input.ply")
             _say(f"4/6 uploaded {upload['size_bytes']:,} bytes in parts and committed them")
-            params = {} if args.guide_height is None else {"guide": args.guide_height}
+            params = {} if args.guide_height is None else {"guide_height": args.guide_height}
             job = api.submit_job("complete", structure["id"], upload["id"], params)
             _say(f"5/6 submitted complete job {job['id']}")
 

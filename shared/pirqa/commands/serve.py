@@ -36,17 +36,11 @@ def register(sub) -> None:
 
 
 def start_workers(settings):
-    """Start the embedded workers if the queue module offers them; return a handle or None."""
-    try:
-        from pirqa import queue
-    except ImportError:
-        log.warning("pirqa.queue is not installed: jobs stay queued until a worker runs")
-        return None
-    start = getattr(queue, "start_embedded_workers", None)
-    if start is None:
-        log.warning("this pirqa.queue cannot start embedded workers; start 'pirqa worker'")
-        return None
-    return start(settings)
+    """Start the embedded workers (one per queue, and beat); return their handle."""
+    from pirqa.commands.worker import WORKER_APPS
+    from pirqa.queue.embedded import start_embedded_workers
+
+    return start_embedded_workers(settings, apps=WORKER_APPS)
 
 
 class _Terminated(Exception):

@@ -23,6 +23,18 @@ from pirqa.errors import PirqaInputError
 
 QUEUES = ("projection", "inference", "training")
 GPU_QUEUES = ("inference", "training")
+# each queue's worker entry point: the module that configures the Celery app and imports the
+# task modules that worker runs (the maintenance queue is consumed by the beat process)
+WORKER_APPS = {"projection": "services.projector.worker",
+               "inference": "services.inferencer.worker",
+               "training": "services.trainer.worker",
+               "maintenance": "services.trainer.worker"}
+
+
+def worker_apps(queues: list[str]) -> tuple[str, tuple[str, ...]]:
+    """The entry point of the first queue's worker, and those of the others to include."""
+    apps = list(dict.fromkeys(WORKER_APPS[q] for q in queues))
+    return apps[0], tuple(apps[1:])
 
 
 def parse_queues(text: str) -> list[str]:
@@ -70,7 +82,7 @@ def _exec(argv: list[str], *, role: str) -> int:
 
 
 def run_worker(args: argparse.Namespace) -> int:
-    from pirqa.queue import worker_argv
+    from pirqa.queue.embedded import worker_argv
 
     queues = parse_queues(args.queues)
     if args.concurrency < 1:
@@ -82,18 +94,20 @@ def run_worker(args: argparse.Namespace) -> int:
                               "worker per GPU (CUDA_VISIBLE_DEVICES=n) instead of raising "
                               "--concurrency", source="--concurrency")
     hostname = args.hostname or f"{'+'.join(queues)}@{socket.gethostname()}"
-    argv = worker_argv(queues, concurrency=args.concurrency, hostname=hostname,
-                       loglevel=args.loglevel, metrics_port=args.metrics_port)
+    app, include = worker_apps(queues)
+    argv = worker_argv(queues, app=app, include=include, concurrency=args.concurrency,
+                       hostname=hostname, loglevel=args.loglevel, metrics_port=args.metrics_port)
     return _exec(argv, role="worker")
 
 
 def run_beat(args: argparse.Namespace) -> int:
     from pirqa.config import get_settings
-    from pirqa.queue import MAINTENANCE_QUEUE, worker_argv
+    from pirqa.queue.app import MAINTENANCE_QUEUE
+    from pirqa.queue.embedded import worker_argv
 
     settings = get_settings()
     settings.data_dir.mkdir(parents=True, exist_ok=True)
-    argv = worker_argv([MAINTENANCE_QUEUE], concurrency=1,
+    argv = worker_argv([MAINTENANCE_QUEUE], app=WORKER_APPS[MAINTENANCE_QUEUE], concurrency=1,
                        hostname=f"beat@{socket.gethostname()}", loglevel=args.loglevel,
                        beat=True, schedule=str(settings.data_dir / "beat-schedule"),
                        metrics_port=args.metrics_port)

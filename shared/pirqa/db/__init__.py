@@ -11,7 +11,6 @@ from pathlib import Path
 
 from pirqa.db.models import (
     JOB_FINISHED,
-    JOB_KINDS,
     JOB_STATES,
     MODEL_STATES,
     ROLES,
@@ -31,6 +30,7 @@ from pirqa.db.models import (
     utcnow,
 )
 from pirqa.db.session import make_engine, make_sessionmaker, session_scope
+from pirqa.params import JOB_KINDS
 
 MIGRATIONS_DIR = Path(__file__).with_name("migrations")
 

@@ -29,7 +29,6 @@ from sqlalchemy import (
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
 ROLES = ("operator", "member", "viewer")
-JOB_KINDS = ("project", "complete", "train")
 JOB_STATES = ("queued", "running", "succeeded", "failed", "cancelled")
 JOB_FINISHED = ("succeeded", "failed", "cancelled")
 UPLOAD_STATES = ("created", "committed", "aborted")

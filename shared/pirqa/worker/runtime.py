@@ -2,7 +2,8 @@
 
 A CUDA context does not survive ``fork``: a parent that touched CUDA hands its children a
 broken one. The Celery parent therefore never imports torch; each pool child picks its device
-and loads its model on first use and keeps them for the next tasks.
+and loads its models on first use and keeps them for the next tasks. Used by the inference and
+the training workers.
 """
 
 from __future__ import annotations
@@ -28,14 +29,20 @@ def device() -> Any:
         return _state["device"]
 
 
-def cached_model(key: str, load: Callable[[Any], Any]) -> Any:
-    """Return the model ``key`` of this process, building it with ``load(device)`` once."""
+def cached_model(key: str, load: Callable[[Any], Any], *, keep: int | None = None) -> Any:
+    """Return the model ``key`` of this process, building it with ``load(device)`` once.
+
+    With ``keep``, at most that many models stay loaded: the oldest ones are dropped first.
+    """
     dev = device()
     with _lock:
         models = _state.setdefault("models", {})
         if key not in models:
             models[key] = load(dev)
-        return models[key]
+        model = models[key]
+        while keep is not None and len(models) > keep:  # insertion order: oldest first
+            models.pop(next(iter(models)))
+        return model
 
 
 def device_info() -> dict[str, Any]:

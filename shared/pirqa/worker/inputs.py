@@ -1,0 +1,101 @@
+"""A job's inputs: its upload and structure rows, and the committed cloud they point to.
+
+Shared by the projection and completion workers: both read the structure's footprint and the
+committed upload of a survey, then fetch and read the cloud through the object store.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from pirqa.errors import PirqaInputError
+from pirqa.queue.app import db_session
+from pirqa.queue.task import JobContext
+
+if TYPE_CHECKING:
+    from pirqa.cloud import PointCloud
+
+
+@dataclass(frozen=True)
+class JobInput:
+    """The rows a projection or completion needs, read once: plain values, no session."""
+
+    upload_key: str
+    upload_filename: str
+    footprint: dict[str, Any]
+    expected_height_m: float | None
+    crs: str | None
+    team_max_points: int | None = None  # the team's quota_job_points
+
+
+def load_input(upload_id: str | None, structure_id: str | None) -> JobInput:
+    """Read the upload and structure of a job that reads a cloud (both must still exist)."""
+    from pirqa.db import Site, Structure, Team, Upload
+
+    if not upload_id:
+        raise PirqaInputError("the job needs an upload_id (a committed cloud upload)",
+                              source="upload_id")
+    if not structure_id:
+        raise PirqaInputError("the job needs a structure_id (the footprint to project)",
+                              source="structure_id")
+    with db_session() as session:
+        upload = session.get(Upload, upload_id)
+        if upload is None:
+            raise PirqaInputError("the job's upload was deleted; upload the cloud again and "
+                                  "submit a new job", source="upload_id")
+        if upload.state != "committed":
+            raise PirqaInputError(f"the job's upload is {upload.state}, not committed; commit "
+                                  "it before projecting", source="upload_id")
+        structure = session.get(Structure, structure_id)
+        if structure is None:
+            raise PirqaInputError("the job's structure was deleted; create it again and submit "
+                                  "a new job", source="structure_id")
+        site = session.get(Site, structure.site_id)
+        team = session.get(Team, upload.team_id)
+        return JobInput(upload_key=upload.object_key, upload_filename=upload.filename,
+                        footprint=dict(structure.footprint),
+                        expected_height_m=structure.expected_height_m,
+                        crs=site.crs if site is not None else None,
+                        team_max_points=team.quota_job_points if team else None)
+
+
+def _suffix(filename: str) -> str:
+    name = filename.lower()
+    for ext in (".laz", ".las", ".ply", ".xyzrgb", ".xyz", ".txt"):
+        if name.endswith(ext):
+            return ext
+    return Path(name).suffix or ".bin"
+
+
+def points_budget(installation: int, team: int | None) -> int:
+    """The points a job may read: the installation's budget, lowered by the team's quota."""
+    return installation if team is None else min(installation, team)
+
+
+def fetch_cloud(ctx: JobContext, job: JobInput, *, downloaded: float, read: float) -> PointCloud:
+    """Stages ``download`` and ``read``: the job's committed upload as a PointCloud.
+
+    Errors name the uploaded file, never the worker's temporary path; the local copy is
+    deleted as soon as it is read (a cloud can be tens of GB).
+    """
+    from pirqa.io import read_cloud
+    from pirqa.storage import ObjectNotFoundError
+
+    with ctx.stage("download", until=downloaded):
+        try:
+            path = ctx.download(job.upload_key, "cloud" + _suffix(job.upload_filename))
+        except ObjectNotFoundError:
+            raise PirqaInputError("the uploaded cloud is no longer in the object store; upload "
+                                  "it again and submit a new job",
+                                  source=job.upload_filename) from None
+    with ctx.stage("read", until=read):
+        try:
+            cloud = read_cloud(path, max_points=points_budget(ctx.settings.max_job_points,
+                                                              job.team_max_points))
+        except PirqaInputError as exc:
+            raise type(exc)(exc.message, source=job.upload_filename) from None
+        ctx.count_points(len(cloud))
+        path.unlink(missing_ok=True)
+    return cloud
