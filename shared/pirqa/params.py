@@ -212,13 +212,17 @@ def parse_params(kind: str, params: dict[str, Any] | None) -> Any:
     try:
         return model.model_validate(params or {})
     except ValidationError as exc:
-        first = exc.errors()[0]
-        where = _where(tuple(first.get("loc", ())))
-        msg = first.get("msg", "invalid")
-        if first.get("type") == "extra_forbidden":
-            msg = (f"unknown parameter for a {kind} job; use "
-                   f"{', '.join(model.model_fields)}")
-        raise PirqaInputError(msg.removeprefix("Value error, "), source=where) from None
+        errors = exc.errors()
+    # unknown names first (a misspelt name explains the rest), all of them in one message
+    unknown = [e for e in errors if e.get("type") == "extra_forbidden"]
+    if unknown:
+        names = ", ".join(str(e["loc"][-1]) for e in unknown)
+        raise PirqaInputError(f"unknown parameter(s) {names} for a {kind} job; use "
+                              f"{', '.join(model.model_fields)}",
+                              source=_where(tuple(unknown[0]["loc"])))
+    first = errors[0]
+    raise PirqaInputError(str(first.get("msg", "invalid")).removeprefix("Value error, "),
+                          source=_where(tuple(first.get("loc", ()))))
 
 
 def stored_params(params: BaseModel | None) -> dict[str, Any]:

@@ -55,8 +55,6 @@ def run(args: argparse.Namespace) -> int:
     import uvicorn
 
     from pirqa.config import get_settings
-    from pirqa.db import init_db
-    from services.api.main import create_app
 
     settings = get_settings()
     api_workers = args.api_workers if args.api_workers is not None else settings.api_workers
@@ -68,6 +66,10 @@ def run(args: argparse.Namespace) -> int:
               "embedded SQLite database takes one", file=sys.stderr)
         return 2
     metrics_dir = _share_metrics(settings)
+    # after _share_metrics: the API imports the queue, which imports prometheus_client
+    from pirqa.db import init_db
+    from services.api.main import create_app
+
     logging.basicConfig(level=settings.log_level.upper(),
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     init_db(settings.database_url)
