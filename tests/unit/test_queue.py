@@ -577,6 +577,21 @@ def test_reconfiguring_moves_sending_to_the_new_broker(tmp_path: Path) -> None:
         q.app.backend.path)
 
 
+def test_reconfiguring_back_and_forth_never_reuses_a_closed_pool(tmp_path: Path) -> None:
+    first = Settings.from_env({}, data_dir=tmp_path / "a")
+    second = Settings.from_env({}, data_dir=tmp_path / "b")
+    for settings in (first, second, first, first.replace(train_steps=7), second, first):
+        q.configure(settings)
+        q.enqueue_job(new_id(), "project")  # a closed pool raises "Acquire on closed pool"
+    assert q.queue_depths(first)["projection"] == 4
+    assert q.queue_depths(second)["projection"] == 2
+    # settings that differ outside the broker keep the broker's connections
+    q.configure(first)
+    pool = q.app.pool
+    q.configure(first.replace(train_steps=9))
+    assert q.app.pool is pool
+
+
 def test_database_down_at_start_retries_the_message_with_backoff(tmp_path: Path,
                                                                  monkeypatch) -> None:
     import services.projector.tasks as pt

@@ -166,14 +166,16 @@ def configure(settings: Settings) -> Celery:
     global _settings
     if _settings == settings:
         return app
+    same_broker = _settings is not None and celery_config(_settings) == celery_config(settings)
     _settings = settings
-    conf = celery_config(settings)
+    _resources.reset()
+    if same_broker:  # another database or store, the same broker: keep its connections
+        return app
     if settings.embedded_broker:
         for folder in broker_folders(settings).values():
             folder.mkdir(parents=True, exist_ok=True)
-    app.conf.update(conf)
+    app.conf.update(celery_config(settings))
     _forget_connections()
-    _resources.reset()
     return app
 
 
@@ -182,10 +184,12 @@ def _forget_connections() -> None:
 
     Celery caches them on first use and has no public call to rebuild them for a new broker.
     """
-    if app._pool is not None:
-        with contextlib.suppress(Exception):
-            app._pool.force_close_all()
-        app._pool = None
+    from kombu import pools
+
+    # app.pool is kombu's process-wide pool for the broker URL: closing it without dropping
+    # it from kombu's registry would hand the closed pool to the next use of that URL
+    pools.reset()
+    app._pool = None
     amqp = app.__dict__.get("amqp")
     if amqp is not None:
         amqp._producer_pool = None
