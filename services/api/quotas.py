@@ -15,7 +15,8 @@ from dataclasses import dataclass
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from pirqa.db import Artifact, Job, Team, Upload
+from pirqa.db import Job, Team
+from pirqa.jobs import storage_used
 from services.api.errors import ApiError, TooLarge
 
 
@@ -29,10 +30,7 @@ class Usage:
 
 
 def usage(session: Session, *, team_id: str) -> Usage:
-    uploads = session.scalar(select(func.coalesce(func.sum(Upload.size_bytes), 0)).where(
-        Upload.team_id == team_id, Upload.state != "aborted")) or 0
-    artifacts = session.scalar(select(func.coalesce(func.sum(Artifact.size_bytes), 0)).where(
-        Artifact.team_id == team_id)) or 0
+    uploads, artifacts = storage_used(session, team_id=team_id)
     counts = dict(session.execute(select(Job.state, func.count()).where(
         Job.team_id == team_id, Job.state.in_(("queued", "running"))).group_by(Job.state)).all())
     return Usage(storage_bytes=int(uploads) + int(artifacts), upload_bytes=int(uploads),
@@ -66,6 +64,21 @@ def check_storage(session: Session, *, team_id: str, adding: int) -> None:
                        f"{used} of {team.quota_storage_bytes} bytes are used, "
                        f"{max(0, team.quota_storage_bytes - used)} are free; delete uploads "
                        "or jobs you no longer need, or ask an operator to raise the quota",
+                       code="quota_exceeded")
+
+
+def check_room_for_outputs(session: Session, *, team_id: str) -> None:
+    """Raise 413 if the team has used all its storage quota (a job would store artifacts);
+    the worker checks each artifact's size again before storing it
+    (:func:`pirqa.jobs.check_artifact_quota`)."""
+    team = _team_under_quota(session, team_id=team_id, column=Team.quota_storage_bytes)
+    if team is None:
+        return
+    used = usage(session, team_id=team_id).storage_bytes
+    if used >= team.quota_storage_bytes:
+        raise TooLarge(f"the team has no storage left for the job's outputs: {used} of "
+                       f"{team.quota_storage_bytes} bytes are used; delete uploads or jobs you "
+                       "no longer need, or ask an operator to raise the quota",
                        code="quota_exceeded")
 
 

@@ -307,6 +307,40 @@ def list_stale(session: Session, *, now: datetime | None = None, lost_after_s: f
     return session.scalars(stmt).all()
 
 
+def storage_used(session: Session, *, team_id: str) -> tuple[int, int]:
+    """Bytes the team stores: (uploads not aborted, artifacts), as the storage quota counts."""
+    from pirqa.db.models import Upload
+
+    uploads = session.scalar(select(func.coalesce(func.sum(Upload.size_bytes), 0)).where(
+        Upload.team_id == team_id, Upload.state != "aborted")) or 0
+    artifacts = session.scalar(select(func.coalesce(func.sum(Artifact.size_bytes), 0)).where(
+        Artifact.team_id == team_id)) or 0
+    return int(uploads), int(artifacts)
+
+
+def check_artifact_quota(session: Session, *, job_id: str, name: str, size_bytes: int) -> None:
+    """Raise :class:`PirqaInputError` if storing artifact ``name`` of ``size_bytes`` would
+    take the job's team over its storage quota (call it before the object is stored; an
+    artifact written again counts only what it grows by). The team row stays locked until
+    the caller's next commit, so two attempts cannot both take the last bytes."""
+    job = _require(session, job_id)
+    team = session.scalars(select(Team).where(Team.id == job.team_id)
+                           .with_for_update()).first()
+    if team is None or team.quota_storage_bytes is None:
+        return
+    uploads, artifacts = storage_used(session, team_id=team.id)
+    used = uploads + artifacts
+    before = session.scalar(select(Artifact.size_bytes).where(
+        Artifact.job_id == job_id, Artifact.name == name)) or 0
+    if used - before + size_bytes > team.quota_storage_bytes:
+        session.rollback()
+        raise PirqaInputError(
+            f"the artifact {name} ({size_bytes} bytes) would exceed the team's storage quota: "
+            f"{used} of {team.quota_storage_bytes} bytes are used; delete uploads or jobs you "
+            "no longer need, or ask an operator to raise the quota, then retry the job",
+            source="quota_storage_bytes")
+
+
 def put_artifact(session: Session, *, job_id: str, name: str, key: str, content_type: str,
                  size_bytes: int, sha256: str | None = None) -> Artifact:
     """Record (or overwrite, by job and name) an artifact the job stored at ``key``."""

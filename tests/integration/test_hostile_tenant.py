@@ -333,3 +333,78 @@ def test_a_commit_killed_at_any_step_ends_committed_on_the_next_try(
     key = f"teams/{team.id}/uploads/{up['id']}/scan.ply"
     assert store.get_bytes(key) == data
     assert _commit_events(client, team, up["id"]) == 1
+
+
+# ------------------------------- 6. artifacts and retries ignored the quotas
+
+
+def _job_inputs(client, h) -> dict:
+    from api_helpers import WALL_FOOTPRINT, upload_bytes
+
+    site = _site(client, h)
+    st = client.post(f"/v1/sites/{site}/structures", headers=h,
+                     json={"name": "w", "footprint": WALL_FOOTPRINT}).json()
+    up = upload_bytes(client, h, b"ply\n" * 10)
+    return {"kind": "project", "structure_id": st["id"], "upload_id": up["id"]}
+
+
+def test_retry_respects_the_queued_jobs_quota(client, make_team) -> None:
+    institution, team = make_team(roles=("operator",)), make_team(roles=("member",))
+    h = team.auth()
+    body = _job_inputs(client, h)
+    ids = []
+    for _ in range(7):  # seven jobs, each cancelled at once: none queued
+        r = client.post("/v1/jobs", headers=h, json=body)
+        assert r.status_code == 202, r.text
+        ids.append(r.json()["id"])
+        assert client.post(f"/v1/jobs/{ids[-1]}/cancel", headers=h).status_code == 200
+    client.patch(f"/v1/teams/{team.id}", headers=institution.auth("operator"),
+                 json={"quota_queued_jobs": 1})
+    # the attack: retry all seven
+    codes = [client.post(f"/v1/jobs/{i}/retry", headers=h).status_code for i in ids]
+    assert codes == [202] + [429] * 6, codes
+    usage = client.get("/v1/usage", headers=h).json()
+    assert usage["queued_jobs"] == 1
+    r = client.post(f"/v1/jobs/{ids[1]}/retry", headers=h)
+    assert "1 queued jobs" in r.json()["error"]["message"] and r.headers["retry-after"]
+
+
+def test_a_team_at_its_storage_quota_cannot_submit_a_job(client, make_team) -> None:
+    institution, team = make_team(roles=("operator",)), make_team(roles=("member",))
+    h = team.auth()
+    body = _job_inputs(client, h)
+    used = client.get("/v1/usage", headers=h).json()["storage_bytes"]
+    client.patch(f"/v1/teams/{team.id}", headers=institution.auth("operator"),
+                 json={"quota_storage_bytes": used})
+    r = client.post("/v1/jobs", headers=h, json=body)
+    assert r.status_code == 413, r.text
+    assert r.json()["error"]["code"] == "quota_exceeded"
+    assert f"{used} of {used} bytes are used" in r.json()["error"]["message"]
+
+
+def test_artifacts_over_the_storage_quota_fail_the_job_and_are_not_stored(
+        make_team, pg_engine, local_store) -> None:
+    """The worker's side: an artifact that would take the team over its quota is refused
+    before it is stored, and the job fails saying why (a team at its quota ran a complete
+    job and ended 17 MB over)."""
+    from sqlalchemy import update
+
+    from pirqa import jobs
+    from pirqa.db import Team, make_sessionmaker
+    from pirqa.errors import PirqaInputError
+
+    team = make_team(roles=("member",))
+    with make_sessionmaker(pg_engine)() as s:
+        s.execute(update(Team).where(Team.id == team.id).values(quota_storage_bytes=1000))
+        s.commit()
+        job = jobs.create_job(s, team_id=team.id, kind="project")
+        jobs.check_artifact_quota(s, job_id=job.id, name="small.png", size_bytes=600)
+        jobs.put_artifact(s, job_id=job.id, name="small.png", key="k/small.png",
+                          content_type="image/png", size_bytes=600)
+        # overwriting an artifact counts only the difference
+        jobs.check_artifact_quota(s, job_id=job.id, name="small.png", size_bytes=900)
+        with pytest.raises(PirqaInputError, match="storage quota") as refused:
+            jobs.check_artifact_quota(s, job_id=job.id, name="mesh.ply",
+                                      size_bytes=17 * 2**20)
+        assert "600 of 1000 bytes are used" in str(refused.value)
+    assert local_store.list(f"teams/{team.id}/jobs/") == []

@@ -86,7 +86,7 @@ def test_a_laz_bomb_is_refused_by_the_worker_without_growing_it(stack: Stack, en
         session.execute(update(Team).where(Team.id == seeded.team_id)
                         .values(quota_job_points=budget))
         session.commit()
-    worker = stack.worker("projection")  # a fresh pool child: its peak starts at its baseline
+    worker = stack.procs["projection"]
     assert worker.proc is not None
     # warm the pool child up with a job that fails in the same stage (a LAZ file cut short):
     # it imports what a projection imports, so the peak measured next is the job's own
@@ -105,3 +105,40 @@ def test_a_laz_bomb_is_refused_by_the_worker_without_growing_it(stack: Stack, en
     # decoding would add 6 M x ~70 B = 400 MiB; the refusal stays within the budget's worth
     # (1 M points x 24 B) plus the job's own bookkeeping
     assert before > 0 and after - before < 24 * MiB + 40 * MiB, (before, after)
+
+
+# ----------------------------------------------------- 6. artifacts ignored the storage quota
+
+
+def test_a_job_cannot_store_artifacts_past_the_teams_storage_quota(stack: Stack, engine,
+                                                                  tmp_path: Path) -> None:
+    from fixtures_services import write_wall
+    from sqlalchemy import select
+
+    from pirqa.db import Artifact
+    from pirqa.jobs import storage_used
+
+    path = tmp_path / "wall.ply"
+    seeded = seed_projection_input(stack, path, write_wall(path, length=4.0, height=1.5))
+    with Session(engine) as session:
+        uploads, artifacts = storage_used(session, team_id=seeded.team_id)
+        quota = uploads + artifacts + 1000  # room for a small preview at most
+        session.execute(update(Team).where(Team.id == seeded.team_id)
+                        .values(quota_storage_bytes=quota))
+        session.commit()
+    job = _finished(engine, _submit(engine, seeded))
+    assert job.state == "failed" and job.attempts == 1, job.error
+    assert "storage quota" in job.error and "bytes are used" in job.error, job.error
+    with Session(engine) as session:
+        used = sum(storage_used(session, team_id=seeded.team_id))
+        stored = session.scalars(select(Artifact).where(Artifact.job_id == job.id)).all()
+    assert used <= quota, (used, quota)
+    # and nothing is in the object store that the quota does not count
+    keys = {o.key for o in stack_store(stack).list(f"teams/{seeded.team_id}/jobs/{job.id}/")}
+    assert keys == {a.object_key for a in stored}
+
+
+def stack_store(stack: Stack):
+    from pirqa.storage import store_from_settings
+
+    return store_from_settings(stack.settings())

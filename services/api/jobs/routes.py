@@ -82,13 +82,17 @@ def cancel_job(job_id: str, key: CurrentKey, session: SessionDep) -> Job:
 
 
 @router.post("/v1/jobs/{job_id}/retry", response_model=JobPublic, status_code=202,
-             responses=error_responses(409))
-def retry_job(job_id: str, key: CurrentKey, session: SessionDep) -> Job:
-    """Queue a failed or cancelled job again, with its attempts reset."""
+             responses=error_responses(409, 413))
+def retry_job(job_id: str, key: CurrentKey, session: SessionDep,
+              settings: SettingsDep) -> Job:
+    """Queue a failed or cancelled job again, with its attempts reset.
+
+    429 with Retry-After when the team has as many queued jobs as its quota allows, 413 when
+    it has no storage left for the job's outputs."""
     job = _get(session, key, job_id)
     require_writer(key)
     was = job.state
-    job = service.retry(session, job=job)
+    job = service.retry(session, job=job, retry_after_s=settings.quota_retry_after_s)
     audit.record(session, key=key, action="job.retry", target_type="job", target_id=job.id,
                  details={"was": was})
     return job

@@ -15,7 +15,7 @@ from pirqa.queue import send
 from services.api.errors import Conflict, Invalid, not_found
 from services.api.jobs.schemas import JobCreate
 from services.api.models import service as models
-from services.api.quotas import check_jobs
+from services.api.quotas import check_jobs, check_room_for_outputs
 
 log = logging.getLogger("pirqa.api.jobs")
 
@@ -61,6 +61,7 @@ class _Preflight:
     structure_found: bool
     upload_state: str | None  # None: no such upload of the team
     quota_queued_jobs: int | None
+    quota_storage_bytes: int | None
 
 
 def _preflight(session: Session, *, team_id: str, body: _Request,
@@ -80,9 +81,11 @@ def _preflight(session: Session, *, team_id: str, body: _Request,
                                        Upload.team_id == team_id))
         if body.upload_id is not None else none,
         sub(select(Team.quota_queued_jobs).where(Team.id == team_id)),
+        sub(select(Team.quota_storage_bytes).where(Team.id == team_id)),
     )).one()
     return _Preflight(existing_id=row[0], structure_found=row[1] is not None,
-                      upload_state=row[2], quota_queued_jobs=row[3])
+                      upload_state=row[2], quota_queued_jobs=row[3],
+                      quota_storage_bytes=row[4])
 
 
 def _check_inputs(session: Session, *, team_id: str, body: _Request, pre: _Preflight) -> None:
@@ -139,6 +142,8 @@ def submit(session: Session, *, team_id: str, request: JobCreate, idempotency_ke
         if existing is not None:
             return _twin(existing, body, idempotency_key)
     _check_inputs(session, team_id=team_id, body=body, pre=pre)
+    if pre.quota_storage_bytes is not None:  # a job stores artifacts: it needs room
+        check_room_for_outputs(session, team_id=team_id)
     if pre.quota_queued_jobs is not None:  # locks the team row, reads the quota again
         check_jobs(session, team_id=team_id, retry_after_s=retry_after_s)
     task_id = send.new_task_id()
@@ -177,7 +182,11 @@ def cancel(session: Session, *, job: Job) -> Job:
     return jobs.cancel(session, job.id)
 
 
-def retry(session: Session, *, job: Job) -> Job:
+def retry(session: Session, *, job: Job, retry_after_s: int = 30) -> Job:
+    """Queue a failed or cancelled job again; a retry is a submission for the quotas."""
+    if job.state in ("failed", "cancelled"):  # others answer 409 in jobs.retry
+        check_room_for_outputs(session, team_id=job.team_id)
+        check_jobs(session, team_id=job.team_id, retry_after_s=retry_after_s)
     queued = jobs.retry(session, job.id)
     enqueue(session, job=queued)
     return jobs.get_job(session, job.id) or queued

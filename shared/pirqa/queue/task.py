@@ -181,11 +181,13 @@ class JobContext:
 
     def store_artifact(self, name: str, path: Path, content_type: str) -> str:
         """Upload ``path`` as the job's artifact ``name`` (overwriting a previous run's)."""
-        from pirqa.jobs import put_artifact
+        from pirqa.jobs import check_artifact_quota, put_artifact
         from pirqa.storage import artifact_key, sha256_file
 
         key = artifact_key(self.job.team_id, self.job.id, name)
         size = path.stat().st_size
+        with db_session() as session:  # the storage quota counts artifacts: check first
+            check_artifact_quota(session, job_id=self.job.id, name=name, size_bytes=size)
         digest = sha256_file(path)
         self.store.put_file(key, path, content_type=content_type)
         metrics.BYTES_MOVED.labels("upload").inc(size)
