@@ -20,6 +20,7 @@ PREVIEW_TYPE = "image/png"
 def project(ctx: JobContext) -> None:
     """Download the cloud, crop the structure, project it to MCOP, store file and previews."""
     from pirqa.mcop import crop_to_footprint, parse_footprint, project_cloud, save_mcop
+    from pirqa.mcop.footprint import footprint_bounds
     from pirqa.mcop.preview import write_previews
     from pirqa.mcop.project import parse_guide
 
@@ -27,7 +28,8 @@ def project(ctx: JobContext) -> None:
     job = load_input(ctx.job.upload_id, ctx.job.structure_id)
     footprint = parse_footprint(job.footprint, source="structure footprint")
 
-    cloud = fetch_cloud(ctx, job, downloaded=0.15, read=0.35)
+    cloud = fetch_cloud(ctx, job, downloaded=0.15, read=0.35,
+                        bounds=footprint_bounds(footprint, params.crop_buffer_m))
     with ctx.stage("crop", until=0.45):
         cloud = crop_to_footprint(cloud, footprint, buffer_m=params.crop_buffer_m)
     with ctx.stage("project", until=0.8):

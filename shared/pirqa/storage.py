@@ -184,6 +184,17 @@ class ObjectStore(ABC):
         with self.open_stream(key) as f:
             return f.read()
 
+    def get_range(self, key: str, offset: int, length: int) -> bytes:
+        """Read ``length`` bytes from ``offset`` (fewer at the object's end): one range
+        request on S3. This default streams past ``offset``; the stores override it."""
+        with self.open_stream(key) as f:
+            while offset > 0:
+                skipped = len(f.read(min(offset, CHUNK)))
+                if not skipped:
+                    return b""
+                offset -= skipped
+            return f.read(length)
+
     def sha256(self, key: str) -> str:
         """Hex sha256 of the stored object, streamed."""
         h = hashlib.sha256()
@@ -335,6 +346,14 @@ class LocalStore(ObjectStore):
             raise ObjectNotFoundError(f"no object {key!r}") from None
         with f:
             yield f
+
+    def get_range(self, key: str, offset: int, length: int) -> bytes:
+        try:
+            with open(self._path(key), "rb") as f:
+                f.seek(offset)
+                return f.read(length)
+        except (FileNotFoundError, IsADirectoryError, NotADirectoryError):
+            raise ObjectNotFoundError(f"no object {key!r}") from None
 
     def stat(self, key: str) -> ObjectInfo:
         path = self._path(key)
@@ -585,6 +604,20 @@ class S3Store(ObjectStore):
             resp.close()
             resp.release_conn()
 
+    def get_range(self, key: str, offset: int, length: int) -> bytes:
+        if length <= 0:
+            return b""
+        try:
+            resp = self.client.get_object(self.bucket, check_key(key), offset=offset,
+                                          length=length)
+        except Exception as exc:
+            raise self._not_found(exc, f"object {key!r}") from exc
+        try:
+            return resp.read()
+        finally:
+            resp.close()
+            resp.release_conn()
+
     def get_file(self, key: str, path: str | os.PathLike[str]) -> ObjectInfo:
         Path(path).parent.mkdir(parents=True, exist_ok=True)
         try:
@@ -806,3 +839,46 @@ def resolve_secret_key(settings: Any) -> str:
     finally:
         os.unlink(tmp)
     return path.read_text().strip()
+
+
+class RangedObject(io.RawIOBase):
+    """A read-only, seekable file over one stored object: each read is a range request.
+
+    What a COPC reader needs to fetch a structure's octree nodes without downloading the
+    survey. ``requests`` and ``bytes_read`` count what was fetched.
+    """
+
+    def __init__(self, store: ObjectStore, key: str, size: int | None = None) -> None:
+        super().__init__()
+        self.store, self.key = store, key
+        self.size = store.stat(key).size if size is None else int(size)
+        self.pos = 0
+        self.requests = 0
+        self.bytes_read = 0
+
+    def readable(self) -> bool:
+        return True
+
+    def seekable(self) -> bool:
+        return True
+
+    def tell(self) -> int:
+        return self.pos
+
+    def seek(self, offset: int, whence: int = io.SEEK_SET) -> int:
+        base = {io.SEEK_SET: 0, io.SEEK_CUR: self.pos, io.SEEK_END: self.size}[whence]
+        if base + offset < 0:
+            raise ValueError("negative seek position")
+        self.pos = base + offset
+        return self.pos
+
+    def readinto(self, buffer) -> int:
+        want = min(len(buffer), max(self.size - self.pos, 0))
+        if want == 0:
+            return 0
+        data = self.store.get_range(self.key, self.pos, want)
+        self.requests += 1
+        self.bytes_read += len(data)
+        buffer[:len(data)] = data
+        self.pos += len(data)
+        return len(data)

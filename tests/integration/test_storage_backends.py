@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import io
 import uuid
+from pathlib import Path
 
 import httpx
+import numpy as np
 import pytest
 from fixtures_services import seaweed  # noqa: F401 - fixture
 
@@ -65,3 +67,34 @@ def test_multipart_and_presigned_urls(store) -> None:
         assert httpx.put(put, content=b"direct").status_code == 200
         assert store.get_bytes(key + ".direct") == b"direct"
     store.check()
+
+
+def test_a_copc_structure_is_read_by_range_requests(store, tmp_path) -> None:
+    """A structure's bounds out of a COPC survey in the store, without downloading it."""
+    from pirqa.io import read_cloud
+    from pirqa.io.copc import COPC_HEAD_BYTES, index_copc, is_copc_head, read_copc
+    from pirqa.storage import RangedObject
+
+    scan = Path("/work/shared/data/real/autzen_trim.laz")
+    if not scan.is_file():
+        pytest.skip("the real scans are not on this machine")
+    site = tmp_path / "site.copc.laz"
+    index_copc(scan, site, node_points=2_000)
+    key = "team-t/uploads/u1/site.copc.laz"
+    store.put_file(key, site)
+    assert store.get_range(key, 0, 4) == b"LASF"
+    assert store.get_range(key, site.stat().st_size - 3, 100) == site.read_bytes()[-3:]
+    assert is_copc_head(store.get_range(key, 0, COPC_HEAD_BYTES))
+    whole = read_cloud(scan).world()
+    lo, hi = whole.min(axis=0), whole.max(axis=0)
+    box = (lo[0], lo[1], lo[0] + (hi[0] - lo[0]) / 4, lo[1] + (hi[1] - lo[1]) / 4)
+    ranged = RangedObject(store, key)
+    part = read_copc(io.BufferedReader(ranged, buffer_size=1 << 14), box, name="site.copc.laz")
+    local = read_copc(site, box)
+    np.testing.assert_array_equal(part.world(), local.world())
+    inside = ((whole[:, 0] >= box[0]) & (whole[:, 0] <= box[2]) & (whole[:, 1] >= box[1])
+              & (whole[:, 1] <= box[3]))
+    assert len(part) == int(inside.sum()) > 0
+    assert part.crs == local.crs and part.crs
+    # only the nodes that meet the box came over the wire
+    assert ranged.bytes_read < 0.35 * site.stat().st_size, (ranged.bytes_read, ranged.requests)

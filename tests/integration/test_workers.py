@@ -254,3 +254,39 @@ def test_worker_serves_job_metrics(stack: Stack, engine, wall_input: Seeded) -> 
     assert {lab["queue"] for lab, _ in samples["pirqa_queue_depth"]} >= set(q.QUEUES)
     assert not any("job_id" in lab or "team" in lab for series in samples.values()
                    for lab, _ in series)
+
+
+def _copc_site(tmp_path: Path) -> tuple[Path, dict]:
+    """The wall as a COPC survey (``pirqa index``), with small nodes so the bounds matter."""
+    from pirqa.io import read_cloud, write_cloud
+    from pirqa.io.copc import index_copc
+
+    ply = tmp_path / "wall.ply"
+    footprint = write_wall(ply)
+    write_cloud(tmp_path / "site.laz", read_cloud(ply))
+    index_copc(tmp_path / "site.laz", tmp_path / "site.copc.laz", node_points=2_000)
+    return tmp_path / "site.copc.laz", footprint
+
+
+def test_projection_of_a_copc_survey_reads_its_bounds(stack: Stack, engine,
+                                                      tmp_path: Path) -> None:
+    site, footprint = _copc_site(tmp_path)
+    seeded = seed_projection_input(stack, site, footprint)
+    job = wait_finished(engine, submit(engine, seeded))
+    assert job.state == "succeeded", job.error
+    assert sorted(a.name for a in artifacts(engine, job.id))[0] == "mcop.npz"
+
+
+def test_a_copc_survey_with_a_broken_hierarchy_fails_the_job(stack: Stack, engine,
+                                                             tmp_path: Path) -> None:
+    import struct
+
+    site, footprint = _copc_site(tmp_path)
+    raw = bytearray(site.read_bytes())
+    offset, size = struct.unpack_from("<QQ", raw, 375 + 54 + 5 * 8)
+    raw[offset:offset + size] = bytes([0xFF]) * size
+    site.write_bytes(bytes(raw))
+    job = wait_finished(engine, submit(engine, seed_projection_input(stack, site, footprint)))
+    assert job.state == "failed" and job.attempts == 1
+    assert "site.copc.laz" in job.error and "hierarchy is broken" in job.error
+    assert artifacts(engine, job.id) == []

@@ -46,10 +46,18 @@ def is_copc(path: str | os.PathLike) -> bool:
     """Whether ``path`` is a COPC file (a LAS 1.4 file whose first VLR is the 'copc' info)."""
     try:
         with open(path, "rb") as f:
-            head = f.read(375 + 54)
+            head = f.read(COPC_HEAD_BYTES)
     except OSError:
         return False
-    return len(head) == 375 + 54 and head[:4] == b"LASF" and \
+    return is_copc_head(head)
+
+
+COPC_HEAD_BYTES = 375 + 54  # the LAS 1.4 header and the first VLR's header
+
+
+def is_copc_head(head: bytes) -> bool:
+    """Whether a file's first ``COPC_HEAD_BYTES`` bytes are a COPC file's."""
+    return len(head) >= COPC_HEAD_BYTES and head[:4] == b"LASF" and \
         head[375 + 2:375 + 18].rstrip(b"\0") == _COPC_USER_ID
 
 
@@ -270,53 +278,63 @@ def copclib_errors() -> tuple[type[BaseException], ...]:
     return (RuntimeError,)
 
 
-def read_copc(path: str | os.PathLike, bounds: tuple[float, float, float, float] | None = None,
-              *, max_points: int | None = None) -> PointCloud:
-    """Read the points of the COPC file ``path`` inside ``bounds`` (x0, y0, x1, y1 in its CRS).
+def read_copc(source, bounds: tuple[float, float, float, float] | None = None, *,
+              max_points: int | None = None, name: str | None = None) -> PointCloud:
+    """Read the points of a COPC file inside ``bounds`` (x0, y0, x1, y1 in its CRS).
 
-    Only the octree nodes that meet the box are fetched and decompressed; the points are
-    then cut to the box exactly. ``bounds`` that miss the survey raise a CloudReadError
-    naming both boxes; so does a file whose hierarchy cannot be read.
+    ``source``: a path, or a seekable binary file object (such as
+    :class:`pirqa.storage.RangedObject`, whose reads are range requests on the object
+    store); ``name`` is what errors call it. Only the octree nodes that meet the box are
+    fetched and decompressed; the points are then cut to the box exactly. Bounds that miss
+    the survey raise a CloudReadError naming both boxes; so does a broken hierarchy.
     """
-    file_size(path)
+    if isinstance(source, str | os.PathLike):
+        name = name or str(source)
+        size = file_size(source)
+        opened = str(source)
+    else:
+        name = name or "<object>"
+        size = source.seek(0, os.SEEK_END)
+        source.seek(0)
+        opened = source
     try:
-        reader = laspy.CopcReader.open(str(path))
+        reader = laspy.CopcReader.open(opened)
     except _PARSE_ERRORS as exc:
-        raise fail(path, f"not a readable COPC file: its header or hierarchy is broken "
+        raise fail(name, f"not a readable COPC file: its header or hierarchy is broken "
                          f"({type(exc).__name__}: {exc}); index the survey again with "
                          f"`pirqa index`") from None
     with reader:
         header = reader.header
-        _check_hierarchy(path, reader, header)
+        _check_hierarchy(name, reader, header, size)
         query = None
         if bounds is not None:
-            check_bounds(path, bounds)
+            _check_box(name, header.mins, header.maxs, bounds)
             x0, y0, x1, y1 = (float(v) for v in bounds)
             query = laspy.copc.Bounds(mins=np.array([x0, y0]), maxs=np.array([x1, y1]))
         try:
             points = reader.query(bounds=query)
         except _PARSE_ERRORS as exc:
-            raise fail(path, f"the COPC hierarchy or a node is broken ({type(exc).__name__}: "
+            raise fail(name, f"the COPC hierarchy or a node is broken ({type(exc).__name__}: "
                              f"{exc}); index the survey again with `pirqa index`") from None
-        crs = _copc_crs(path, header)
+        crs = _copc_crs(name, reader.source, header)
     if bounds is not None:
         x, y = np.asarray(points.x), np.asarray(points.y)
         inside = (x >= x0) & (x <= x1) & (y >= y0) & (y <= y1)
         points = points[inside]
     n = len(points)
     if n == 0:
-        raise fail(path, "no points of the survey fall inside the requested bounds")
-    check_point_budget(path, n, max_points, what="the requested bounds hold")
-    return _to_cloud(path, points, header, crs)
+        raise fail(name, "no points of the survey fall inside the requested bounds")
+    check_point_budget(name, n, max_points, what="the requested bounds hold")
+    return _to_cloud(name, points, header, crs)
 
 
-def _check_hierarchy(path, reader: laspy.CopcReader, header: laspy.LasHeader) -> None:
+def _check_hierarchy(path, reader: laspy.CopcReader, header: laspy.LasHeader,
+                     size: int) -> None:
     """Refuse a hierarchy whose entries point outside the file or miss the header's points.
 
     laspy walks a garbled hierarchy without complaint and returns no points; the entries are
     small (32 bytes a node), so all of them are read and checked here first.
     """
-    size = Path(path).stat().st_size
     broken = "its COPC octree hierarchy is broken ({}); index the survey again with `pirqa index`"
     pages = [reader.root_page]
     total = 0
@@ -348,17 +366,26 @@ def _check_hierarchy(path, reader: laspy.CopcReader, header: laspy.LasHeader) ->
                                        f"declares {header.point_count:,}"))
 
 
-def _copc_crs(path, header: laspy.LasHeader) -> str | None:
-    """The CRS: copclib writes the WKT as an EVLR, which CopcReader's header does not load."""
+def _copc_crs(path, source, header: laspy.LasHeader) -> str | None:
+    """The CRS: copclib writes the WKT as an EVLR, which CopcReader's header does not load,
+    so the EVLR headers are read from ``source`` (60 bytes each: a few range requests)."""
     from .las import _read_crs
 
     crs = _read_crs(path, header)
     if crs:
         return crs
-    with laspy.open(str(path)) as reader:
-        for vlr in reader.header.evlrs or []:
-            if isinstance(vlr, laspy.vlrs.known.WktCoordinateSystemVlr):
-                return (vlr.string or "").strip("\x00 \n") or None
+    source.seek(235)
+    first, count = struct.unpack("<QI", source.read(12))
+    pos = first
+    for _ in range(min(count, 64)):
+        source.seek(pos)
+        record = source.read(60)
+        if len(record) < 60:
+            return None
+        user, record_id, length = record[2:18].rstrip(b"\0"), *struct.unpack_from("<HQ", record, 18)
+        if user == b"LASF_Projection" and record_id == 2112 and length < 1 << 20:
+            return source.read(length).decode("utf-8", "replace").strip("\x00 \n") or None
+        pos += 60 + length
     return None
 
 
@@ -369,6 +396,10 @@ def check_bounds(path: str | os.PathLike, bounds, *, structure: str | None = Non
             lo, hi = reader.header.mins, reader.header.maxs
     except _PARSE_ERRORS as exc:
         raise fail(path, f"not a readable COPC file ({type(exc).__name__}: {exc})") from None
+    _check_box(path, lo, hi, bounds, structure=structure)
+
+
+def _check_box(path, lo, hi, bounds, *, structure: str | None = None) -> None:
     x0, y0, x1, y1 = (float(v) for v in bounds)
     if x1 < lo[0] or x0 > hi[0] or y1 < lo[1] or y0 > hi[1]:
         who = f"structure {structure!r}: " if structure else ""

@@ -74,14 +74,22 @@ def points_budget(installation: int, team: int | None) -> int:
     return installation if team is None else min(installation, team)
 
 
-def fetch_cloud(ctx: JobContext, job: JobInput, *, downloaded: float, read: float) -> PointCloud:
+def fetch_cloud(ctx: JobContext, job: JobInput, *, downloaded: float, read: float,
+                bounds: tuple[float, float, float, float] | None = None) -> PointCloud:
     """Stages ``download`` and ``read``: the job's committed upload as a PointCloud.
 
-    Errors name the uploaded file, never the worker's temporary path; the local copy is
-    deleted as soon as it is read (a cloud can be tens of GB).
+    A COPC upload (``pirqa index``) with ``bounds`` is not downloaded: only the octree nodes
+    that meet the bounds are fetched, by range requests on the object store. Errors name the
+    uploaded file, never the worker's temporary path; the local copy is deleted as soon as
+    it is read (a cloud can be tens of GB).
     """
     from pirqa.io import read_cloud
     from pirqa.storage import ObjectNotFoundError
+
+    if bounds is not None:
+        cloud = _fetch_copc_bounds(ctx, job, bounds, read=read)
+        if cloud is not None:
+            return cloud
 
     with ctx.stage("download", until=downloaded):
         try:
@@ -98,4 +106,32 @@ def fetch_cloud(ctx: JobContext, job: JobInput, *, downloaded: float, read: floa
             raise type(exc)(exc.message, source=job.upload_filename) from None
         ctx.count_points(len(cloud))
         path.unlink(missing_ok=True)
+    return cloud
+
+
+def _fetch_copc_bounds(ctx: JobContext, job: JobInput, bounds, *,
+                       read: float) -> PointCloud | None:
+    """The points inside ``bounds`` of a COPC upload, by range requests; None if the upload
+    is not COPC (then it is downloaded whole)."""
+    import io
+
+    from pirqa import metrics
+    from pirqa.io.copc import COPC_HEAD_BYTES, is_copc_head, read_copc
+    from pirqa.storage import ObjectNotFoundError, RangedObject
+
+    try:
+        if not is_copc_head(ctx.store.get_range(job.upload_key, 0, COPC_HEAD_BYTES)):
+            return None
+        ranged = RangedObject(ctx.store, job.upload_key)
+    except ObjectNotFoundError:
+        raise PirqaInputError("the uploaded cloud is no longer in the object store; upload "
+                              "it again and submit a new job",
+                              source=job.upload_filename) from None
+    with ctx.stage("read", until=read):
+        cloud = read_copc(io.BufferedReader(ranged, buffer_size=1 << 14), bounds,
+                          max_points=points_budget(ctx.settings.max_job_points,
+                                                   job.team_max_points),
+                          name=job.upload_filename)
+        ctx.count_points(len(cloud))
+    metrics.BYTES_MOVED.labels("download").inc(ranged.bytes_read)
     return cloud
