@@ -221,7 +221,7 @@ def _image():
     z = rng.uniform(0, 2, 40_000)
     y = rng.choice([-0.2, 0.2], 40_000)
     return project_cloud(PointCloud(xyz=np.stack([x, y, z], axis=1)), fp, pixel_size=0.05,
-                         height_px=64)
+                         height_px=128)
 
 
 def test_mcop_files_are_stored_and_old_compressed_files_still_load(tmp_path):
