@@ -26,6 +26,7 @@ def make_engine(url: str, **kwargs: Any) -> Engine:
         kwargs.setdefault("connect_args", {"timeout": 30, "check_same_thread": False})
         engine = create_engine(parsed, **kwargs)
         event.listen(engine, "connect", _sqlite_pragmas)
+        event.listen(engine, "before_execute", _sqlite_lock_for_update)
         return engine
     kwargs.setdefault("pool_pre_ping", True)
     return create_engine(parsed, **kwargs)
@@ -37,6 +38,22 @@ def _sqlite_pragmas(dbapi_conn: Any, _record: Any) -> None:
     cur.execute("PRAGMA journal_mode=WAL")
     cur.execute("PRAGMA busy_timeout=30000")
     cur.close()
+
+
+def _sqlite_lock_for_update(conn: Any, clause: Any, *_args: Any) -> None:
+    """Make ``SELECT ... FOR UPDATE`` lock on SQLite, which ignores it (issue 15).
+
+    SQLite has one write lock per database. A locking read that starts a transaction starts
+    it with ``BEGIN IMMEDIATE`` (taking that lock, waiting up to the busy timeout), so what
+    PostgreSQL serialises with row locks (quota checks under the team row, an upload's
+    commit) runs one at a time here too. The driver opens transactions lazily, before the
+    first write; a transaction already open has written, so it holds the lock already.
+    """
+    if getattr(clause, "_for_update_arg", None) is None:
+        return
+    dbapi = conn.connection.dbapi_connection
+    if dbapi is not None and not dbapi.in_transaction:
+        dbapi.execute("BEGIN IMMEDIATE")
 
 
 def make_sessionmaker(engine: Engine) -> sessionmaker[Session]:
