@@ -1,7 +1,7 @@
 VENV ?= .venv
 PY := $(VENV)/bin/python
 
-.PHONY: install test test-unit demo bench lint
+.PHONY: install test test-unit demo bench lint web
 
 install: $(VENV)/.installed
 
@@ -29,3 +29,8 @@ bench: install
 
 lint: install
 	$(VENV)/bin/ruff check shared services tests bench
+
+# rebuild the web app (services/api/web/static/, committed) from web/ with npm; only needed
+# after changing web/src or web/package.json
+web:
+	cd web && npm ci && npm run build

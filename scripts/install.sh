@@ -13,6 +13,15 @@ if ! ldconfig -p 2>/dev/null | grep -q libusb-1.0; then
   fi
 fi
 
+# The browser tests (tests/integration/test_web_app.py) drive Debian's Chromium through
+# Playwright for Python (from .[dev]); no browser is downloaded (`playwright install` is
+# never run): the tests launch /usr/bin/chromium with software WebGL (SwiftShader).
+if [ ! -x /usr/bin/chromium ] && command -v apt-get >/dev/null; then
+  (apt-get install -y -q chromium >/dev/null 2>&1 || \
+    (apt-get update -q >/dev/null 2>&1 && apt-get install -y -q chromium >/dev/null)) || \
+    echo "warning: could not install chromium; the browser tests will fail" >&2
+fi
+
 [ -x "$VENV/bin/python" ] || python3 -m venv "$VENV"
 PIP="$VENV/bin/pip"
 "$PIP" install -q --upgrade pip 2>/dev/null || true

@@ -22,12 +22,16 @@ from services.api import blobs, health, ratelimit
 from services.api.artifacts.routes import router as artifacts_router
 from services.api.audit.routes import router as audit_router
 from services.api.errors import error_body, install_handlers
+from services.api.jobs.events import router as job_events_router
 from services.api.jobs.routes import router as jobs_router
 from services.api.models.routes import router as models_router
 from services.api.sites.routes import router as sites_router
 from services.api.structures.routes import router as structures_router
 from services.api.teams.routes import router as teams_router
 from services.api.uploads.routes import router as uploads_router
+from services.api.web import routes as web
+from services.api.webhooks import dispatcher as webhook_dispatcher
+from services.api.webhooks.routes import router as webhooks_router
 
 log = logging.getLogger("pirqa.api")
 
@@ -139,7 +143,8 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
     # walk only what requests made (shorter pauses in the latency tail)
     gc.collect()
     gc.freeze()
-    yield
+    async with webhook_dispatcher.running(app):
+        yield
 
 
 def create_app(settings: Settings | None = None, *, store: ObjectStore | None = None,
@@ -147,9 +152,12 @@ def create_app(settings: Settings | None = None, *, store: ObjectStore | None = 
     """Build the API for ``settings`` (default: the process's); ``store``/``engine`` override
     the ones the settings describe (tests pass their own)."""
     settings = settings or get_settings()
+    # /docs and /redoc are the web package's own pages (their assets are local, not a CDN's)
     app = FastAPI(title="Pirqa", version=pirqa.__version__, lifespan=_lifespan,
+                  docs_url=None, redoc_url=None,
                   description="Restore eroded archaeological structures in point clouds. "
-                              "Authenticate with 'Authorization: Bearer <API key>'.")
+                              "Authenticate with `Authorization: Bearer <API key>` "
+                              "(the Authorize button here).")
     app.state.settings = settings
     app.state.engine = engine or make_engine(settings.database_url, **_pool(settings))
     app.state.sessionmaker = make_sessionmaker(app.state.engine)
@@ -158,13 +166,37 @@ def create_app(settings: Settings | None = None, *, store: ObjectStore | None = 
     app.state.auth_limiter = ratelimit.from_settings(settings)
     redact.install()
     install_handlers(app)
-    for router in (teams_router, sites_router, structures_router, uploads_router, jobs_router,
-                   artifacts_router, models_router, audit_router, blobs.router, health.router):
+    # the event stream before the jobs' routes: /v1/jobs/{job_id} would take "events"
+    for router in (teams_router, sites_router, structures_router, uploads_router,
+                   job_events_router, jobs_router,
+                   artifacts_router, models_router, audit_router, webhooks_router, blobs.router,
+                   health.router):
         app.include_router(router)
+    web.install(app, settings)
+    app.openapi = lambda: _openapi(app)  # type: ignore[method-assign]
     app.add_middleware(RequestSanitiser, limit=MAX_JSON_BODY)
     _connect_queue(settings)
     _instrument(app, settings)
     return app
+
+
+def _openapi(app: FastAPI) -> dict[str, Any]:
+    """FastAPI's document plus the Bearer scheme, on every route that checks a key (those
+    that can answer 401), so Swagger UI's Authorize button sends the key."""
+    if app.openapi_schema is None:
+        from fastapi.openapi.utils import get_openapi
+
+        doc = get_openapi(title=app.title, version=app.version, description=app.description,
+                          routes=app.routes)
+        doc.setdefault("components", {})["securitySchemes"] = {"bearer": {
+            "type": "http", "scheme": "bearer",
+            "description": "an API key from 'pirqa admin create-key'"}}
+        for ops in doc.get("paths", {}).values():
+            for op in ops.values():
+                if isinstance(op, dict) and "401" in op.get("responses", {}):
+                    op["security"] = [{"bearer": []}]
+        app.openapi_schema = doc
+    return app.openapi_schema
 
 
 def _reading(engine: Engine) -> Engine:

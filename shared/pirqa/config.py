@@ -77,6 +77,15 @@ class Settings:
     ratelimit_url: str = ""
     # Retry-After (seconds) of a 429 for a team over its job quota
     quota_retry_after_s: int = 30
+    # the web app's job event stream ends after this long (the browser reconnects)
+    events_max_s: float = 300.0
+    # webhooks: a delivery is tried this many times, waiting backoff * 2**(n-1) s between
+    # tries (capped at an hour), each POST given timeout seconds; the API looks for due
+    # deliveries every interval seconds
+    webhook_max_attempts: int = 8
+    webhook_backoff_s: float = 5.0
+    webhook_timeout_s: float = 10.0
+    webhook_interval_s: float = 1.0
     # API
     host: str = "127.0.0.1"
     port: int = 8000
@@ -116,7 +125,9 @@ class Settings:
                      "upload_retention_s", "retention_interval_s", "auth_fail_burst",
                      "auth_fail_per_minute", "quota_retry_after_s", "api_workers", "db_pool_size",
                      "train_min_new_structures", "train_schedule_interval_s", "train_steps",
-                     "train_batch_size", "train_crop_width"):
+                     "train_batch_size", "train_crop_width", "events_max_s",
+                     "webhook_max_attempts", "webhook_backoff_s", "webhook_timeout_s",
+                     "webhook_interval_s"):
             if getattr(self, name) <= 0:
                 raise PirqaInputError(f"must be positive, got {getattr(self, name)}",
                                       source=ENV_PREFIX + name.upper())
@@ -189,6 +200,11 @@ def _parse(name: str, type_name: Any, raw: str) -> Any:
             return int(raw.replace("_", ""))
         except ValueError:
             raise PirqaInputError(f"expected a whole number, got {raw!r}", source=source) from None
+    if kind == "float":
+        try:
+            return float(raw)
+        except ValueError:
+            raise PirqaInputError(f"expected a number, got {raw!r}", source=source) from None
     if kind == "Path":
         return Path(raw)
     if kind == "tuple[str, ...]":

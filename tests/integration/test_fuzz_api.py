@@ -46,7 +46,9 @@ STATUSES: Counter[tuple[str, int]] = Counter()
 
 @pytest.fixture(scope="module")
 def fuzz_app(api_settings, local_store, pg_engine):
-    return make_app(api_settings.replace(auth_fail_burst=10**9, auth_fail_per_minute=10**6),
+    # the job event stream ends after its first look (a fuzzer reads whole answers)
+    return make_app(api_settings.replace(auth_fail_burst=10**9, auth_fail_per_minute=10**6,
+                                         events_max_s=0.01),
                     local_store, pg_engine)
 
 
@@ -70,7 +72,9 @@ def world(fuzz_app, make_team, pg_engine, local_store):
         jobs.put_artifact(s, job_id=job["id"], name="preview.png", key=key,
                           content_type="image/png", size_bytes=3)
         model = models.create(s, team_id=team.id, name="walls")
+    hook = client.post("/v1/webhooks", headers=h, json={"url": "http://127.0.0.1:9/h"}).json()
     ids = {"site_id": site["id"], "structure_id": st["id"], "upload_id": up["id"], "n": 1,
+           "webhook_id": hook["id"],
            "job_id": job["id"], "name": "preview.png", "model_id": model.id,
            "team_id": team.id, "key_id": client.get("/v1/me", headers=h).json()["key"]["id"]}
     return team, ids

@@ -15,6 +15,7 @@ from pirqa.db.models import (
     MODEL_STATES,
     ROLES,
     UPLOAD_STATES,
+    WEBHOOK_DELIVERY_STATES,
     ApiKey,
     Artifact,
     AuditEvent,
@@ -26,6 +27,8 @@ from pirqa.db.models import (
     Team,
     Upload,
     UploadPart,
+    Webhook,
+    WebhookDelivery,
     new_id,
     utcnow,
 )
@@ -36,9 +39,10 @@ MIGRATIONS_DIR = Path(__file__).with_name("migrations")
 
 __all__ = [
     "JOB_FINISHED", "JOB_KINDS", "JOB_STATES", "MODEL_STATES", "ROLES", "UPLOAD_STATES",
-    "ApiKey", "Artifact", "AuditEvent", "Base", "Job", "ModelVersion", "Site", "Structure",
-    "Team", "Upload", "UploadPart", "alembic_config", "init_db", "make_engine",
-    "make_sessionmaker", "new_id", "session_scope", "utcnow",
+    "WEBHOOK_DELIVERY_STATES", "ApiKey", "Artifact", "AuditEvent", "Base", "Job",
+    "ModelVersion", "Site", "Structure", "Team", "Upload", "UploadPart", "Webhook",
+    "WebhookDelivery", "alembic_config", "init_db", "make_engine", "make_sessionmaker",
+    "new_id", "session_scope", "utcnow",
 ]
 
 

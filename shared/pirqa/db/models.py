@@ -304,3 +304,54 @@ class AuditEvent(Base):
     client_addr: Mapped[str | None] = mapped_column(String(64))
     details: Mapped[dict[str, Any]] = mapped_column(default=dict)
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+WEBHOOK_DELIVERY_STATES = ("pending", "delivered", "failed")
+
+
+class Webhook(Base):
+    """A team's URL that gets a signed POST when one of its jobs ends (issue 14).
+
+    ``secret`` signs the bodies (HMAC-SHA256), so it is kept as given: it is the receiver's
+    key as much as ours. ``swept_at`` is how far the API has turned finished jobs into
+    deliveries for this hook (the outbox's watermark; it survives a restart).
+    """
+
+    __tablename__ = "webhooks"
+
+    id: Mapped[str] = _id_column()
+    team_id: Mapped[str] = _team_fk()
+    url: Mapped[str] = mapped_column(String(2000))
+    secret: Mapped[str] = mapped_column(String(255))
+    description: Mapped[str | None] = mapped_column(String(500))
+    active: Mapped[bool] = mapped_column(default=True)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    swept_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class WebhookDelivery(Base):
+    """One job end to post to one hook: the outbox row, tried until delivered or given up."""
+
+    __tablename__ = "webhook_deliveries"
+    __table_args__ = (
+        UniqueConstraint("webhook_id", "job_id", "job_finished_at"),
+        Index("ix_webhook_deliveries_state_next", "state", "next_attempt_at"),
+        Index("ix_webhook_deliveries_webhook_created", "webhook_id", "created_at"),
+    )
+
+    id: Mapped[str] = _id_column()
+    team_id: Mapped[str] = _team_fk()
+    webhook_id: Mapped[str] = mapped_column(
+        String(36), ForeignKey("webhooks.id", ondelete="CASCADE"))
+    job_id: Mapped[str] = mapped_column(String(36), ForeignKey("jobs.id", ondelete="CASCADE"),
+                                        index=True)
+    job_finished_at: Mapped[datetime]
+    event: Mapped[str] = mapped_column(String(64))  # "job.succeeded", "job.failed", ...
+    payload: Mapped[dict[str, Any]]
+    state: Mapped[str] = mapped_column(String(16), default="pending")
+    attempts: Mapped[int] = mapped_column(Integer, default=0)
+    next_attempt_at: Mapped[datetime] = mapped_column(default=utcnow)
+    last_status: Mapped[int | None] = mapped_column(Integer)
+    last_error: Mapped[str | None] = mapped_column(Text)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    delivered_at: Mapped[datetime | None]

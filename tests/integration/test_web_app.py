@@ -1,0 +1,258 @@
+"""The web app in a real browser: Debian's Chromium driven by Playwright for Python, with
+software WebGL (SwiftShader), against ``pirqa serve`` + Celery workers + PostgreSQL + Redis +
+SeaweedFS (the session's ``stack`` and ``live_api``).
+
+One team's whole path: a wrong key and then the right one; a site; a structure whose footprint
+is drawn on the cloud's top-down view (and one dropped in as GeoJSON outside the cloud, which
+is refused on the page); a file that is not a cloud (refused); an upload in two parts that
+resumes a half-sent upload; a completion job whose progress arrives live; its page opened as a
+deep link in a fresh browser; the 3D view's pixels, its provenance colours and the legend.
+Screenshots are kept under out/web-test/ (not committed).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+from fixtures_services import REPO, Stack
+
+pytestmark = [pytest.mark.integration, pytest.mark.slow]
+
+CHROMIUM = Path("/usr/bin/chromium")
+SHOTS = REPO / "out" / "web-test"
+BACKGROUND = (0x15, 0x17, 0x1A)  # the viewer's clear colour
+OBSERVED, RESTORED = (59, 125, 216), (232, 85, 43)  # viewer.js
+
+
+def admin(stack: Stack, *args: str) -> str:
+    out = subprocess.run([sys.executable, "-m", "pirqa.cli", "admin", *args], env=stack.env,
+                         capture_output=True, text=True, timeout=60, check=True)
+    return out.stdout.strip().splitlines()[-1]
+
+
+@pytest.fixture(scope="module")
+def browser():
+    if not CHROMIUM.exists():
+        pytest.fail("the browser tests need Debian's chromium: apt-get install -y chromium "
+                    "(scripts/install.sh does it)")
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=str(CHROMIUM), args=[
+            "--use-gl=swiftshader", "--enable-unsafe-swiftshader", "--no-sandbox",
+            "--ignore-gpu-blocklist"])
+        yield b
+        b.close()
+
+
+def new_page(browser, errors: list[str]):
+    page = browser.new_context(viewport={"width": 1280, "height": 1000}).new_page()
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    page.on("console", lambda m: errors.append(m.text) if m.type == "error" and
+            "401" not in m.text and "favicon" not in m.text else None)
+    return page
+
+
+def shot(page, name: str) -> Path:
+    SHOTS.mkdir(parents=True, exist_ok=True)
+    path = SHOTS / f"{name}.png"
+    page.screenshot(path=str(path), full_page=True)
+    return path
+
+
+def sign_in(page, key: str) -> None:
+    page.fill("#api-key", key)
+    page.click("button[type=submit]")
+    page.wait_for_selector("#nav:not([hidden])")
+
+
+def canvas_pixels(page, selector: str = "#viewer-canvas") -> np.ndarray:
+    from PIL import Image
+
+    png = page.locator(selector).screenshot()
+    return np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).reshape(-1, 3).astype(int)
+
+
+def near(pixels: np.ndarray, colour: tuple[int, int, int], tol: int = 40) -> float:
+    return float((np.abs(pixels - np.array(colour)).max(axis=1) <= tol).mean())
+
+
+def world_to_canvas(x: float, y: float, lo: np.ndarray, hi: np.ndarray) -> tuple[float, float]:
+    """Where the footprint editor draws world (x, y): topDown() in cloud.js, size 640."""
+    span = max(hi[0] - lo[0], hi[1] - lo[1])
+    return (x - lo[0]) / span * 640, (hi[1] - y) / span * 640
+
+
+def test_a_team_restores_a_wall_in_the_browser(browser, stack: Stack, live_api: str,
+                                               tmp_path: Path) -> None:
+    from pirqa.io import write_cloud
+    from pirqa.synth import make_structure
+
+    team = f"web-{tmp_path.name[-12:]}"
+    admin(stack, "create-team", team)
+    key = admin(stack, "create-key", "--team", team, "--role", "member")
+    sample = make_structure("wall", seed=9201, n_points=500_000, height_m=2.0)
+    cloud_path = tmp_path / "survey.ply"
+    write_cloud(cloud_path, sample.input)
+    world = sample.input.world()
+    lo, hi = world.min(axis=0), world.max(axis=0)
+    not_a_cloud = tmp_path / "notes.ply"
+    not_a_cloud.write_text("field notes, not a cloud\n")
+    outside = tmp_path / "elsewhere.geojson"
+    far = [[c[0] + 5000.0, c[1]] for c in sample.footprint["features"][0]["geometry"][
+        "coordinates"]]
+    outside.write_text(json.dumps({"type": "FeatureCollection", "features": [{
+        "type": "Feature", "properties": {},
+        "geometry": {"type": "LineString", "coordinates": far}}]}))
+
+    errors: list[str] = []
+    page = new_page(browser, errors)
+    page.goto(live_api + "/")
+
+    # a wrong key: a clear message, no way in
+    page.fill("#api-key", "pq_" + "0" * 43)
+    page.click("button[type=submit]")
+    page.wait_for_selector("#flash:not([hidden])")
+    assert "API key was not accepted" in page.inner_text("#flash")
+    assert page.locator("#nav").is_hidden()
+    sign_in(page, key)
+    assert page.evaluate("sessionStorage.getItem('pirqa.key')") == key
+    assert key not in page.url
+
+    # a site, then a structure drawn on the cloud's top-down view
+    page.fill("input[name=name]", "Mawchu Llacta")
+    page.fill("input[name=crs]", "EPSG:32718")
+    page.click("text=Create site")
+    page.wait_for_selector("#cloud-file")
+    site_id = page.url.rsplit("/", 1)[-1]
+    page.set_input_files("#cloud-file", str(not_a_cloud))
+    page.wait_for_selector("#flash:not([hidden])")
+    assert "is not a point cloud" in page.inner_text("#flash")
+    page.set_input_files("#cloud-file", str(cloud_path))
+    page.wait_for_function("document.querySelector('#draw-status').textContent"
+                           ".includes('Click to draw')", timeout=60_000)
+    # a footprint dropped in far away from the cloud is refused with the cloud's extent
+    data = page.evaluate_handle("""(text) => { const dt = new DataTransfer();
+        dt.items.add(new File([text], 'elsewhere.geojson', {type: 'application/geo+json'}));
+        return dt; }""", outside.read_text())
+    page.dispatch_event("#geojson-drop", "drop", {"dataTransfer": data})
+    page.fill("#structure-name", "far wall")
+    page.click("text=Create structure")
+    page.wait_for_selector("#flash:not([hidden])")
+    assert "outside the cloud" in page.inner_text("#flash")
+    page.click("text=Clear drawing")
+    canvas = page.locator("#draw").bounding_box()
+    for x, y in sample.footprint["features"][0]["geometry"]["coordinates"]:
+        cx, cy = world_to_canvas(x, y, lo, hi)
+        page.mouse.click(canvas["x"] + cx, canvas["y"] + cy)
+    assert page.inner_text("#draw-status") == "Footprint ready."
+    page.fill("#structure-name", "wall A")
+    page.fill("#structure-height", "2.0")
+    shot(page, "1-structure-drawn")
+    page.click("text=Create structure")
+    page.wait_for_selector("#structures td:text('wall A')")
+    with httpx.Client(base_url=live_api, headers={"Authorization": f"Bearer {key}"},
+                      timeout=30) as api:
+        (structure,) = api.get(f"/v1/sites/{site_id}/structures").json()
+        drawn = np.array(structure["footprint"]["features"][0]["geometry"]["coordinates"])
+        truth = np.array(sample.footprint["features"][0]["geometry"]["coordinates"])
+        span = max(hi[0] - lo[0], hi[1] - lo[1])
+        assert np.abs(drawn - truth).max() < 2 * span / 640  # within two pixels of the view
+
+        # a half-sent upload of the same file (part 1 of 2 only), left by an earlier tab
+        data_bytes = cloud_path.read_bytes()
+        r = api.post("/v1/uploads", json={"filename": cloud_path.name,
+                                          "size_bytes": len(data_bytes),
+                                          "sha256": hashlib.sha256(data_bytes).hexdigest()})
+        half = r.json()
+        assert half["part_count"] >= 2, "the test cloud should take several parts"
+        r = api.put(f"/v1/uploads/{half['id']}/parts/1", content=data_bytes[:half["part_size"]])
+        assert r.status_code == 200, r.text
+
+    # uploads: a non-cloud file is refused before any byte goes, the cloud resumes
+    page.click("nav >> text=Uploads")
+    page.set_input_files("#upload-file", str(not_a_cloud))
+    page.click("#upload-start")
+    page.wait_for_function("document.querySelector('#flash').textContent"
+                           ".includes('is not a point cloud')")
+    mtime_ms = int(cloud_path.stat().st_mtime * 1000)
+    page.evaluate("([k, v]) => localStorage.setItem(k, v)",
+                  [f"pirqa.upload:{cloud_path.name}:{len(data_bytes)}:{mtime_ms}", half["id"]])
+    page.set_input_files("#upload-file", str(cloud_path))
+    page.click("#upload-start")
+    page.wait_for_function("document.querySelector('#upload-stage').textContent"
+                           ".startsWith('Resuming')", timeout=60_000)
+    page.wait_for_function("document.querySelector('#upload-stage').textContent === "
+                           "'Uploaded.'", timeout=120_000)
+    assert page.eval_on_selector("#upload-progress", "e => e.value") == 1
+    assert "committed" in page.inner_text("#uploads")
+    shot(page, "2-uploaded")
+
+    # a completion job, followed live on its page
+    page.click("nav >> text=Jobs")
+    page.wait_for_selector("#job-submit")
+    page.select_option("#job-kind", "complete")
+    page.select_option("#job-upload", half["id"])
+    page.fill("#job-params", json.dumps({"guide": 2.0, "mesh_depth": 7, "tile": 256}))
+    page.click("#job-submit")
+    page.wait_for_url("**/jobs/*")
+    job_id = page.url.rsplit("/", 1)[-1]
+    seen: list[float] = []
+    deadline = time.monotonic() + 600
+    while time.monotonic() < deadline:
+        state = page.get_attribute("#job .state", "data-state")
+        value = page.eval_on_selector("#job progress", "e => e.value")
+        if not seen or seen[-1] != value:
+            seen.append(value)
+        if state in ("succeeded", "failed", "cancelled"):
+            break
+        time.sleep(0.1)
+    assert state == "succeeded", page.inner_text("#job")
+    assert seen == sorted(seen) and seen[-1] == 1
+    assert any(0 < v < 1 for v in seen), f"no progress between 0 and 1 was shown: {seen}"
+
+    # the result: a 3D view that is not blank, in both colourings, with the legend
+    page.wait_for_function("document.querySelector('#viewer-status')?.textContent"
+                           ".includes('points')", timeout=120_000)
+    legend = page.inner_text("#legend")
+    assert "observed" in legend and "restored (synthesised)" in legend
+    time.sleep(0.5)
+    pixels = canvas_pixels(page)
+    drawn_share = 1 - near(pixels, BACKGROUND, tol=12)
+    assert drawn_share > 0.02, f"the 3D view is blank ({drawn_share:.4f} of pixels drawn)"
+    page.select_option("#colour-mode", "provenance")
+    time.sleep(0.5)
+    pixels = canvas_pixels(page)
+    assert near(pixels, OBSERVED) > 0.005 and near(pixels, RESTORED) > 0.0005, (
+        near(pixels, OBSERVED), near(pixels, RESTORED))
+    shot(page, "3-result-provenance")
+    page.wait_for_selector("#show-mesh:not([disabled])", timeout=60_000)
+    page.check("#show-mesh")
+    time.sleep(0.5)
+    assert 1 - near(canvas_pixels(page), BACKGROUND, tol=12) > 0.02  # the mesh is drawn
+    assert page.locator("#mcop-slider").count() == 1
+    assert "observed share of the faces" in page.inner_text("#report")
+    assert "completed.laz" in page.inner_text("#downloads")
+    frames = page.evaluate("window.pirqaViewer.measure(10)")
+    print(f"\nresult page frame time (software WebGL, {page.inner_text('#viewer-status')}): "
+          f"median {statistics.median(frames):.1f} ms")
+
+    # the job's page is a deep link: a fresh browser signs in and lands on it
+    other = new_page(browser, errors)
+    other.goto(f"{live_api}/jobs/{job_id}")
+    sign_in(other, key)
+    other.wait_for_selector(f"#job :text('{job_id}')")
+    assert other.get_attribute("#job .state", "data-state") == "succeeded"
+    other.wait_for_selector("#legend")
+    shot(other, "4-deep-link")
+    assert not errors, errors

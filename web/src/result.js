@@ -1,0 +1,83 @@
+// The result of a job: the 3D view with its provenance legend and mesh toggle, the input and
+// output MCOP images side by side with a slider, the report's numbers and the downloads.
+import { get } from "./api.js";
+import { parsePly } from "./cloud.js";
+import { bytes, h } from "./dom.js";
+import { CloudViewer } from "./viewer.js";
+
+function legend() {
+  return h("div", { class: "legend", id: "legend" }, "Points:",
+    h("span", { class: "sw obs" }), "observed", h("span", { class: "sw res" }), "restored (synthesised)");
+}
+
+function compare(before, after) {
+  const top = h("div", { class: "top" }, h("img", { src: after.url, alt: "output MCOP image" }));
+  const base = h("img", { src: before.url, alt: "input MCOP image" });
+  const slider = h("input", { type: "range", min: 0, max: 100, value: 50, id: "mcop-slider" });
+  const wrap = h("div", { class: "compare" }, base, top);
+  const place = () => {
+    top.style.width = `${slider.value}%`;
+    top.firstChild.style.width = `${base.clientWidth}px`;
+  };
+  slider.addEventListener("input", place);
+  base.addEventListener("load", place);
+  return h("div", {}, h("p", { class: "muted" }, "MCOP image: left of the line the completion (output), right the input as observed (magenta: missing)."),
+    wrap, slider);
+}
+
+function numbers(report) {
+  const cells = [];
+  const add = (label, value) => cells.push(h("div", {}, label, h("b", {}, value)));
+  if (report.pixels) add("observed share of the faces", `${(100 * report.pixels_observed / report.pixels).toFixed(1)} %`);
+  for (const [k, v] of Object.entries(report)) {
+    if (typeof v === "number") add(k.replaceAll("_", " "), Number.isInteger(v) ? v.toLocaleString() : v.toFixed(3));
+    else if (typeof v === "boolean" || (typeof v === "string" && v.length < 60)) add(k.replaceAll("_", " "), String(v));
+    else if (v && typeof v === "object" && !Array.isArray(v)) {
+      for (const [k2, v2] of Object.entries(v)) if (typeof v2 === "number") add(`${k.replaceAll("_", " ")}: ${k2}`, `${v2}`);
+    }
+  }
+  return h("div", { class: "numbers", id: "report" }, cells);
+}
+
+export async function resultView(root, job) {
+  const arts = Object.fromEntries((await get(`/v1/jobs/${job.id}/artifacts`)).map((a) => [a.name, a]));
+  const downloads = h("ul", { id: "downloads" }, Object.values(arts).map((a) =>
+    h("li", {}, h("a", { href: a.url, download: a.name }, a.name), ` (${bytes(a.size_bytes)})`)));
+  root.replaceChildren(h("h2", {}, "Result"));
+  if (arts["completed.ply"]) {
+    const canvas = h("canvas", { id: "viewer-canvas" });
+    const status = h("span", { class: "muted", id: "viewer-status" }, "Loading the cloud…");
+    const mode = h("select", { id: "colour-mode" }, h("option", { value: "captured" }, "colours as captured"),
+      h("option", { value: "provenance" }, "provenance"));
+    const meshBox = h("input", { type: "checkbox", id: "show-mesh", disabled: true });
+    root.append(h("div", { class: "toolbar" }, h("label", {}, "Colour", mode),
+      h("label", {}, h("span", {}, "Mesh (GLB)"), meshBox), status),
+      h("div", { class: "viewer" }, canvas, legend()));
+    const t0 = performance.now();
+    const response = await fetch(arts["completed.ply"].url);
+    if (!response.ok) throw new Error(`could not download completed.ply (HTTP ${response.status})`);
+    const cloud = parsePly(await response.arrayBuffer());
+    const viewer = new CloudViewer(canvas, cloud);
+    viewer.frame();
+    const restored = cloud.synthesised.reduce((s, v) => s + v, 0);
+    status.textContent = `${cloud.count.toLocaleString()} points, ${restored.toLocaleString()} restored · ` +
+                         `loaded in ${((performance.now() - t0) / 1000).toFixed(1)} s`;
+    window.pirqaViewer = viewer; // the browser test reads frame times from it
+    mode.addEventListener("change", () => viewer.setMode(mode.value));
+    if (arts["mesh.glb"]) {
+      viewer.loadMesh(arts["mesh.glb"].url).then(() => { meshBox.disabled = false; })
+        .catch((err) => { status.textContent += ` · mesh unavailable: ${err.message}`; });
+      meshBox.addEventListener("change", () => viewer.showMesh(meshBox.checked));
+    }
+  }
+  const before = arts["previews-input_color.png"], after = arts["previews-output_color.png"];
+  if (before && after) root.append(h("h2", {}, "MCOP images"), compare(before, after));
+  else if (arts["preview-color.png"]) {
+    root.append(h("h2", {}, "MCOP image"), h("img", { src: arts["preview-color.png"].url, alt: "MCOP colour" }));
+  }
+  if (arts["report.json"]) {
+    const report = await (await fetch(arts["report.json"].url)).json();
+    root.append(h("h2", {}, "Report"), numbers(report));
+  }
+  root.append(h("h2", {}, "Downloads"), downloads);
+}

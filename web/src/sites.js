@@ -1,0 +1,227 @@
+// Sites and their structures; a structure's footprint is drawn on a top-down view of the
+// cloud (made in the browser from the PLY/XYZ file) or dropped in as a GeoJSON file.
+import { del, get, post } from "./api.js";
+import { CloudError, readCloudFile, topDown } from "./cloud.js";
+import { flash, guarded, h, when } from "./dom.js";
+import { navigate } from "./main.js";
+
+// the cloud last read in this tab (the uploads page leaves it here too)
+export const local = { cloud: null, name: null };
+
+export async function sitesPage(view) {
+  const sites = await get("/v1/sites");
+  const name = h("input", { name: "name", required: true, placeholder: "Pikillaqta" });
+  const crs = h("input", { name: "crs", required: true, value: "EPSG:32719", size: 14 });
+  const form = h("form", { class: "inline", onsubmit: (e) => {
+    e.preventDefault();
+    guarded(async () => {
+      const site = await post("/v1/sites", { name: name.value, crs: crs.value });
+      navigate(`/sites/${site.id}`);
+    });
+  } }, h("label", {}, "Name", name), h("label", {}, "CRS of its clouds", crs),
+  h("button", { class: "primary", type: "submit" }, "Create site"));
+  const rows = sites.map((s) => h("tr", {},
+    h("td", {}, h("a", { href: `/sites/${s.id}`, "data-link": true }, s.name)),
+    h("td", {}, s.crs), h("td", {}, when(s.created_at)),
+    h("td", {}, h("button", { class: "danger", onclick: () => guarded(async () => {
+      if (!confirm(`Delete site ${s.name} with its structures and their jobs?`)) return;
+      await del(`/v1/sites/${s.id}`);
+      navigate("/sites", true);
+    }) }, "Delete"))));
+  view.append(h("h1", {}, "Sites"), form,
+    sites.length ? h("table", { id: "sites" }, h("tr", {}, h("th", {}, "Site"), h("th", {}, "CRS"),
+      h("th", {}, "Created"), h("th", {})), rows)
+      : h("p", { class: "muted" }, "No sites yet: create the first one above."));
+}
+
+// --- the footprint editor -------------------------------------------------------------
+
+class FootprintEditor {
+  constructor(onChange) {
+    this.canvas = h("canvas", { width: 640, height: 400, id: "draw" });
+    this.view = null;
+    this.points = [];
+    this.others = [];
+    this.closed = false;
+    this.onChange = onChange;
+    this.canvas.addEventListener("click", (e) => this.click(e));
+  }
+
+  setCloud(cloud) {
+    this.view = topDown(cloud);
+    this.canvas.width = this.view.width;
+    this.canvas.height = this.view.height;
+    this.image = new ImageData(this.view.rgba, this.view.width, this.view.height);
+    this.draw();
+  }
+
+  toWorld(px, py) {
+    const v = this.view;
+    return [v.bounds.x0 + px / v.size * v.span, v.bounds.y1 - py / v.size * v.span];
+  }
+
+  toPixel([x, y]) {
+    const v = this.view;
+    return [(x - v.bounds.x0) / v.span * v.size, (v.bounds.y1 - y) / v.span * v.size];
+  }
+
+  click(e) {
+    if (!this.view) { flash("Choose the cloud file first: the footprint is drawn on its top-down view."); return; }
+    const r = this.canvas.getBoundingClientRect();
+    const px = (e.clientX - r.left) * this.canvas.width / r.width;
+    const py = (e.clientY - r.top) * this.canvas.height / r.height;
+    this.points.push(this.toWorld(px, py));
+    this.draw();
+    this.onChange();
+  }
+
+  clear() { this.points = []; this.draw(); this.onChange(); }
+
+  setGeoJSON(geo) {
+    const f = geo.type === "FeatureCollection" ? geo.features?.[0] : geo;
+    const g = f?.geometry;
+    if (!g || !["LineString", "Polygon"].includes(g.type)) {
+      throw new Error("the GeoJSON must hold one Feature with a LineString (wall) or Polygon (building)");
+    }
+    this.closed = g.type === "Polygon";
+    this.points = (this.closed ? g.coordinates[0].slice(0, -1) : g.coordinates).map((c) => [c[0], c[1]]);
+    this.height = f.properties?.expected_height_m;
+    this.draw();
+    this.onChange();
+  }
+
+  // why the footprint cannot be used, or null
+  problem() {
+    const need = this.closed ? 3 : 2;
+    if (this.points.length < need) {
+      return `Draw the footprint: click at least ${need} points on the view (or drop a GeoJSON file).`;
+    }
+    if (this.view) {
+      const { x0, y0, x1, y1 } = this.view.bounds;
+      const pad = 0.05 * this.view.span;
+      const out = this.points.filter(([x, y]) => x < x0 - pad || x > x1 + pad || y < y0 - pad || y > y1 + pad);
+      if (out.length) {
+        return `The footprint lies outside the cloud: ${out.length} of its ${this.points.length} ` +
+               `points are beyond the cloud's extent (x ${x0.toFixed(1)}…${x1.toFixed(1)}, ` +
+               `y ${y0.toFixed(1)}…${y1.toFixed(1)}). Draw it on the structure.`;
+      }
+    }
+    return null;
+  }
+
+  geojson() {
+    const coords = this.points.map(([x, y]) => [x, y]);
+    const geometry = this.closed ? { type: "Polygon", coordinates: [[...coords, coords[0]]] }
+                                 : { type: "LineString", coordinates: coords };
+    return { type: "FeatureCollection", features: [{ type: "Feature", properties: {}, geometry }] };
+  }
+
+  draw() {
+    const ctx = this.canvas.getContext("2d");
+    ctx.fillStyle = "#222";
+    ctx.fillRect(0, 0, this.canvas.width, this.canvas.height);
+    if (!this.view) {
+      ctx.fillStyle = "#aaa";
+      ctx.font = "15px system-ui";
+      ctx.fillText("Choose the cloud file (PLY or XYZ) to see it from above", 20, 40);
+      return;
+    }
+    ctx.putImageData(this.image, 0, 0);
+    const path = (pts, closed, colour) => {
+      if (!pts.length) return;
+      ctx.strokeStyle = colour; ctx.fillStyle = colour; ctx.lineWidth = 2;
+      ctx.beginPath();
+      pts.forEach((p, i) => { const [x, y] = this.toPixel(p); i ? ctx.lineTo(x, y) : ctx.moveTo(x, y); });
+      if (closed) ctx.closePath();
+      ctx.stroke();
+      for (const p of pts) { const [x, y] = this.toPixel(p); ctx.fillRect(x - 3, y - 3, 6, 6); }
+    };
+    for (const o of this.others) path(o.points, o.closed, "#9ad0ff");
+    path(this.points, this.closed, "#ffcc33");
+  }
+}
+
+function footprintPoints(fp) {
+  const g = (fp.type === "FeatureCollection" ? fp.features?.[0] : fp)?.geometry;
+  if (!g) return null;
+  if (g.type === "LineString") return { points: g.coordinates, closed: false };
+  if (g.type === "Polygon") return { points: g.coordinates[0], closed: true };
+  return null;
+}
+
+export async function sitePage(view, siteId) {
+  const site = await get(`/v1/sites/${siteId}`);
+  const structures = await get(`/v1/sites/${siteId}/structures`);
+  const status = h("p", { class: "muted", id: "draw-status" });
+  const editor = new FootprintEditor(() => { status.textContent = editor.problem() || "Footprint ready."; });
+  editor.others = structures.map((s) => footprintPoints(s.footprint)).filter(Boolean);
+  if (local.cloud) editor.setCloud(local.cloud);
+  editor.draw();
+
+  const file = h("input", { type: "file", id: "cloud-file", accept: ".ply,.xyz,.txt,.xyzrgb,.las,.laz",
+    onchange: () => guarded(async () => {
+      const f = file.files[0];
+      if (!f) return;
+      status.textContent = `Reading ${f.name}…`;
+      try {
+        local.cloud = await readCloudFile(f);
+        local.name = f.name;
+      } catch (err) {
+        status.textContent = "";
+        throw err instanceof CloudError ? err : new Error(`Could not read ${f.name}: ${err.message}`);
+      }
+      editor.setCloud(local.cloud);
+      status.textContent = `${f.name}: ${local.cloud.count.toLocaleString()} points. Click to draw the footprint.`;
+    }) });
+  const shape = h("select", { id: "shape", onchange: () => { editor.closed = shape.value === "Polygon"; editor.draw(); editor.onChange(); } },
+    h("option", { value: "LineString" }, "wall (centre line)"), h("option", { value: "Polygon" }, "building (outline)"));
+  const drop = h("div", { class: "drop", id: "geojson-drop" }, "…or drop a GeoJSON footprint file here");
+  drop.addEventListener("dragover", (e) => { e.preventDefault(); drop.classList.add("over"); });
+  drop.addEventListener("dragleave", () => drop.classList.remove("over"));
+  drop.addEventListener("drop", (e) => {
+    e.preventDefault();
+    drop.classList.remove("over");
+    guarded(async () => {
+      const f = e.dataTransfer.files[0];
+      let geo;
+      try { geo = JSON.parse(await f.text()); } catch {
+        throw new Error(`${f.name} is not GeoJSON (it does not parse as JSON)`);
+      }
+      editor.setGeoJSON(geo);
+      shape.value = editor.closed ? "Polygon" : "LineString";
+      if (editor.height) height.value = editor.height;
+    });
+  });
+  const name = h("input", { name: "name", required: true, placeholder: "wall A", id: "structure-name" });
+  const height = h("input", { name: "height", type: "number", step: "0.1", min: "0.1", placeholder: "2.0", id: "structure-height" });
+  const form = h("form", { class: "inline", onsubmit: (e) => {
+    e.preventDefault();
+    guarded(async () => {
+      const why = editor.problem();
+      if (why) throw new Error(why);
+      const body = { name: name.value, footprint: editor.geojson() };
+      if (height.value) body.expected_height_m = Number(height.value);
+      await post(`/v1/sites/${siteId}/structures`, body);
+      navigate(`/sites/${siteId}`, true);
+    });
+  } }, h("label", {}, "Structure name", name), h("label", {}, "Expected height (m)", height),
+  h("button", { type: "button", onclick: () => editor.clear() }, "Clear drawing"),
+  h("button", { class: "primary", type: "submit" }, "Create structure"));
+
+  const rows = structures.map((s) => h("tr", {}, h("td", {}, s.name),
+    h("td", {}, footprintPoints(s.footprint)?.closed ? "building" : "wall"),
+    h("td", {}, s.expected_height_m ?? ""), h("td", { class: "mono" }, s.id),
+    h("td", {}, h("button", { class: "danger", onclick: () => guarded(async () => {
+      if (!confirm(`Delete structure ${s.name} and its jobs?`)) return;
+      await del(`/v1/structures/${s.id}`);
+      navigate(`/sites/${siteId}`, true);
+    }) }, "Delete"))));
+  view.append(h("h1", {}, site.name, " ", h("span", { class: "muted" }, site.crs)),
+    h("h2", {}, "Structures"),
+    structures.length ? h("table", { id: "structures" }, h("tr", {}, h("th", {}, "Name"), h("th", {}, "Kind"),
+      h("th", {}, "Height (m)"), h("th", {}, "Id"), h("th", {})), rows)
+      : h("p", { class: "muted" }, "No structures yet."),
+    h("h2", {}, "New structure"),
+    h("div", { class: "toolbar" }, h("label", {}, "Cloud file (top-down view)", file), h("label", {}, "Shape", shape)),
+    h("div", { class: "draw-wrap" }, editor.canvas), status, drop, form);
+}

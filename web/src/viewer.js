@@ -1,0 +1,156 @@
+// The 3D view of a completed cloud: three.js points, coloured as captured or by provenance
+// (observed / restored), the GLB mesh on a toggle. Level of detail: while the camera moves a
+// decimated copy is drawn (at most LOD_POINTS), the full cloud once it stops; frames are
+// drawn on demand, never in a busy loop, so the page stays responsive with millions of points.
+import * as THREE from "three";
+import { OrbitControls } from "three/examples/jsm/controls/OrbitControls.js";
+import { GLTFLoader } from "three/examples/jsm/loaders/GLTFLoader.js";
+
+export const OBSERVED = [59, 125, 216];
+export const RESTORED = [232, 85, 43];
+const LOD_POINTS = 500_000;
+
+function provenanceColours(cloud) {
+  const out = new Uint8Array(cloud.count * 3);
+  for (let i = 0; i < cloud.count; i++) out.set(cloud.synthesised[i] ? RESTORED : OBSERVED, i * 3);
+  return out;
+}
+
+function capturedColours(cloud) {
+  if (cloud.colors) return cloud.colors;
+  const out = new Uint8Array(cloud.count * 3).fill(200);
+  return out;
+}
+
+function geometryOf(positions, colours) {
+  const g = new THREE.BufferGeometry();
+  g.setAttribute("position", new THREE.BufferAttribute(positions, 3));
+  g.setAttribute("color", new THREE.BufferAttribute(colours, 3, true));
+  g.computeBoundingSphere();
+  return g;
+}
+
+function decimate(array, stride, width) {
+  const n = Math.floor(array.length / width / stride);
+  const out = new array.constructor(n * width);
+  for (let i = 0; i < n; i++) out.set(array.subarray(i * stride * width, i * stride * width + width), i * width);
+  return out;
+}
+
+export class CloudViewer {
+  constructor(canvas, cloud) {
+    this.canvas = canvas;
+    this.cloud = cloud;
+    this.renderer = new THREE.WebGLRenderer({ canvas, antialias: false, preserveDrawingBuffer: true });
+    this.renderer.setPixelRatio(1);
+    this.scene = new THREE.Scene();
+    this.scene.background = new THREE.Color(0x15171a);
+    this.scene.add(new THREE.HemisphereLight(0xffffff, 0x444444, 2.0));
+    const sun = new THREE.DirectionalLight(0xffffff, 1.5);
+    sun.position.set(1, -1, 2);
+    this.scene.add(sun);
+    this.colours = { captured: capturedColours(cloud), provenance: provenanceColours(cloud) };
+    this.mode = "captured";
+    this.full = geometryOf(cloud.positions, this.colours.captured);
+    this.stride = Math.max(1, Math.ceil(cloud.count / LOD_POINTS));
+    this.coarse = this.stride > 1 ? geometryOf(decimate(cloud.positions, this.stride, 3),
+                                               decimate(this.colours.captured, this.stride, 3)) : this.full;
+    const sphere = this.full.boundingSphere;
+    const size = Math.max(sphere.radius, 0.1);
+    this.material = new THREE.PointsMaterial({ size: size / 300, vertexColors: true, sizeAttenuation: true });
+    this.points = new THREE.Points(this.full, this.material);
+    this.scene.add(this.points);
+    this.camera = new THREE.PerspectiveCamera(50, 1, size / 1000, size * 100);
+    this.camera.up.set(0, 0, 1);
+    this.camera.position.copy(sphere.center).add(new THREE.Vector3(size * 0.9, -size * 1.8, size * 0.9));
+    this.controls = new OrbitControls(this.camera, canvas);
+    this.controls.target.copy(sphere.center);
+    this.controls.addEventListener("start", () => { this.points.geometry = this.coarse; });
+    this.controls.addEventListener("change", () => this.requestFrame());
+    this.controls.addEventListener("end", () => { this.points.geometry = this.full; this.requestFrame(); });
+    this.resize = () => {
+      const w = canvas.clientWidth || 800, h = canvas.clientHeight || 520;
+      this.renderer.setSize(w, h, false);
+      this.camera.aspect = w / h;
+      this.camera.updateProjectionMatrix();
+      this.requestFrame();
+    };
+    this.observer = new ResizeObserver(this.resize);
+    this.observer.observe(canvas);
+    this.resize();
+    this.controls.update();
+  }
+
+  requestFrame() {
+    if (this.pending) return;
+    this.pending = requestAnimationFrame(() => { this.pending = null; this.frame(); });
+  }
+
+  frame() { this.renderer.render(this.scene, this.camera); }
+
+  setMode(mode) {
+    this.mode = mode;
+    const c = this.colours[mode];
+    this.full.setAttribute("color", new THREE.BufferAttribute(c, 3, true));
+    if (this.coarse !== this.full) {
+      this.coarse.setAttribute("color", new THREE.BufferAttribute(decimate(c, this.stride, 3), 3, true));
+    }
+    this.requestFrame();
+  }
+
+  async loadMesh(url) {
+    const gltf = await new GLTFLoader().loadAsync(url);
+    const mesh = gltf.scene;
+    // the GLB's vertices are relative to its own origin (asset.extras.origin): place that
+    // origin relative to the cloud's
+    const origin = gltf.asset?.extras?.origin || [0, 0, 0];
+    const [ox, oy, oz] = this.cloud.origin;
+    mesh.position.set(origin[0] - ox, origin[1] - oy, origin[2] - oz);
+    mesh.traverse((o) => {
+      if (o.isMesh) {
+        o.material = new THREE.MeshStandardMaterial({ vertexColors: !!o.geometry.attributes.color,
+                                                      color: o.geometry.attributes.color ? 0xffffff : 0xc8b89a,
+                                                      side: THREE.DoubleSide, roughness: 0.9 });
+      }
+    });
+    this.mesh = mesh;
+    this.mesh.visible = false;
+    this.scene.add(mesh);
+  }
+
+  showMesh(on) {
+    if (this.mesh) this.mesh.visible = on;
+    this.points.visible = !on;
+    this.requestFrame();
+  }
+
+  // Draw `n` frames of a full turn around the cloud with the full geometry, waiting for the
+  // GPU each time; return the frame times in ms (the browser test reports them).
+  measure(n = 20, geometry = "full") {
+    this.points.geometry = geometry === "coarse" ? this.coarse : this.full;
+    const gl = this.renderer.getContext();
+    const px = new Uint8Array(4);
+    const times = [];
+    const target = this.controls.target;
+    const offset = this.camera.position.clone().sub(target);
+    for (let i = 0; i < n; i++) {
+      offset.applyAxisAngle(new THREE.Vector3(0, 0, 1), (2 * Math.PI) / n);
+      this.camera.position.copy(target).add(offset);
+      this.camera.lookAt(target);
+      const t = performance.now();
+      this.frame();
+      gl.readPixels(0, 0, 1, 1, gl.RGBA, gl.UNSIGNED_BYTE, px);
+      times.push(performance.now() - t);
+    }
+    this.points.geometry = this.full;
+    return times;
+  }
+
+  dispose() {
+    this.observer.disconnect();
+    this.controls.dispose();
+    this.renderer.dispose();
+    this.full.dispose();
+    if (this.coarse !== this.full) this.coarse.dispose();
+  }
+}
