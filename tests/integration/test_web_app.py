@@ -40,6 +40,12 @@ def admin(stack: Stack, *args: str) -> str:
     return out.stdout.strip().splitlines()[-1]
 
 
+def expect(locator):
+    from playwright.sync_api import expect as _expect
+
+    return _expect(locator)
+
+
 @pytest.fixture(scope="module")
 def browser():
     if not CHROMIUM.exists():
@@ -139,8 +145,7 @@ def test_a_team_restores_a_wall_in_the_browser(browser, stack: Stack, live_api: 
     page.wait_for_selector("#flash:not([hidden])")
     assert "is not a point cloud" in page.inner_text("#flash")
     page.set_input_files("#cloud-file", str(cloud_path))
-    page.wait_for_function("document.querySelector('#draw-status').textContent"
-                           ".includes('Click to draw')", timeout=60_000)
+    expect(page.locator("#draw-status")).to_contain_text("Click to draw", timeout=60_000)
     # a footprint dropped in far away from the cloud is refused with the cloud's extent
     data = page.evaluate_handle("""(text) => { const dt = new DataTransfer();
         dt.items.add(new File([text], 'elsewhere.geojson', {type: 'application/geo+json'}));
@@ -183,19 +188,16 @@ def test_a_team_restores_a_wall_in_the_browser(browser, stack: Stack, live_api: 
     page.click("nav >> text=Uploads")
     page.set_input_files("#upload-file", str(not_a_cloud))
     page.click("#upload-start")
-    page.wait_for_function("document.querySelector('#flash').textContent"
-                           ".includes('is not a point cloud')")
+    expect(page.locator("#flash")).to_contain_text("is not a point cloud")
     mtime_ms = int(cloud_path.stat().st_mtime * 1000)
     page.evaluate("([k, v]) => localStorage.setItem(k, v)",
                   [f"pirqa.upload:{cloud_path.name}:{len(data_bytes)}:{mtime_ms}", half["id"]])
     page.set_input_files("#upload-file", str(cloud_path))
     page.click("#upload-start")
-    page.wait_for_function("document.querySelector('#upload-stage').textContent"
-                           ".startsWith('Resuming')", timeout=60_000)
-    page.wait_for_function("document.querySelector('#upload-stage').textContent === "
-                           "'Uploaded.'", timeout=120_000)
+    expect(page.locator("#upload-stage")).to_have_text(
+        "Uploaded (resumed: 1 of 2 parts were already sent).", timeout=120_000)
     assert page.eval_on_selector("#upload-progress", "e => e.value") == 1
-    assert "committed" in page.inner_text("#uploads")
+    expect(page.locator("#uploads")).to_contain_text("committed")
     shot(page, "2-uploaded")
 
     # a completion job, followed live on its page
@@ -222,8 +224,7 @@ def test_a_team_restores_a_wall_in_the_browser(browser, stack: Stack, live_api: 
     assert any(0 < v < 1 for v in seen), f"no progress between 0 and 1 was shown: {seen}"
 
     # the result: a 3D view that is not blank, in both colourings, with the legend
-    page.wait_for_function("document.querySelector('#viewer-status')?.textContent"
-                           ".includes('points')", timeout=120_000)
+    expect(page.locator("#viewer-status")).to_contain_text("points", timeout=120_000)
     legend = page.inner_text("#legend")
     assert "observed" in legend and "restored (synthesised)" in legend
     time.sleep(0.5)
@@ -256,3 +257,83 @@ def test_a_team_restores_a_wall_in_the_browser(browser, stack: Stack, live_api: 
     other.wait_for_selector("#legend")
     shot(other, "4-deep-link")
     assert not errors, errors
+
+
+def big_wall(n: int, seed: int = 0):
+    """``n`` points on the two faces of a 40 m wall, the upper fifth flagged synthesised."""
+    from pirqa.cloud import PointCloud
+
+    rng = np.random.default_rng(seed)
+    s = rng.uniform(0, 40, n)
+    z = rng.uniform(0, 3, n)
+    side = np.where(rng.random(n) < 0.5, -0.3, 0.3)
+    xyz = np.column_stack([s, side + rng.normal(0, 0.01, n), z]).astype(np.float32)
+    colors = np.column_stack([0.55 + 0.1 * np.sin(s), 0.45 + 0.05 * z, 0.35 + 0 * s])
+    flags = (z > 2.4).astype(np.uint8)
+    return PointCloud(xyz=xyz, origin=np.array([707000.0, 8514000.0, 3500.0]),
+                      colors=np.clip(colors, 0, 1), crs="EPSG:32718",
+                      extra={"synthesised": flags})
+
+
+@pytest.mark.parametrize("n_points", [5_000_000])
+def test_the_viewer_opens_millions_of_points(browser, make_team, pg_url, tmp_path: Path,
+                                             n_points: int) -> None:
+    """A succeeded job whose completed.ply holds ``n_points``: the page's load time and the
+    frame times of the full cloud and of its level-of-detail copy (software WebGL)."""
+    import os
+
+    from fixtures_services import start_api
+
+    from pirqa import jobs
+    from pirqa.config import Settings
+    from pirqa.db import make_engine, make_sessionmaker
+    from pirqa.io import write_cloud
+    from pirqa.storage import artifact_key, store_from_settings
+
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PIRQA_")}
+    env.update(PIRQA_DATA_DIR=str(tmp_path / "var"), PIRQA_DATABASE_URL=pg_url,
+               PIRQA_SECRET_KEY="viewer-test", PYTHONUNBUFFERED="1")
+    team = make_team(roles=("member",))
+    ply = tmp_path / "completed.ply"
+    write_cloud(ply, big_wall(n_points))
+    settings = Settings.from_env(env)
+    store = store_from_settings(settings)
+    engine = make_engine(pg_url)
+    with make_sessionmaker(engine)() as s:
+        job = jobs.create_job(s, team_id=team.id, kind="complete", params={})
+        jobs.start_attempt(s, job.id, task_id=None)
+        key = artifact_key(team.id, job.id, "completed.ply")
+        store.put_file(key, ply)
+        jobs.put_artifact(s, job_id=job.id, name="completed.ply", key=key,
+                          content_type="application/x-ply", size_bytes=ply.stat().st_size)
+        jobs.succeed(s, job.id)
+        job_id = job.id
+    engine.dispose()
+    proc, url = start_api(env, tmp_path / "api.log")
+    try:
+        errors: list[str] = []
+        page = new_page(browser, errors)
+        page.goto(f"{url}/jobs/{job_id}")
+        sign_in(page, team.keys["member"])
+        t0 = time.monotonic()
+        expect(page.locator("#viewer-status")).to_contain_text("points", timeout=300_000)
+        load_s = time.monotonic() - t0
+        status = page.inner_text("#viewer-status")
+        assert f"{n_points:,}" in status, status
+        assert 1 - near(canvas_pixels(page), BACKGROUND, tol=12) > 0.02
+        full = page.evaluate("window.pirqaViewer.measure(5, 'full')")
+        coarse = page.evaluate("window.pirqaViewer.measure(20, 'coarse')")
+        lod = page.evaluate("window.pirqaViewer.coarse.attributes.position.count")
+        # the page answers while the full cloud is shown (a click on the colour mode)
+        t1 = time.monotonic()
+        page.select_option("#colour-mode", "provenance")
+        answer_s = time.monotonic() - t1
+        shot(page, "5-viewer-millions")
+        print(f"\nviewer, {n_points:,} points, software WebGL (SwiftShader): page load to "
+              f"first frame {load_s:.1f} s ({status}); full cloud frame median "
+              f"{statistics.median(full):.0f} ms; level of detail ({lod:,} points) frame median "
+              f"{statistics.median(coarse):.0f} ms; colour switch answered in {answer_s:.2f} s")
+        assert lod <= 500_000
+        assert not errors, errors
+    finally:
+        proc.stop()

@@ -169,6 +169,18 @@ export function topDown(cloud, { size = 640 } = {}) {
       rgba.set([60 + 180 * t, 90 + 120 * t, 140 - 60 * t, 255], k * 4);
     }
   }
+  // one pass of dilation: an empty cell takes a filled neighbour's colour, so that thin walls
+  // in sparse clouds show as lines rather than dust
+  const filled = Uint8Array.from(top, (v) => (v > -Infinity ? 1 : 0));
+  for (let r = 0; r < h; r++) {
+    for (let c = 0; c < w; c++) {
+      const k = r * w + c;
+      if (filled[k]) continue;
+      const from = [k - 1, k + 1, k - w, k + w].find((n) => n >= 0 && n < w * h && filled[n] &&
+                                                        Math.abs((n % w) - c) <= 1);
+      if (from !== undefined) rgba.copyWithin(k * 4, from * 4, from * 4 + 4);
+    }
+  }
   return { width: w, height: h, rgba, bounds: { x0, y0, x1, y1 }, span, size };
 }
 

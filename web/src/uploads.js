@@ -85,7 +85,8 @@ export async function uploadFile(file, ui) {
   ui.stage("Committing…");
   const committed = await post(`/v1/uploads/${up.id}/commit`);
   localStorage.removeItem(fileKey(file));
-  ui.stage("Uploaded.");
+  ui.stage(have.size ? `Uploaded (resumed: ${have.size} of ${up.part_count} parts were already sent).`
+                     : "Uploaded.");
   ui.progress(1);
   return committed;
 }
