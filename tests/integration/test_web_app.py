@@ -65,7 +65,7 @@ def new_page(browser, errors: list[str]):
     page = browser.new_context(viewport={"width": 1280, "height": 1000}).new_page()
     page.on("pageerror", lambda e: errors.append(str(e)))
     page.on("console", lambda m: errors.append(m.text) if m.type == "error" and
-            "401" not in m.text and "favicon" not in m.text else None)
+            "401" not in m.text else None)
     return page
 
 
@@ -83,9 +83,13 @@ def sign_in(page, key: str) -> None:
 
 
 def canvas_pixels(page, selector: str = "#viewer-canvas") -> np.ndarray:
+    """The WebGL canvas's own pixels (its drawing buffer is preserved), as (n, 3) RGB."""
+    import base64
+
     from PIL import Image
 
-    png = page.locator(selector).screenshot()
+    url = page.evaluate(f"document.querySelector('{selector}').toDataURL('image/png')")
+    png = base64.b64decode(url.split(",", 1)[1])
     return np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).reshape(-1, 3).astype(int)
 
 
@@ -200,12 +204,23 @@ def test_a_team_restores_a_wall_in_the_browser(browser, stack: Stack, live_api: 
     expect(page.locator("#uploads")).to_contain_text("committed")
     shot(page, "2-uploaded")
 
+    # a webhook for the team's job ends, added in the app; a real receiver on loopback
+    hook_url, received, stop_receiver = receiver()
+    page.click("nav >> text=Webhooks")
+    page.fill("#webhook-url", hook_url)
+    page.click("text=Add webhook")
+    expect(page.locator("#flash")).to_contain_text("signing secret (shown only now): whsec_")
+    secret = page.inner_text("#flash").rsplit(" ", 1)[-1]
+
     # a completion job, followed live on its page
     page.click("nav >> text=Jobs")
     page.wait_for_selector("#job-submit")
     page.select_option("#job-kind", "complete")
     page.select_option("#job-upload", half["id"])
-    page.fill("#job-params", json.dumps({"guide": 2.0, "mesh_depth": 7, "tile": 256}))
+    # a coarse image and mesh keep the job short on a loaded two-core machine (the stack
+    # declares a worker lost after 4 s without a heartbeat)
+    page.fill("#job-params", json.dumps({"guide": 2.0, "mesh_depth": 6, "tile": 256,
+                                         "pixel_size": 0.04}))
     page.click("#job-submit")
     page.wait_for_url("**/jobs/*")
     job_id = page.url.rsplit("/", 1)[-1]
@@ -225,18 +240,21 @@ def test_a_team_restores_a_wall_in_the_browser(browser, stack: Stack, live_api: 
 
     # the result: a 3D view that is not blank, in both colourings, with the legend
     expect(page.locator("#viewer-status")).to_contain_text("points", timeout=120_000)
+    shot(page, "3-result")
     legend = page.inner_text("#legend")
     assert "observed" in legend and "restored (synthesised)" in legend
     time.sleep(0.5)
     pixels = canvas_pixels(page)
     drawn_share = 1 - near(pixels, BACKGROUND, tol=12)
+    assert near(pixels, BACKGROUND, tol=12) > 0.3, ("the viewer did not clear its canvas",
+                                                    errors)
     assert drawn_share > 0.02, f"the 3D view is blank ({drawn_share:.4f} of pixels drawn)"
     page.select_option("#colour-mode", "provenance")
     time.sleep(0.5)
     pixels = canvas_pixels(page)
-    assert near(pixels, OBSERVED) > 0.005 and near(pixels, RESTORED) > 0.0005, (
-        near(pixels, OBSERVED), near(pixels, RESTORED))
     shot(page, "3-result-provenance")
+    assert near(pixels, OBSERVED) > 0.005 and near(pixels, RESTORED) > 0.0005, (
+        near(pixels, OBSERVED), near(pixels, RESTORED), errors)
     page.wait_for_selector("#show-mesh:not([disabled])", timeout=60_000)
     page.check("#show-mesh")
     time.sleep(0.5)
@@ -256,7 +274,50 @@ def test_a_team_restores_a_wall_in_the_browser(browser, stack: Stack, live_api: 
     assert other.get_attribute("#job .state", "data-state") == "succeeded"
     other.wait_for_selector("#legend")
     shot(other, "4-deep-link")
+
+    # the webhook got the job's end, signed; the app lists the delivery
+    from services.api.webhooks.service import SIGNATURE_HEADER, verify
+
+    deadline = time.monotonic() + 60
+    while not any(b["job"]["id"] == job_id for _h, b, _raw in received) and \
+            time.monotonic() < deadline:
+        time.sleep(0.2)
+    stop_receiver()
+    (headers, body, raw), = [r for r in received if r[1]["job"]["id"] == job_id]
+    assert body["event"] == "job.succeeded"
+    assert verify(secret, headers[SIGNATURE_HEADER], raw, now=int(time.time()))
+    other.click("nav >> text=Webhooks")
+    expect(other.locator(f"[data-webhook] >> text={job_id[:8]}")).to_be_visible()
+    expect(other.locator("[data-webhook]")).to_contain_text("delivered")
     assert not errors, errors
+
+
+def receiver():
+    """An HTTP receiver on 127.0.0.1 that takes every POST: (url, [(headers, json, raw)],
+    stop)."""
+    import threading
+    from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+
+    got: list[tuple[dict, dict, bytes]] = []
+
+    class Handler(BaseHTTPRequestHandler):
+        def do_POST(self) -> None:  # noqa: N802 - http.server's name
+            raw = self.rfile.read(int(self.headers.get("content-length", 0)))
+            got.append((dict(self.headers), json.loads(raw), raw))
+            self.send_response(204)
+            self.end_headers()
+
+        def log_message(self, *args: object) -> None:
+            pass
+
+    server = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+
+    def stop() -> None:
+        server.shutdown()
+        server.server_close()
+
+    return f"http://127.0.0.1:{server.server_address[1]}/pirqa", got, stop
 
 
 def big_wall(n: int, seed: int = 0):

@@ -89,14 +89,15 @@ export async function jobPage(view, jobId) {
   const result = h("section", { id: "result" });
   let shown = null;
   const draw = () => {
-    head.replaceChildren(
+    head.replaceChildren(...[
       h("h1", {}, `${job.kind} job `, h("span", { class: "mono" }, job.id)),
       h("p", {}, stateCell(job), " · attempt ", `${job.attempts} of ${job.max_attempts}`,
         " · created ", when(job.created_at), job.finished_at ? ` · finished ${when(job.finished_at)}` : ""),
       progressCell(job),
       job.error ? h("pre", { class: "error-text", id: "job-error" }, job.error) : null,
       h("div", { class: "toolbar" }, actions(job, (x) => { job = x; draw(); }),
-        h("span", { class: "muted" }, "Share this page: its address is the job's link.")));
+        h("span", { class: "muted" }, "Share this page: its address is the job's link."))]
+      .filter(Boolean));
     if (job.state === "succeeded" && shown !== job.finished_at) {
       shown = job.finished_at;
       guarded(() => resultView(result, job));

@@ -43,10 +43,15 @@ export class CloudViewer {
     this.cloud = cloud;
     this.renderer = new THREE.WebGLRenderer({ canvas, antialias: false, preserveDrawingBuffer: true });
     this.renderer.setPixelRatio(1);
+    // colours go to the screen as stored (as captured; the legend's provenance colours), not
+    // re-encoded from linear light
+    this.renderer.outputColorSpace = THREE.LinearSRGBColorSpace;
     this.scene = new THREE.Scene();
-    this.scene.background = new THREE.Color(0x15171a);
-    this.scene.add(new THREE.HemisphereLight(0xffffff, 0x444444, 2.0));
-    const sun = new THREE.DirectionalLight(0xffffff, 1.5);
+    this.scene.background = new THREE.Color().setRGB(0x15 / 255, 0x17 / 255, 0x1a / 255,
+                                                     THREE.LinearSRGBColorSpace);
+    this.scene.add(new THREE.AmbientLight(0xffffff, 1.2));
+    this.scene.add(new THREE.HemisphereLight(0xffffff, 0x444444, 1.5));
+    const sun = new THREE.DirectionalLight(0xffffff, 2.5);
     sun.position.set(1, -1, 2);
     this.scene.add(sun);
     this.colours = { captured: capturedColours(cloud), provenance: provenanceColours(cloud) };
@@ -62,7 +67,7 @@ export class CloudViewer {
     this.scene.add(this.points);
     this.camera = new THREE.PerspectiveCamera(50, 1, size / 1000, size * 100);
     this.camera.up.set(0, 0, 1);
-    this.camera.position.copy(sphere.center).add(new THREE.Vector3(size * 0.9, -size * 1.8, size * 0.9));
+    this.camera.position.copy(sphere.center).add(new THREE.Vector3(size * 0.5, -size * 1.1, size * 0.5));
     this.controls = new OrbitControls(this.camera, canvas);
     this.controls.target.copy(sphere.center);
     this.controls.addEventListener("start", () => { this.points.geometry = this.coarse; });
@@ -101,15 +106,18 @@ export class CloudViewer {
   async loadMesh(url) {
     const gltf = await new GLTFLoader().loadAsync(url);
     const mesh = gltf.scene;
-    // the GLB's vertices are relative to its own origin (asset.extras.origin): place that
-    // origin relative to the cloud's
+    // the GLB is glTF's y-up (x, z, -y) relative to its own origin (asset.extras.origin):
+    // turn it back to z up and place that origin relative to the cloud's
     const origin = gltf.asset?.extras?.origin || [0, 0, 0];
     const [ox, oy, oz] = this.cloud.origin;
+    mesh.rotation.x = Math.PI / 2;
     mesh.position.set(origin[0] - ox, origin[1] - oy, origin[2] - oz);
     mesh.traverse((o) => {
       if (o.isMesh) {
-        o.material = new THREE.MeshStandardMaterial({ vertexColors: !!o.geometry.attributes.color,
-                                                      color: o.geometry.attributes.color ? 0xffffff : 0xc8b89a,
+        if (!o.geometry.attributes.normal) o.geometry.computeVertexNormals();
+        const coloured = !!o.geometry.attributes.color;
+        o.material = new THREE.MeshStandardMaterial({ vertexColors: coloured,
+                                                      color: coloured ? 0xffffff : 0xc8b89a,
                                                       side: THREE.DoubleSide, roughness: 0.9 });
       }
     });
