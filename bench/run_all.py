@@ -1,7 +1,7 @@
 """Run every benchmark and write BENCHMARKS.md (machine, date, results).
 
 Each benchmark runs in its own process and leaves a JSON file; this script renders them.
-Select some with ``--only mcop,api`` (names: mcop, model, api, eval, soak).
+Select some with ``--only mcop,api`` (names: mcop, whole, copc, model, api, eval, soak).
 These machines are shared and noisy: the benchmarks compare side by side within one run and
 report medians and ratios; absolute seconds are only indicative.
 """
@@ -31,6 +31,10 @@ def _call(module: str, out: Path) -> list[str]:
 BENCHES = {
     "mcop": ("MCOP core: read / project / reproject 15 M points vs Open3D",
              lambda out: [sys.executable, str(HERE / "mcop_bench.py"), "--json", str(out)]),
+    "whole": ("Whole commands in fresh processes: pirqa project (15 M points) vs Open3D",
+              lambda out: [sys.executable, str(HERE / "whole_commands.py"), "--json", str(out)]),
+    "copc": ("One survey, many structures: pirqa index and a structure's bounds from COPC",
+             lambda out: [sys.executable, str(HERE / "copc_bench.py"), "--json", str(out)]),
     "model": ("Completion network: training speed, tiled inference, learning check",
               lambda out: [sys.executable, str(HERE / "model_bench.py"), "--json", str(out)]),
     "api": ("API load: 50 concurrent clients submitting and polling", lambda out:
