@@ -3,12 +3,13 @@
 Data: eroded synthetic walls (``pirqa synth``, seeds 9400-9403, never used for the shipped
 model), projected at 2 cm into 128-row MCOP images; each image's last quarter of columns is
 held out, as the trainer does. For each seed, two candidates are trained from scratch with
-the trainer's own settings (``ours_no_sim``, patch bank windows sized to the image): a 2-step
+the trainer's settings (``ours_no_sim``, patch bank windows sized to the image): a 2-step
 one (the issue's member job) and a ``--steps`` one. Each is judged by
-:func:`pirqa.evaluation.gate.judge` against the shipped model and OpenCV Telea on the same
-held-out windows (the gate's own held-out scoring). The report gives, per run and reference,
-the paired mean difference (reference - candidate; positive = candidate better), its
-bootstrap 95 % interval and the per-window spread, and the decision.
+:func:`pirqa.evaluation.gate.judge` against the shipped model and OpenCV Telea on the same 16
+held-out cases (:mod:`pirqa.evaluation.heldout`: 128-column crops with stamp-shaped hidden
+pixels). The report gives, per run and reference, the paired mean difference (reference -
+candidate; positive = candidate better), its bootstrap 95 % interval and the per-case spread,
+and the decision.
 
 Usage: OMP_NUM_THREADS=1 python bench/gate_bench.py [--steps 120] [--seeds 5] [--json out]
 """
@@ -46,7 +47,7 @@ def run(steps: int, seeds: int) -> dict:
     from pirqa.evaluation import gate
     from pirqa.model import load_generator
     from pirqa.train import TrainConfig, train
-    from services.trainer.tasks import _eval_window, train_window
+    from services.trainer.tasks import train_window
     from services.trainer.training import split_columns
 
     torch.set_num_threads(1)
@@ -57,15 +58,12 @@ def run(steps: int, seeds: int) -> dict:
         train_items.append((image_id, tc, tm))
         eval_items.append((image_id, ec, em))
     height = data[0][1].shape[1]
-    shipped = gate.generator_fill(load_generator(default_model_path()), tile=256)
+    shipped = load_generator(default_model_path())
     runs = []
     for seed in range(seeds):
         config = TrainConfig.for_method("ours_no_sim", generator="tiny", crop_width=96,
                                         batch_size=2, seed=seed, device="cpu")
         window = train_window(train_items, height, None, min_known=config.min_known)
-        eval_window = _eval_window(eval_items, height, window, n_windows=gate.MIN_WINDOWS)
-        windows = gate.heldout_windows(eval_items, n_windows=gate.MIN_WINDOWS,
-                                       window=eval_window, seed=seed)
         for n_steps in (2, steps):
             t0 = time.monotonic()
             cfg = TrainConfig.for_method("ours_no_sim", generator="tiny", crop_width=96,
@@ -74,12 +72,12 @@ def run(steps: int, seeds: int) -> dict:
                                          log_every=max(1, n_steps // 4))
             result = train(cfg, train_items)
             trained_s = time.monotonic() - t0
-            scores = gate.score_windows(windows, {
-                "candidate": gate.generator_fill(result.generator, tile=256),
-                "shipped": shipped, "telea": gate.telea_fill})
+            scores = gate.heldout_scores(
+                eval_items, gate.gate_methods(result.generator, {"shipped": shipped}, tile=256),
+                n_cases=gate.MIN_WINDOWS, width=128, seed=seed)
             decision = gate.judge(scores, seed=seed)
             runs.append({"seed": seed, "steps": n_steps, "train_s": round(trained_s, 1),
-                         "window": window, "eval_window": eval_window,
+                         "window": window, "eval_width": 128,
                          "scores": {k: float(v.mean()) for k, v in scores.items()},
                          **decision.as_dict()})
             print(json.dumps(runs[-1]["comparisons"][0] | {"seed": seed, "steps": n_steps,

@@ -334,8 +334,8 @@ def train_job(ctx: JobContext) -> None:
                             content_type="application/x-pirqa-generator")
 
     with ctx.stage("evaluate", until=0.97):
-        evaluation = evaluate_candidate(ctx, version, generator, eval_items, height=height,
-                                        window=window, params=params, tile=crop_width)
+        evaluation = evaluate_candidate(ctx, version, generator, eval_items, params=params,
+                                        tile=crop_width)
     last = result.history[-1] if result.history else {}
     metrics = {**evaluation,
                "training": {"steps": result.step, "resumed_from": result.resumed_from,
@@ -385,56 +385,31 @@ def train_window(items: list[tuple[str, Any, Any]], height: int, configured: int
         window //= 2
 
 
-def _eval_window(items: list[tuple[str, Any, Any]], height: int, window: int, *,
-                 n_windows: int) -> int:
-    """The evaluation window: the largest of 128 (or half the height), the patch-bank window
-    and half of it whose held-out columns give ``n_windows`` windows, else the one that gives
-    the most (the gate then refuses, saying how many it had)."""
-    from pirqa.evaluation.gate import heldout_windows
-
-    best, best_n = None, 0
-    for w in dict.fromkeys((min(128, height // 2), window, max(8, window // 2))):
-        n = len(heldout_windows(items, n_windows=n_windows, window=w, seed=0))
-        if n >= n_windows:
-            return w
-        if n > best_n:
-            best, best_n = w, n
-    if best is None:
-        raise PirqaInputError(f"the held-out columns hold no {window}x{window} window with 95% "
-                              "known pixels; project more structures or raise params.held_out",
-                              source="images")
-    return best
-
-
 def evaluate_candidate(ctx: JobContext, version: VersionInfo, generator: Any,
-                       eval_items: list[tuple[str, Any, Any]], *, height: int, window: int,
-                       params: TrainParams, tile: int) -> dict[str, Any]:
+                       eval_items: list[tuple[str, Any, Any]], *, params: TrainParams,
+                       tile: int) -> dict[str, Any]:
     """The gate's judgement of the candidate against the scope's active version, the shipped
-    model and OpenCV Telea on the same held-out windows (:mod:`pirqa.evaluation.gate`)."""
+    model and OpenCV Telea on the same held-out cases (:mod:`pirqa.evaluation.gate`, scored by
+    :mod:`pirqa.evaluation.heldout`)."""
     from pirqa.complete import default_model_path
     from pirqa.evaluation import gate
     from pirqa.model import load_generator
 
-    n_windows = max(params.eval_windows, gate.MIN_WINDOWS)
-    eval_window = _eval_window(eval_items, height, window, n_windows=n_windows)
-    windows = gate.heldout_windows(eval_items, n_windows=n_windows, window=eval_window,
-                                   seed=params.seed)
-    methods = {"candidate": gate.generator_fill(generator, tile=tile),
-               "shipped": gate.generator_fill(load_generator(default_model_path(),
-                                                             map_location=torch_device()),
-                                              tile=tile),
-               "telea": gate.telea_fill}
+    n_cases = max(params.eval_windows, gate.MIN_WINDOWS)
+    references = {"shipped": load_generator(default_model_path(), map_location=torch_device())}
     if version.active_key:
-        _, active = _read_model(ctx, version.active_key, sha256=None, source="active version")
-        methods["active"] = gate.generator_fill(active, tile=tile)
-    scores = gate.score_windows(windows, methods)
+        _, references["active"] = _read_model(ctx, version.active_key, sha256=None,
+                                               source="active version")
+    width = min(128, max(m.shape[1] for _, _, m in eval_items))
+    scores = gate.heldout_scores(eval_items, gate.gate_methods(generator, references, tile=tile),
+                                 n_cases=n_cases, width=width, seed=params.seed)
     decision = gate.judge(scores, seed=params.seed)
     return {"gate": decision.as_dict(),
             "decision": "promoted" if decision.promote else "rejected",
             "reason": decision.reason, "score": float(scores["candidate"].mean()),
             "scores": {k: float(v.mean()) for k, v in scores.items()},
-            "window_scores": {k: [round(float(x), 6) for x in v] for k, v in scores.items()},
-            "eval_window": eval_window, "active_id": version.active_id}
+            "case_scores": {k: [round(float(x), 6) for x in v] for k, v in scores.items()},
+            "eval_width": width, "active_id": version.active_id}
 
 
 # ---------------------------------------------------------------------------------------------

@@ -153,7 +153,7 @@ def test_beat_submits_one_training_which_the_gate_rejects(stack: Stack, engine,
     assert any(not c["wins"] for c in compared.values())
     for c in compared.values():
         assert c["ci_low"] <= c["mean_diff"] <= c["ci_high"] and c["n_windows"] == gate["n_windows"]
-        assert len(m["window_scores"][c["reference"]]) == gate["n_windows"]
+        assert len(m["case_scores"][c["reference"]]) == gate["n_windows"]
     assert math.isfinite(m["score"]) and m["score"] == m["scores"]["candidate"]
     assert m["training"]["steps"] == 2 and m["training"]["resumed_from"] is None
     assert m["bank"]["scanned"] == 2 and m["bank"]["windows"] > 0

@@ -82,51 +82,24 @@ def test_paired_bootstrap_matches_the_normal_interval_and_is_seeded() -> None:
     assert gate.paired_bootstrap(diff, seed=5) == gate.paired_bootstrap(diff, seed=5)
 
 
-def _image(width: int = 160, height: int = 64, seed: int = 0):
-    rng = np.random.default_rng(seed)
-    yy, xx = np.mgrid[0:height, 0:width].astype(np.float32)
-    ch = np.zeros((5, height, width), np.float32)
-    ch[0] = 0.5 + 0.2 * np.sin(xx / 7.0)
-    ch[1] = 0.4 + 0.1 * np.cos(yy / 5.0)
-    ch[2] = 0.3 + rng.normal(0, 0.01, (height, width))
-    ch[3] = 2.0 + 0.01 * xx
-    ch[4] = 0.01
-    mask = np.ones((height, width), bool)
-    mask[:, 100:104] = False  # a gap: no window may take it as truth
-    return ch, mask
+def test_heldout_scores_feed_the_gate_with_paired_cases() -> None:
+    import sys
+    from pathlib import Path
 
+    sys.path.insert(0, str(Path(__file__).parent))
+    from wall_arrays import wall_image
 
-def test_heldout_windows_are_seeded_non_overlapping_and_hide_known_pixels() -> None:
-    ch, mask = _image()
-    wins = gate.heldout_windows([("a", ch, mask)], n_windows=16, window=16, seed=4)
-    again = gate.heldout_windows([("a", ch, mask)], n_windows=16, window=16, seed=4)
-    assert len(wins) == 16
-    for w, v in zip(wins, again, strict=True):
-        assert np.array_equal(w.hidden, v.hidden) and np.array_equal(w.channels, v.channels)
-        assert w.hidden.any() and not (w.hidden & w.shown).any()
-        assert 0.3 < w.hidden.sum() / 256 < 0.75
+    from pirqa.evaluation import heldout
 
-
-def test_score_windows_ranks_a_perfect_fill_telea_and_a_constant() -> None:
-    ch, mask = _image(seed=2)
-    wins = gate.heldout_windows([("a", ch, mask)], n_windows=16, window=16, seed=1)
-    truth = {id(w): w.channels for w in wins}
-    perfect_by_shape = iter(wins)
-
-    def perfect(channels, shown):
-        return next(perfect_by_shape).channels  # the truth of the window being scored
-
-    def constant(channels, shown):
-        out = channels.copy()
-        out[:4, ~shown] = 0.0
-        return out
-
-    scores = gate.score_windows(wins, {"perfect": perfect, "telea": gate.telea_fill,
-                                       "zero": constant})
-    assert all(v.shape == (16,) for v in scores.values()) and truth
-    assert np.all(scores["perfect"] == 0.0)
-    assert np.all(scores["telea"] < scores["zero"])
-    d = gate.judge({"candidate": scores["telea"], "zero": scores["zero"]})
-    assert d.promote
-    d = gate.judge({"candidate": scores["zero"], "telea": scores["telea"]})
-    assert not d.promote
+    images = [(f"w{k}", *wall_image(64, 160, seed=k)) for k in range(2)]
+    methods = {"candidate": heldout.classical_methods(("telea",))["telea"],
+               "mean": heldout.mean_fill}
+    scores = gate.heldout_scores(images, methods, n_cases=16, width=64, seed=2)
+    again = gate.heldout_scores(images, methods, n_cases=16, width=64, seed=2)
+    assert {k: v.shape for k, v in scores.items()} == {"candidate": (16,), "mean": (16,)}
+    assert all(np.array_equal(scores[k], again[k]) for k in scores)  # seeded: same cases
+    # Telea against a mean fill on brick walls: measurably better, so it passes
+    d = gate.judge(scores)
+    assert d.promote and d.comparisons[0].ci_low > 0
+    # and the mean fill, judged against Telea, does not
+    assert not gate.judge({"candidate": scores["mean"], "telea": scores["candidate"]}).promote

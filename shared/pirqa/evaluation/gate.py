@@ -4,8 +4,8 @@ Every candidate, first or not, is judged against the **references**: the scope's
 version (when there is one), the model shipped with Pirqa, and a classical fill (OpenCV
 Telea), all on the same held-out windows of the team's own images with the same hidden pixels.
 
-Rule (lower scores are better; a window's score is the mean absolute colour error plus the
-depth error in units of the window's depth spread, on the hidden pixels that were observed):
+Rule (lower scores are better; a case's score is the mean absolute colour error plus the
+depth error in units of the crop's depth spread, on the hidden pixels that were observed):
 
 * at least ``min_windows`` (16) windows, every score finite;
 * for every reference, the paired difference ``reference - candidate`` per window, its mean,
@@ -18,8 +18,10 @@ So a candidate that is as good as the shipped model (an interval straddling zero
 promoted: it must be measurably better, on this team's data, than what the team already has.
 
 :func:`judge` holds the decision alone (arrays in, a :class:`GateDecision` out), so that it is
-tested on known score arrays; :func:`score_windows` is the held-out scoring the trainer feeds
-it (``Scorer`` is the interface: per-window scores per method).
+tested on known score arrays. The scores come from the project's one held-out protocol,
+:mod:`pirqa.evaluation.heldout` (stamp-shaped hidden pixels in held-out crops; the ``score``
+metric), through :func:`heldout_scores` (``Scorer`` is the interface: per-case scores per
+method).
 """
 
 from __future__ import annotations
@@ -37,7 +39,6 @@ CANDIDATE = "candidate"
 MIN_WINDOWS = 16
 N_BOOT = 2000
 LEVEL = 0.95
-DEPTH = 3
 
 # fill(channels (5, h, w), shown (h, w) bool) -> completed channels (5, h, w)
 Fill = Callable[[np.ndarray, np.ndarray], np.ndarray]
@@ -140,117 +141,33 @@ def judge(scores: Mapping[str, np.ndarray], *, candidate: str = CANDIDATE,
 
 
 # ---------------------------------------------------------------------------------------------
-# held-out scoring
+# held-out scoring: pirqa.evaluation.heldout, the one protocol of the project
 
 
-@dataclass(frozen=True)
-class HeldOutWindow:
-    """One held-out window with its hidden pixels: the crop (full height, ``context``
-    columns either side) and, in crop coordinates, the pixels shown and hidden."""
+def heldout_scores(images: Sequence[tuple[str, np.ndarray, np.ndarray]],
+                   methods: Mapping[str, Fill], *, n_cases: int = MIN_WINDOWS,
+                   width: int = 128, seed: int = 0) -> dict[str, np.ndarray]:
+    """Per-case ``score`` (n_cases,) of each method on the same held-out crops with the same
+    hidden pixels (:func:`pirqa.evaluation.heldout.make_cases` and ``score_methods``)."""
+    from pirqa.evaluation import heldout
 
-    image: str
-    channels: np.ndarray  # (5, H, w) float32
-    shown: np.ndarray  # (H, w) bool: observed and not hidden
-    hidden: np.ndarray  # (H, w) bool: observed, hidden from the methods, scored
-
-
-def _boxes(rng: np.random.Generator, size: int, fraction: float) -> np.ndarray:
-    """Random boxes covering about ``fraction`` of a ``size x size`` window."""
-    holes = np.zeros((size, size), bool)
-    while holes.mean() < fraction:
-        h, w = (int(v) for v in rng.integers(max(2, size // 8), max(3, size // 2) + 1, 2))
-        y, x = (int(v) for v in rng.integers(0, size - min(h, size) + 1, 2))
-        holes[y:y + h, x:x + w] = True
-    return holes
+    cases = heldout.make_cases(images, n=n_cases, width=width, seed=seed)
+    scores = heldout.score_methods(cases, methods)
+    return {name: np.asarray(scores.values[name]["score"], dtype=np.float64)
+            for name in methods}
 
 
-def heldout_windows(images: Sequence[tuple[str, np.ndarray, np.ndarray]], *, n_windows: int,
-                    window: int, seed: int = 0, hole_fraction: float = 0.4,
-                    context: int | None = None, min_known: float = 0.95
-                    ) -> list[HeldOutWindow]:
-    """Up to ``n_windows`` non-overlapping ``window x window`` windows with ``>= min_known``
-    known pixels from ``images`` ((id, channels (5, H, W), mask (H, W))), each with random
-    boxes over ``hole_fraction`` of it hidden; seeded, so every method gets the same."""
-    from pirqa.patchbank import known_windows
+def gate_methods(candidate: Any, references: Mapping[str, Any], *, tile: int | None = None
+                 ) -> dict[str, Fill]:
+    """The methods the gate compares: the candidate and reference generators as fills, and
+    OpenCV Telea."""
+    from pirqa.evaluation import heldout
 
-    context = window if context is None else context
-    rng = np.random.default_rng([seed, 23])
-    candidates = []
-    for k, (_, _, mask) in enumerate(images):
-        ys, xs = known_windows(mask, window, min_known, stride=max(1, window // 4))
-        candidates += [(k, int(y), int(x)) for y, x in zip(ys, xs, strict=True)]
-    order = rng.permutation(len(candidates))
-    taken: list[tuple[int, int, int]] = []
-    for i in order:
-        k, y, x = candidates[int(i)]
-        if any(k == k2 and abs(y - y2) < window and abs(x - x2) < window
-               for k2, y2, x2 in taken):
-            continue
-        taken.append((k, y, x))
-        if len(taken) == n_windows:
-            break
-    out = []
-    for k, y, x in sorted(taken):
-        image_id, channels, mask = images[k]
-        lo, hi = max(x - context, 0), min(x + window + context, mask.shape[1])
-        ch = np.asarray(channels[:, :, lo:hi], np.float32)
-        m = np.asarray(mask[:, lo:hi], bool)
-        hidden = np.zeros_like(m)
-        hidden[y:y + window, x - lo:x - lo + window] = _boxes(rng, window, hole_fraction)
-        hidden &= m
-        if hidden.any():
-            out.append(HeldOutWindow(image_id, ch, m & ~hidden, hidden))
-    return out
+    methods = {CANDIDATE: heldout.model_method(candidate, tile=tile)}
+    methods.update({name: heldout.model_method(g, tile=tile) for name, g in references.items()})
+    methods.update(heldout.classical_methods(("telea",)))
+    return methods
 
 
-def window_score(out: np.ndarray, w: HeldOutWindow) -> float:
-    """Mean colour error plus depth error in units of the crop's depth spread (hidden pixels)."""
-    truth = w.channels[:, w.hidden]
-    spread = max(float(np.std(w.channels[DEPTH][w.shown])), 1e-3)
-    rgb = float(np.abs(out[:DEPTH, w.hidden] - truth[:DEPTH]).mean())
-    depth = float(np.abs(out[DEPTH, w.hidden] - truth[DEPTH]).mean())
-    return rgb + depth / spread
-
-
-def score_windows(windows: Sequence[HeldOutWindow], methods: Mapping[str, Fill]
-                  ) -> dict[str, np.ndarray]:
-    """Per-window scores (n_windows,) of each method on the same windows."""
-    scores: dict[str, np.ndarray] = {}
-    for name, fill in methods.items():
-        values = []
-        for w in windows:
-            ch = w.channels.copy()
-            ch[:DEPTH + 1, ~w.shown] = 0.0  # nothing of the hidden pixels leaks; rotation is
-            # known everywhere (the guide's), as in a real completion
-            out = np.asarray(fill(ch, w.shown))
-            values.append(window_score(out, w) if np.isfinite(out[:, w.hidden]).all()
-                          else math.inf)
-        scores[name] = np.asarray(values, dtype=np.float64)
-    return scores
-
-
-def telea_fill(channels: np.ndarray, shown: np.ndarray) -> np.ndarray:
-    """The classical reference: OpenCV Telea on every channel."""
-    from pirqa.evaluation.baselines import opencv_inpaint
-
-    return opencv_inpaint(channels, shown, method="telea")
-
-
-def generator_fill(generator: Any, *, tile: int | None = None) -> Fill:
-    """A learned reference or candidate as a fill."""
-    from pirqa.model import inpaint
-
-    def fill(channels: np.ndarray, shown: np.ndarray) -> np.ndarray:
-        return inpaint(generator, channels, shown, tile=tile)
-
-    return fill
-
-
-def window_scorer(windows: Sequence[HeldOutWindow], methods: Mapping[str, Fill]) -> Scorer:
-    """The :data:`Scorer` of ``methods`` on ``windows``."""
-    return lambda names: score_windows(windows, {n: methods[n] for n in names})
-
-
-__all__ = ["MIN_WINDOWS", "Comparison", "Fill", "GateDecision", "HeldOutWindow", "Scorer",
-           "generator_fill", "heldout_windows", "judge", "paired_bootstrap", "score_windows",
-           "telea_fill", "window_scorer", "window_score"]
+__all__ = ["CANDIDATE", "MIN_WINDOWS", "Comparison", "Fill", "GateDecision", "Scorer",
+           "gate_methods", "heldout_scores", "judge", "paired_bootstrap"]
