@@ -28,7 +28,9 @@ from pirqa.storage import store_from_settings
 
 pytestmark = pytest.mark.integration
 
-PARAMS = {"guide": 1.4, "mesh": False, "height_px": 64, "pixel_size": 0.04, "tile": 256}
+# no per-structure adaptation: it runs on a time budget, so even one model twice would differ
+PARAMS = {"guide_height": 1.4, "mesh": False, "height_px": 128, "pixel_size": 0.04,
+          "tile": 256, "adapt_minutes": 0}
 
 
 def _version(session: Session, store, team_id: str, data: bytes) -> str:
