@@ -40,15 +40,21 @@ def run(jobs: int, worker_counts: list[int]) -> dict:
     token = uuid.uuid4().hex
     redis_db = fx.lock_redis_db(token)
     broker = f"redis://{fx.REDIS_HOST}:{fx.REDIS_PORT}/{redis_db}"
-    stack = fx.Stack(root=tmp, env=fx.run_env(tmp, s3, database_url, broker), s3=s3,
-                     database_url=database_url, broker_url=broker)
+    env = fx.run_env(tmp, s3, database_url, broker)
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT / "shared"), str(ROOT)])  # this checkout
+    stack = fx.Stack(root=tmp, env=env, s3=s3, database_url=database_url, broker_url=broker)
+    procs: list = []
     engine = make_engine(database_url)
     results: dict = {"jobs": jobs, "runs": {}}
     try:
         q.configure(stack.settings())
         cloud = tmp / "wall.ply"
         seeded = fx.seed_projection_input(stack, cloud, fx.write_wall(cloud, length=4.0))
-        for n in worker_counts:
+        # a first job fills Numba's on-disk cache, so neither count pays the compilation
+        # (each fresh worker still loads the cached kernels on its first job)
+        for n in [1, *worker_counts]:
+            warm = n == 1 and "warm" not in results
+            count = 1 if warm else jobs
             procs = []
             for i in range(n):
                 argv = [sys.executable, "-m", "pirqa.cli", "worker", "--queues", "projection",
@@ -62,7 +68,7 @@ def run(jobs: int, worker_counts: list[int]) -> dict:
             ids = []
             t = time.perf_counter()
             with Session(engine) as session:
-                for _ in range(jobs):
+                for _ in range(count):
                     job = create_job(session, team_id=seeded.team_id, kind="project",
                                      structure_id=seeded.structure_id,
                                      upload_id=seeded.upload_id, params={})
@@ -74,19 +80,25 @@ def run(jobs: int, worker_counts: list[int]) -> dict:
                     rows = session.scalars(select(Job).where(Job.id.in_(ids))).all()
                     return [r.state for r in rows]
 
-            fx.wait_for(lambda: all(s in ("succeeded", "failed") for s in states()),
+            fx.wait_for(lambda states=states: all(s in ("succeeded", "failed")
+                                                  for s in states()),
                         timeout=1800, interval=0.5, what="the jobs to finish")
             seconds = time.perf_counter() - t
             done = states()
+            for p in procs:
+                p.stop()
+            if warm:
+                results["warm"] = {"first_job_s": seconds, "state": done[0]}
+                continue
             results["runs"][str(n)] = {
                 "seconds": seconds, "jobs_per_minute": 60 * jobs / seconds,
                 "succeeded": done.count("succeeded"), "failed": done.count("failed")}
-            for p in procs:
-                p.stop()
         one, two = (results["runs"].get(str(k)) for k in (1, 2))
         if one and two:
             results["throughput_ratio_2_vs_1"] = two["jobs_per_minute"] / one["jobs_per_minute"]
     finally:
+        for p in procs:
+            p.stop()
         engine.dispose()
         fx.stop_process(s3.proc, timeout=2)
         fx.drop_database(database_url)

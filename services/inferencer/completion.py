@@ -91,6 +91,7 @@ def complete(ctx: JobContext) -> None:
     """Restore one structure and store its clouds, mesh, MCOP files and pictures."""
     from pirqa.complete import ARTIFACTS, complete_structure, write_artifacts
     from pirqa.mcop import parse_footprint
+    from pirqa.mcop.footprint import footprint_bounds
     from pirqa.mcop.project import parse_guide
 
     params: CompleteParams = parse_params("complete", ctx.job.params)
@@ -99,7 +100,8 @@ def complete(ctx: JobContext) -> None:
     with ctx.stage("model", until=0.05):
         choice = choose_model(ctx.job.team_id, ctx.job.model_version_id)
         generator = load_model(ctx, choice)
-    cloud = fetch_cloud(ctx, job, downloaded=0.12, read=0.2)
+    cloud = fetch_cloud(ctx, job, downloaded=0.12, read=0.2,
+                        bounds=footprint_bounds(footprint, params.crop_buffer_m))
     guide = (parse_guide(params.guide_height) if params.guide_height is not None
              else job.expected_height_m)
     with ctx.stage("complete", until=0.85) as stage:
