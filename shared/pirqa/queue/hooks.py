@@ -57,6 +57,32 @@ _add_worker_options()
 def _child_started(**_: Any) -> None:
     # a prefork child must open its own connections (and CUDA, lazily, in the task)
     _resources.reset()
+    _die_with_main_process()
+
+
+@signals.beat_embedded_init.connect
+def _beat_started(**_: Any) -> None:
+    _die_with_main_process()
+
+
+def _die_with_main_process() -> None:
+    """An embedded worker's pool child or beat dies with the worker's main process."""
+    from pirqa.queue.embedded import PARENT_PID_ENV, die_with_parent
+
+    if os.environ.get(PARENT_PID_ENV):
+        die_with_parent(os.getppid())
+
+
+def _embedded_main_process() -> None:
+    """The main process of an embedded worker (``pirqa serve``'s child) dies with it."""
+    from pirqa.queue.embedded import PARENT_PID_ENV, die_with_parent
+
+    parent = os.environ.get(PARENT_PID_ENV, "")
+    if parent.isdigit() and os.getppid() == int(parent):
+        die_with_parent(int(parent))
+
+
+_embedded_main_process()
 
 
 @signals.worker_process_shutdown.connect

@@ -1,0 +1,170 @@
+"""The embedded supervisor (issue 15, finding 8): ``pirqa serve``'s workers are supervised.
+
+A dead worker main process stayed a zombie and was never started again; ``kill -9`` of
+``pirqa serve`` orphaned its workers and beat (after a restart two beats ran); crashed
+attempts left ``var/work/job-*`` folders nothing swept. Real processes, the embedded default
+(SQLite, the local store, the filesystem broker).
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from fixtures_services import free_port, stop_process, wait_for, write_wall
+from sqlalchemy.orm import Session
+
+import pirqa.queue as q
+from pirqa.commands.worker import WORKER_APPS
+from pirqa.config import Settings
+from pirqa.db import Site, Structure, Team, Upload, init_db, make_engine, new_id
+from pirqa.errors import PirqaInputError
+from pirqa.jobs import create_job, get_job, mark_enqueued
+from pirqa.storage import store_from_settings, upload_key
+
+pytestmark = pytest.mark.integration
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def _descendants(pid: int) -> set[int]:
+    out: set[int] = set()
+    todo = [pid]
+    while todo:
+        p = todo.pop()
+        try:
+            tasks = os.listdir(f"/proc/{p}/task")
+        except FileNotFoundError:
+            continue
+        for t in tasks:
+            try:
+                kids = Path(f"/proc/{p}/task/{t}/children").read_text().split()
+            except FileNotFoundError:
+                continue
+            for k in map(int, kids):
+                if k not in out:
+                    out.add(k)
+                    todo.append(k)
+    return out
+
+
+def _running(pid: int) -> bool:
+    """True if ``pid`` is a live process (not gone, not a zombie)."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (FileNotFoundError, IndexError):
+        return False
+    return state != "Z"
+
+
+def _settings(root: Path) -> Settings:
+    return Settings.from_env({}, data_dir=root / "var", secret_key="embedded",
+                             heartbeat_interval_s=1, job_lost_after_s=3, reconcile_interval_s=1)
+
+
+def test_kill9_of_pirqa_serve_leaves_no_worker_or_beat_behind(tmp_path: Path) -> None:
+    settings = _settings(tmp_path)
+    stale = settings.data_dir / "work" / "job-deadbeef-x"
+    stale.mkdir(parents=True)
+    (stale / "cloud.laz").write_bytes(b"left by a crashed attempt")
+    port = free_port()
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PIRQA_")}
+    env.update({"PIRQA_DATA_DIR": str(settings.data_dir), "PIRQA_SECRET_KEY": "embedded",
+                "PYTHONPATH": os.pathsep.join([str(REPO / "shared"), str(REPO)])})
+    log = open(tmp_path / "serve.log", "wb")  # noqa: SIM115
+    serve = subprocess.Popen([sys.executable, "-m", "pirqa.cli", "serve", "--port", str(port),
+                              "--workers", "yes"], env=env, stdout=log,
+                             stderr=subprocess.STDOUT, cwd=REPO, start_new_session=True)
+    try:
+        # four worker main processes, their pool children and beat
+        wait_for(lambda: len(_descendants(serve.pid)) >= 9, timeout=120, interval=0.5,
+                 what="the embedded workers, their pool children and beat")
+        time.sleep(2)
+        family = _descendants(serve.pid)
+        assert not stale.exists()  # swept before the workers started
+        os.kill(serve.pid, signal.SIGKILL)
+        serve.wait(timeout=10)
+        wait_for(lambda: not any(_running(p) for p in family), timeout=30, interval=0.3,
+                 what="every worker, pool child and beat to die with pirqa serve")
+        print(f"kill -9 of pirqa serve: {len(family)} descendants, "
+              f"{sum(_running(p) for p in family)} left")
+    finally:
+        for p in _descendants(serve.pid) | {serve.pid}:
+            try:
+                os.kill(p, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+        stop_process(serve, timeout=5)
+        log.close()
+
+
+def _seed(settings: Settings, tmp_path: Path) -> tuple[str, str, str]:
+    cloud = tmp_path / "wall.xyz"
+    footprint = write_wall(cloud, length=3.0, height=1.2)
+    store = store_from_settings(settings)
+    engine = make_engine(settings.database_url)
+    with Session(engine) as session:
+        team = Team(name="supervised")
+        session.add(team)
+        session.flush()
+        site = Site(team_id=team.id, name="s", crs="EPSG:32718", crs_wkt="")
+        session.add(site)
+        session.flush()
+        structure = Structure(team_id=team.id, site_id=site.id, name="w", footprint=footprint)
+        session.add(structure)
+        uid = new_id()
+        key = upload_key(team.id, uid, cloud.name)
+        store.put_file(key, cloud)
+        session.add(Upload(id=uid, team_id=team.id, filename=cloud.name, size_bytes=1,
+                           sha256="0" * 64, part_size=1, state="committed", object_key=key))
+        session.commit()
+        ids = team.id, structure.id, uid
+    engine.dispose()
+    return ids
+
+
+def test_a_killed_worker_main_process_is_restarted_and_the_job_runs_once(
+        tmp_path: Path) -> None:
+    settings = _settings(tmp_path)
+    init_db(settings.database_url)
+    q.configure(settings)
+    team_id, structure_id, upload_id = _seed(settings, tmp_path)
+    workers = q.start_embedded_workers(settings, apps=WORKER_APPS)
+    engine = make_engine(settings.database_url)
+    try:
+        # one set of embedded workers per data folder: a second would run a second beat
+        with pytest.raises(PirqaInputError, match="run already"):
+            q.start_embedded_workers(settings, apps=WORKER_APPS)
+        index = next(i for i, p in enumerate(workers.procs) if "projection" in " ".join(p.args))
+        old = workers.procs[index]
+        time.sleep(3)
+        os.kill(old.pid, signal.SIGKILL)  # the main process only, as a crash would
+        wait_for(lambda: workers.restarts[index] == 1 and workers.procs[index].poll() is None,
+                 timeout=30, interval=0.2, what="the projection worker to be started again")
+        assert not _running(old.pid)  # reaped: no zombie
+        assert workers.procs[index].pid != old.pid
+        with Session(engine) as session:
+            job = create_job(session, team_id=team_id, kind="project",
+                             structure_id=structure_id, upload_id=upload_id)
+            job_id = job.id
+            mark_enqueued(session, job_id, task_id=q.enqueue_job(job_id, "project"))
+
+        def finished():
+            with Session(engine) as session:
+                row = get_job(session, job_id)
+                return row.state in ("succeeded", "failed") and (row.state, row.attempts,
+                                                                  row.error)
+
+        state, attempts, error = wait_for(finished, timeout=150, interval=0.5,
+                                          what="the job on the restarted worker")
+        assert (state, attempts) == ("succeeded", 1), error
+        assert workers.alive()
+    finally:
+        workers.stop(timeout=10)
+        engine.dispose()
+    assert not workers.alive()
