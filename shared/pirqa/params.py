@@ -175,7 +175,9 @@ class TrainParams(_Params):
                                          description="None: about 20 checkpoints per run")
     held_out: float = Field(0.25, ge=0.05, le=0.5, allow_inf_nan=False,
                             description="fraction of each image's columns kept for evaluation")
-    eval_windows: int = Field(16, ge=1, le=1024)
+    eval_windows: int = Field(16, ge=16, le=1024,
+                              description="held-out cases the promotion gate scores every "
+                                          "method on (at least 16: fewer decide nothing)")
     init_from: str = Field("active", min_length=1, max_length=64,
                            description="active | none | a model version id")
     scope: Literal["team", "shared"] = "team"

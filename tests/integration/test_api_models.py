@@ -102,3 +102,34 @@ def test_only_institution_operators_manage_the_shared_model(make_team, pg_engine
                            ).status_code == 403
         r = client.post(f"/v1/models/{shared}/retire", headers=institution.auth("operator"))
         assert r.status_code == 200 and r.json()["state"] == "retired"
+
+
+def test_training_params_are_checked_at_the_door(client, make_team, pg_engine,
+                                                 local_store) -> None:
+    """A training that names a version it cannot fine-tune, or too few gate cases, is a 422
+    at submission naming the field (it used to be a 202 and a failure in the worker)."""
+    from services.api.models import service as models
+
+    team, other = make_team(), make_team()
+    good = _evaluated(pg_engine, local_store, team.id, team.id, promote=True, seed=4)
+    theirs = _evaluated(pg_engine, local_store, other.id, other.id, promote=True, seed=5)
+    with make_sessionmaker(pg_engine)() as s:
+        bare = models.create(s, team_id=team.id, name="pirqa-tiny").id
+
+    def submit(params: dict):
+        return client.post("/v1/jobs", headers=team.auth(),
+                           json={"kind": "train", "params": params})
+
+    for init_from, words in ((str(uuid.uuid4()), "does not exist"),
+                             (theirs, "does not exist or is not this team's"),
+                             (bare, "no usable checkpoint")):
+        r = submit({"init_from": init_from, "steps": 2})
+        assert r.status_code == 422, r.text
+        message = r.json()["error"]["message"]
+        assert message.startswith("params.init_from") and words in message
+    r = submit({"eval_windows": 4, "steps": 2})
+    assert r.status_code == 422 and "eval_windows" in r.text
+    # a version the team can fine-tune is accepted (the job is queued)
+    r = submit({"init_from": good, "steps": 2})
+    assert r.status_code == 202, r.text
+    assert r.json()["params"]["init_from"] == good

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 from sqlalchemy import literal, select
 from sqlalchemy.orm import Session
 
-from pirqa import jobs
+from pirqa import jobs, versions
 from pirqa.db import Job, Structure, Team, Upload
 from pirqa.errors import PirqaInputError
 from pirqa.params import stored_params
@@ -100,9 +100,25 @@ def _check_inputs(session: Session, *, team_id: str, body: _Request, pre: _Prefl
     if body.model_version_id is not None and models.get(
             session, team_id=team_id, model_id=body.model_version_id) is None:
         raise not_found("model version", body.model_version_id)
+    if body.kind == "train":
+        _check_init_from(session, team_id=team_id, init_from=body.params.get("init_from"))
     if body.kind not in send.JOB_TASKS:
         raise Invalid(f"jobs of kind {body.kind!r} cannot run on this installation yet; "
                       f"available: {', '.join(sorted(send.JOB_TASKS))}")
+
+
+def _check_init_from(session: Session, *, team_id: str, init_from: str | None) -> None:
+    """A training that fine-tunes a named version: it must be one the team can use, with a
+    checkpoint (refused here, not after the job has queued)."""
+    if init_from in (None, "active", "none"):
+        return
+    row = versions.visible(session, team_id=team_id, model_id=init_from)
+    if row is None:
+        raise Invalid(f"params.init_from: model version {init_from} does not exist or is not "
+                      "this team's; use 'active', 'none' or one of GET /v1/models")
+    if not row.checkpoint_key or row.state in (versions.TRAINING, versions.FAILED):
+        raise Invalid(f"params.init_from: model version {init_from} is {row.state} and has no "
+                      "usable checkpoint; fine-tune an evaluated version instead")
 
 
 def _same_request(job: Job, body: _Request) -> bool:
