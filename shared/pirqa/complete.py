@@ -332,6 +332,10 @@ def synthesised_points(image_in: McopImage, image_out: McopImage, observed: Poin
     return xyz, rgb.astype(np.float32), cams, stats
 
 
+# per-point fields of synthetic data sets (pirqa.synth's ground truth), never in outputs
+SYNTHETIC_DATA_FIELDS = ("truth_index",)
+
+
 def merge(observed: PointCloud, synth_xyz: np.ndarray, synth_rgb: np.ndarray) -> PointCloud:
     """The observed points, unchanged and first, then the synthesised ones, flagged."""
     n, m = len(observed), len(synth_xyz)
@@ -339,7 +343,7 @@ def merge(observed: PointCloud, synth_xyz: np.ndarray, synth_rgb: np.ndarray) ->
     extra = {}
     for name, values in observed.extra.items():
         values = np.asarray(values)
-        if name in ("synthesised", "row", "col"):
+        if name in ("synthesised", "row", "col") or name in SYNTHETIC_DATA_FIELDS:
             continue
         extra[name] = np.concatenate([values, np.zeros(m, dtype=values.dtype)])
     extra["synthesised"] = np.concatenate([np.zeros(n, np.uint8), np.ones(m, np.uint8)])
@@ -375,10 +379,24 @@ ARTIFACTS = {
     "completed.laz": "application/vnd.laszip",
     "mesh.ply": "application/x-ply",
     "mesh.glb": "model/gltf-binary",
+    "mesh_provenance.glb": "model/gltf-binary",
     "input.mcop.npz": "application/x-npz",
     "output.mcop.npz": "application/x-npz",
     "before_after.png": "image/png",
     "report.json": "application/json",
+}
+
+
+# how each output shows provenance (report.json says which is which)
+PROVENANCE_OUTPUTS = {
+    "completed.laz": "restored points have the LAS synthetic classification bit and the extra "
+                     "dimension synthesised=1 (filter: Classification flags, synthetic = 0 keeps "
+                     "the evidence)",
+    "completed.ply": "per-point property synthesised (1 = restored)",
+    "mesh.ply": "per-vertex property synthesised (1 = restored), true colours",
+    "mesh.glb": "true colours; vertex attribute _SYNTHESISED (1.0 = restored)",
+    "mesh_provenance.glb": "provenance colours: light grey = observed, orange = restored; "
+                           "vertex attribute _SYNTHESISED",
 }
 
 
@@ -414,7 +432,9 @@ def write_artifacts(result: Completion, out_dir: str | Path, *, model: str = "",
     if result.mesh is not None:
         write_mesh_ply(out / "mesh.ply", result.mesh)
         write_glb(out / "mesh.glb", result.mesh)
+        write_glb(out / "mesh_provenance.glb", result.mesh, provenance=True)
         paths["mesh.ply"], paths["mesh.glb"] = out / "mesh.ply", out / "mesh.glb"
+        paths["mesh_provenance.glb"] = out / "mesh_provenance.glb"
     save_mcop(out / "input.mcop.npz", result.image_in)
     save_mcop(out / "output.mcop.npz", result.image_out)
     paths["input.mcop.npz"], paths["output.mcop.npz"] = (out / "input.mcop.npz",
@@ -430,7 +450,9 @@ def write_artifacts(result: Completion, out_dir: str | Path, *, model: str = "",
     report = {"model": model if learned else "", "model_ref": model_ref if learned else "",
               "crs": result.cloud.crs, **result.stats,
               "provenance": "points and mesh vertices with synthesised=1 were restored by "
-                            f"{'the model' if learned else method}; they are not evidence"}
+                            f"{'the model' if learned else method}; they are not evidence",
+              "outputs": PROVENANCE_OUTPUTS if result.mesh is not None else {
+                  k: v for k, v in PROVENANCE_OUTPUTS.items() if not k.startswith("mesh")}}
     (out / "report.json").write_text(json.dumps(report, indent=2))
     paths["report.json"] = out / "report.json"
     return paths

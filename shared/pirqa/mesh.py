@@ -138,15 +138,30 @@ def write_mesh_ply(path: str | Path, mesh: Mesh) -> None:
         fh.write(f.tobytes())
 
 
-def write_glb(path: str | Path, mesh: Mesh) -> None:
+# the provenance-coloured GLB: evidence light grey, restored parts orange
+OBSERVED_COLOUR = (0.78, 0.78, 0.78)
+RESTORED_COLOUR = (1.0, 0.45, 0.05)
+
+
+def provenance_colours(synthesised: np.ndarray) -> np.ndarray:
+    """(V, 3) float32 colours that show provenance: grey where observed, orange where restored."""
+    restored = np.asarray(synthesised) != 0
+    return np.where(restored[:, None], np.float32(RESTORED_COLOUR),
+                    np.float32(OBSERVED_COLOUR)).astype(np.float32)
+
+
+def write_glb(path: str | Path, mesh: Mesh, *, provenance: bool = False) -> None:
     """Binary glTF 2.0 for web viewers: positions (local, metres, z up turned to glTF's y up),
     vertex colours, and a custom ``_SYNTHESISED`` attribute (1.0 = restored by the model).
 
-    The local origin and CRS go into the asset's ``extras`` so the model can be placed back.
+    With ``provenance`` the vertex colours show provenance instead of the real colours
+    (:func:`provenance_colours`), so any glTF viewer shows what was restored. The local origin,
+    the CRS and the colouring go into the asset's ``extras`` so the model can be placed back.
     """
     pos = mesh.vertices[:, [0, 2, 1]].astype(np.float32)
     pos[:, 2] *= -1  # right-handed: (x, z, -y)
-    col = np.clip(mesh.colors, 0, 1).astype(np.float32)
+    col = (provenance_colours(mesh.synthesised) if provenance
+           else np.clip(mesh.colors, 0, 1).astype(np.float32))
     syn = mesh.synthesised.astype(np.float32)
     idx = mesh.faces.astype(np.uint32).ravel()
     blobs = [pos.tobytes(), col.tobytes(), syn.tobytes(), idx.tobytes()]
@@ -168,7 +183,8 @@ def write_glb(path: str | Path, mesh: Mesh) -> None:
     gltf = {
         "asset": {"version": "2.0", "generator": "pirqa",
                   "extras": {"origin": mesh.origin.tolist(), "crs": mesh.crs,
-                             "axes": "glTF (x, y, z) = local (x, z, -y) metres"}},
+                             "axes": "glTF (x, y, z) = local (x, z, -y) metres",
+                             "colours": "provenance" if provenance else "true"}},
         "scene": 0, "scenes": [{"nodes": [0]}], "nodes": [{"mesh": 0, "name": "structure"}],
         "meshes": [{"primitives": [{"attributes": {"POSITION": 0, "COLOR_0": 1,
                                                    "_SYNTHESISED": 2},

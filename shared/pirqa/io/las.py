@@ -63,6 +63,9 @@ def _standard_dims() -> dict[int, set[str]]:
 
 _DIMS_BY_FORMAT = _standard_dims()
 _STANDARD = set().union(*_DIMS_BY_FORMAT.values()) - set(_COORDS) - set(_RGB)
+SYNTHESISED = "synthesised"
+# descriptions of the extra dimensions Pirqa writes (at most 32 bytes in the LAS record)
+EXTRA_DESCRIPTIONS = {SYNTHESISED: "1 = restored by Pirqa, not seen"}
 
 
 def read_las(path: str | os.PathLike, *, chunk_points: int = 1_000_000,
@@ -259,11 +262,21 @@ def _read_crs(path, header: laspy.LasHeader) -> str | None:
 
 def write_las(path: str | os.PathLike, cloud: PointCloud, *,
               chunk_points: int = 1_000_000) -> None:
-    """Write ``cloud`` as LAS 1.4 (``.laz``: compressed with lazrs)."""
+    """Write ``cloud`` as LAS 1.4 (``.laz``: compressed with lazrs).
+
+    Provenance GIS tools can filter on: a point with ``synthesised`` set (restored, not
+    observed) gets the LAS ``synthetic`` classification bit, on top of the bits the source
+    gave its points, and ``synthesised`` itself is written as a described extra dimension.
+    """
     n = len(cloud)
     if n == 0:
         raise PirqaInputError("cannot write an empty cloud to LAS", source=str(path))
     extra = {name: np.asarray(values) for name, values in cloud.extra.items()}
+    if SYNTHESISED in extra:
+        restored = extra[SYNTHESISED] != 0
+        source_bits = extra.get("synthetic")
+        extra["synthetic"] = (restored if source_bits is None
+                              else restored | (np.asarray(source_bits) != 0)).astype(np.uint8)
     fmt = _choose_format(cloud.colors is not None, extra)
     header = laspy.LasHeader(point_format=fmt, version="1.4")
     extra_params = []
@@ -280,7 +293,8 @@ def write_las(path: str | os.PathLike, cloud: PointCloud, *,
         if dtype.kind not in "iuf":
             raise PirqaInputError(f"per-point attribute {name!r} has type {values.dtype}, "
                                   f"which LAS cannot hold", source=name)
-        extra_params.append(laspy.ExtraBytesParams(name=name, type=dtype))
+        extra_params.append(laspy.ExtraBytesParams(
+            name=name, type=dtype, description=EXTRA_DESCRIPTIONS.get(name, "")))
     if extra_params:
         header.add_extra_dims(extra_params)
 
