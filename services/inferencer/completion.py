@@ -17,7 +17,7 @@ from pirqa.errors import PirqaInputError
 from pirqa.params import CompleteParams, parse_params
 from pirqa.queue.app import db_session
 from pirqa.queue.task import JobContext, job_task
-from pirqa.worker.inputs import fetch_cloud, load_input
+from pirqa.worker.inputs import cloud_units, fetch_cloud, guide_in_metres, load_input
 from pirqa.worker.runtime import cached_model, device
 
 _KEEP_MODELS = 2
@@ -92,7 +92,7 @@ def complete(ctx: JobContext) -> None:
     from pirqa.complete import ARTIFACTS, complete_structure, write_artifacts
     from pirqa.mcop import parse_footprint
     from pirqa.mcop.footprint import footprint_bounds
-    from pirqa.mcop.project import parse_guide
+    from pirqa.mcop.units import crs_units
 
     params: CompleteParams = parse_params("complete", ctx.job.params)
     job = load_input(ctx.job.upload_id, ctx.job.structure_id)
@@ -100,14 +100,17 @@ def complete(ctx: JobContext) -> None:
     with ctx.stage("model", until=0.05):
         choice = choose_model(ctx.job.team_id, ctx.job.model_version_id)
         generator = load_model(ctx, choice)
+    # settings are metres; a cloud in feet is completed in feet (its outputs stay in feet).
+    # The site's CRS sizes the box a COPC survey is read in, the cloud's own the rest.
+    box = crs_units(job.crs, source="site crs").length(params.crop_buffer_m)
     cloud = fetch_cloud(ctx, job, downloaded=0.12, read=0.2,
-                        bounds=footprint_bounds(footprint, params.crop_buffer_m))
-    guide = (parse_guide(params.guide_height) if params.guide_height is not None
-             else job.expected_height_m)
+                        bounds=footprint_bounds(footprint, box))
+    units = cloud_units(cloud, job)
+    guide = units.guide(guide_in_metres(params.guide_height, job, footprint.expected_height_m))
     with ctx.stage("complete", until=0.85) as stage:
         result = complete_structure(
-            cloud, footprint, generator, guide=guide, pixel_size=params.pixel_size,
-            height_px=params.height_px, crop_buffer=params.crop_buffer_m,
+            cloud, footprint, generator, guide=guide, pixel_size=units.length(params.pixel_size),
+            height_px=params.height_px, crop_buffer=units.length(params.crop_buffer_m),
             tile=params.tile, device=str(device()), mesh=params.mesh,
             mesh_depth=params.mesh_depth,
             progress=lambda name, fraction: stage.progress(fraction))

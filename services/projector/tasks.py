@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from pirqa.params import ProjectParams, parse_params
 from pirqa.queue.task import JobContext, job_task
-from pirqa.worker.inputs import fetch_cloud, load_input
+from pirqa.worker.inputs import cloud_units, fetch_cloud, guide_in_metres, load_input
 
 MCOP_NAME = "mcop.npz"
 MCOP_TYPE = "application/x-pirqa-mcop+npz"
@@ -22,22 +22,25 @@ def project(ctx: JobContext) -> None:
     from pirqa.mcop import crop_to_footprint, parse_footprint, project_cloud, save_mcop
     from pirqa.mcop.footprint import footprint_bounds
     from pirqa.mcop.preview import write_previews
-    from pirqa.mcop.project import parse_guide
+    from pirqa.mcop.units import crs_units
 
     params: ProjectParams = parse_params("project", ctx.job.params)
     job = load_input(ctx.job.upload_id, ctx.job.structure_id)
     footprint = parse_footprint(job.footprint, source="structure footprint")
 
+    # settings are metres; a cloud in feet is projected in feet (and its outputs stay in
+    # feet). The site's CRS sizes the box a COPC survey is read in, the cloud's own the rest.
+    box = crs_units(job.crs, source="site crs").length(params.crop_buffer_m)
     cloud = fetch_cloud(ctx, job, downloaded=0.15, read=0.35,
-                        bounds=footprint_bounds(footprint, params.crop_buffer_m))
+                        bounds=footprint_bounds(footprint, box))
+    units = cloud_units(cloud, job)
     with ctx.stage("crop", until=0.45):
-        cloud = crop_to_footprint(cloud, footprint, buffer_m=params.crop_buffer_m)
+        cloud = crop_to_footprint(cloud, footprint, buffer_m=units.length(params.crop_buffer_m))
     with ctx.stage("project", until=0.8):
-        guide = (parse_guide(params.guide_height) if params.guide_height is not None
-                 else job.expected_height_m)
-        image = project_cloud(cloud, footprint, pixel_size=params.pixel_size,
-                              height_px=params.height_px, guide=guide,
-                              camera_distance=params.camera_distance)
+        guide = guide_in_metres(params.guide_height, job, footprint.expected_height_m)
+        image = project_cloud(cloud, footprint, pixel_size=units.length(params.pixel_size),
+                              height_px=params.height_px, guide=units.guide(guide),
+                              camera_distance=units.length(params.camera_distance))
     with ctx.stage("previews", until=0.9):
         mcop_path = ctx.workdir / MCOP_NAME
         save_mcop(mcop_path, image)

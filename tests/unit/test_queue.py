@@ -23,6 +23,8 @@ from pirqa.errors import CloudReadError, PirqaInputError
 from pirqa.jobs import cancel, create_job, get_job, list_artifacts, mark_enqueued
 from pirqa.storage import store_from_settings, upload_key
 
+REAL = Path("/work/shared/data/real")
+
 # ----------------------------------------------------------------------------- configuration
 
 
@@ -276,6 +278,36 @@ def test_the_worker_reads_the_params_with_the_submission_model(embedded,
         assert _state(engine, job_id).error.rstrip(".") == expected.rstrip(".")
     ok = _job(engine, seeded, params={"guide_height": "1.5", "pixel_size": 0.03})
     assert pt.project.apply(args=[ok]).get()["outcome"] == "succeeded"
+
+
+def test_a_cloud_in_feet_is_projected_with_its_metre_settings_converted(embedded,
+                                                                         tmp_path: Path) -> None:
+    """Autzen (a real LAS in international feet): a 0.02 m pixel is 0.0656 ft, not 0.02 ft
+    (a 6 mm pixel); the MCOP image stays in the cloud's feet."""
+    import io
+    import shutil
+
+    import services.projector.tasks as pt
+    from pirqa.mcop import load_mcop
+
+    settings, engine = embedded
+    cloud = tmp_path / "autzen.laz"
+    shutil.copy(REAL / "autzen_trim.laz", cloud)
+    length_ft = 100.0
+    footprint = {"type": "FeatureCollection", "features": [{"type": "Feature", "properties": {},
+                 "geometry": {"type": "LineString", "coordinates": [
+                     [636400.0, 849200.0], [636400.0 + length_ft, 849200.0]]}}]}
+    job_id = _job(engine, _seed(settings, engine, cloud, footprint),
+                  params={"pixel_size": 0.05, "height_px": 64})
+    result = pt.project.apply(args=[job_id]).get()
+    assert result["outcome"] == "succeeded", _state(engine, job_id).error
+    with Session(engine) as session:
+        key = next(a.object_key for a in list_artifacts(session, job_id) if a.name == "mcop.npz")
+    image = load_mcop(io.BytesIO(store_from_settings(settings).get_bytes(key)))
+    assert image.pixel_size == pytest.approx(0.05 / 0.3048)
+    # both faces of the wall's 100 ft (30.5 m): about 2 x 610 pixels of 5 cm, not 2 x 2,000
+    # of 0.05 ft
+    assert image.width == pytest.approx(2 * length_ft * 0.3048 / 0.05, rel=0.1)
 
 
 def test_bad_input_fails_at_once_with_a_sentence(embedded, tmp_path: Path) -> None:

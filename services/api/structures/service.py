@@ -11,14 +11,16 @@ from pirqa.storage import ObjectStore
 from services.api.structures.schemas import StructureCreate, StructureUpdate
 
 
-def validate_footprint(obj: dict[str, Any]) -> tuple[dict[str, Any], float | None]:
-    """Return the footprint as a FeatureCollection and its expected height property.
+def validate_footprint(obj: dict[str, Any], *, site_crs: str | None
+                       ) -> tuple[dict[str, Any], float | None]:
+    """Return the footprint as a FeatureCollection in the site's CRS and its expected height.
 
-    Raises :class:`pirqa.errors.FootprintError` (a 422) with what is wrong with it.
+    A footprint that declares another CRS (GeoJSON ``crs`` member) is reprojected to the
+    site's. Raises :class:`pirqa.errors.FootprintError` (a 422) with what is wrong with it.
     """
-    from pirqa.mcop.footprint import parse_footprint
+    from pirqa.mcop.footprint import in_crs, parse_footprint
 
-    fp = parse_footprint(obj, source="footprint")
+    fp = parse_footprint(in_crs(obj, site_crs, source="footprint"), source="footprint")
     collection = fp.geojson
     if collection.get("type") == "Feature":
         collection = {"type": "FeatureCollection", "features": [collection]}
@@ -37,7 +39,7 @@ def list_structures(session: Session, *, site: Site, limit: int, offset: int) ->
 
 
 def create(session: Session, *, site: Site, body: StructureCreate) -> Structure:
-    footprint, height = validate_footprint(body.footprint)
+    footprint, height = validate_footprint(body.footprint, site_crs=site.crs)
     now = utcnow()
     row = Structure(team_id=site.team_id, site_id=site.id, name=body.name.strip(),
                     footprint=footprint,
@@ -52,7 +54,9 @@ def create(session: Session, *, site: Site, body: StructureCreate) -> Structure:
 def update(session: Session, *, structure: Structure, body: StructureUpdate) -> Structure:
     changes = body.model_dump(exclude_unset=True)
     if changes.get("footprint") is not None:
-        structure.footprint, height = validate_footprint(changes["footprint"])
+        site = session.get(Site, structure.site_id)
+        structure.footprint, height = validate_footprint(
+            changes["footprint"], site_crs=site.crs if site is not None else None)
         if "expected_height_m" not in changes and height is not None:
             structure.expected_height_m = height
     if changes.get("name") is not None:

@@ -20,6 +20,7 @@ import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -131,6 +132,12 @@ def _parse(obj) -> Footprint:
     ground = _number(props.get("ground_z"), "ground_z")
     gtype = geometry.get("type")
     raw = geometry.get("coordinates")
+    if gtype == "MultiPolygon":  # QGIS's default polygon layer: one part is one Polygon
+        if not isinstance(raw, list) or len(raw) != 1:
+            n = len(raw) if isinstance(raw, list) else 0
+            raise FootprintError(f"a MultiPolygon footprint must have exactly one part (one "
+                                 f"building), it has {n}; split it into one structure per part")
+        gtype, raw = "Polygon", raw[0]
     if gtype == "LineString":
         coords = _coords(raw, "LineString")
         if len(coords) < 2:
@@ -150,7 +157,8 @@ def _parse(obj) -> Footprint:
         closed = True
     else:
         raise FootprintError(f"unsupported footprint geometry {gtype!r}: use LineString for a "
-                             "free-standing wall or Polygon for a closed building")
+                             "free-standing wall or Polygon (or a one-part MultiPolygon) for a "
+                             "closed building")
     _check_shape(coords, closed)
     return Footprint(coords=coords, closed=closed, expected_height_m=height, ground_z=ground,
                      geojson=json.loads(json.dumps(obj)))
@@ -507,3 +515,79 @@ def outside_message(cloud, footprint: Footprint) -> str:
     return (f"the footprint lies outside the cloud: the cloud spans x {lo[0]:.2f}..{hi[0]:.2f}, "
             f"y {lo[1]:.2f}..{hi[1]:.2f} but the footprint spans x {flo[0]:.2f}..{fhi[0]:.2f}, "
             f"y {flo[1]:.2f}..{fhi[1]:.2f}; check that both use the same CRS")
+
+
+def declared_crs(obj: Any) -> str | None:
+    """The CRS a GeoJSON footprint declares in its (GeoJSON 2008) ``crs`` member, or None.
+
+    ``{"crs": {"type": "name", "properties": {"name": "EPSG:2154"}}}``, as QGIS writes it, on
+    the FeatureCollection or its Feature; an OGC URN is turned into ``EPSG:<code>``.
+    """
+    if not isinstance(obj, dict):
+        return None
+    holders = [obj] + [f for f in obj.get("features") or [] if isinstance(f, dict)]
+    for holder in holders:
+        crs = holder.get("crs")
+        if crs is None:
+            continue
+        name = (crs.get("properties") or {}).get("name") if isinstance(crs, dict) else None
+        if not isinstance(name, str) or not name.strip():
+            raise FootprintError("the footprint's crs member must be {\"type\": \"name\", "
+                                 "\"properties\": {\"name\": \"EPSG:<code>\"}}")
+        urn = re.fullmatch(r"urn:ogc:def:crs:EPSG:[^:]*:(\d+)", name.strip(), re.IGNORECASE)
+        return f"EPSG:{urn.group(1)}" if urn else name.strip()
+    return None
+
+
+def in_crs(obj: dict[str, Any], target: str | None, *, source: str | None = None
+           ) -> dict[str, Any]:
+    """The footprint GeoJSON in the coordinates of ``target`` (the site's or cloud's CRS).
+
+    A footprint that declares no CRS is taken to be in ``target`` already. One that declares
+    another CRS is reprojected (its ``crs`` member then names ``target``); one that declares a
+    CRS while ``target`` is unknown is refused: there is nothing to reproject to.
+    """
+    import copy
+
+    import pyproj
+
+    declared = declared_crs(obj)
+    if declared is None:
+        return obj
+    try:
+        src = pyproj.CRS.from_user_input(declared)
+    except pyproj.exceptions.CRSError:
+        raise FootprintError(f"the footprint declares the CRS {declared!r}, which is not a "
+                             "known CRS; use EPSG:<code>", source=source) from None
+    if not target:
+        raise FootprintError(f"the footprint is in {declared} but the site (or cloud) has no "
+                             "CRS to reproject it to; give the site its CRS or send the "
+                             "footprint in the cloud's own coordinates without a crs member",
+                             source=source)
+    dst = pyproj.CRS.from_user_input(target)
+    if src.equals(dst, ignore_axis_order=True):
+        return obj
+    transform = pyproj.Transformer.from_crs(src, dst, always_xy=True)
+    out = copy.deepcopy(obj)
+
+    def move(coords: Any) -> Any:
+        if isinstance(coords, list) and coords and isinstance(coords[0], int | float):
+            x, y = transform.transform(float(coords[0]), float(coords[1]))
+            if not (math.isfinite(x) and math.isfinite(y)):
+                raise FootprintError(f"the footprint lies outside the area where {declared} "
+                                     f"can be reprojected to the site's CRS", source=source)
+            return [x, y, *coords[2:]]
+        if isinstance(coords, list):
+            return [move(c) for c in coords]
+        return coords
+
+    features = out["features"] if out.get("type") == "FeatureCollection" else [out]
+    for feature in features:
+        geometry = feature.get("geometry") if isinstance(feature, dict) else None
+        if isinstance(geometry, dict):
+            geometry["coordinates"] = move(geometry.get("coordinates"))
+        if isinstance(feature, dict):
+            feature.pop("crs", None)
+    name = dst.to_string()
+    out["crs"] = {"type": "name", "properties": {"name": name}}
+    return out

@@ -16,6 +16,7 @@ from pirqa.queue.task import JobContext
 
 if TYPE_CHECKING:
     from pirqa.cloud import PointCloud
+    from pirqa.mcop.units import Units
 
 
 @dataclass(frozen=True)
@@ -135,3 +136,20 @@ def _fetch_copc_bounds(ctx: JobContext, job: JobInput, bounds, *,
         ctx.count_points(len(cloud))
     metrics.BYTES_MOVED.labels("download").inc(ranged.bytes_read)
     return cloud
+
+
+def guide_in_metres(guide_height: Any, job: JobInput, expected_height_m: float | None) -> Any:
+    """The job's guide: its own ``guide_height``, else the structure's expected height, else
+    the footprint's ``expected_height_m`` property (``expected_height_m``); None: none given."""
+    from pirqa.mcop.project import parse_guide
+
+    if guide_height is not None:
+        return parse_guide(guide_height)
+    return job.expected_height_m if job.expected_height_m is not None else expected_height_m
+
+
+def cloud_units(cloud: PointCloud, job: JobInput) -> Units:
+    """The length units of the job's cloud: its own CRS, else the site's (metres: neither)."""
+    from pirqa.mcop.units import crs_units
+
+    return crs_units(cloud.crs or job.crs, source=job.upload_filename)

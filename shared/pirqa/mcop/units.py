@@ -1,0 +1,79 @@
+"""Lengths in a cloud's own units: settings are given in metres, a survey may be in feet.
+
+A cloud in a feet-based CRS (State Plane in US survey feet, international feet) has its
+coordinates in feet: a 0.02 "metre" pixel read as feet is a 6 mm pixel. The projection and the
+completion therefore take every length setting in metres and turn it into the cloud's units
+here, and their outputs stay in the cloud's units (its CRS is kept). A geographic CRS (degrees)
+has no length unit and is refused.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+from pirqa.errors import PirqaInputError
+
+
+@dataclass(frozen=True)
+class Units:
+    """Metres per unit of a CRS's horizontal and vertical axes, and the horizontal unit's name."""
+
+    horizontal: float = 1.0
+    vertical: float = 1.0
+    name: str = "metre"
+
+    @property
+    def metric(self) -> bool:
+        return self.horizontal == 1.0 and self.vertical == 1.0
+
+    def length(self, metres: float | None) -> float | None:
+        """A horizontal length in metres, in the cloud's units."""
+        return None if metres is None else float(metres) / self.horizontal
+
+    def height(self, metres: float | None) -> float | None:
+        """A vertical length in metres, in the cloud's units."""
+        return None if metres is None else float(metres) / self.vertical
+
+    def guide(self, guide: Any) -> Any:
+        """A guide (height, heights, or a profile of distances and heights) in the cloud's units."""
+        from pirqa.mcop.project import GuideProfile
+
+        if guide is None or self.metric:
+            return guide
+        if isinstance(guide, GuideProfile):
+            return GuideProfile(tuple(d / self.horizontal for d in guide.distances_m),
+                                tuple(h / self.vertical for h in guide.heights_m))
+        if isinstance(guide, list | tuple):
+            return [float(h) / self.vertical for h in guide]
+        return float(guide) / self.vertical
+
+
+def crs_units(crs: str | None, *, source: str | None = None) -> Units:
+    """The :class:`Units` of ``crs`` (metres when there is no CRS: the cloud's own frame).
+
+    Raises PirqaInputError for a geographic CRS (degrees) or an unparsable one.
+    """
+    if not crs:
+        return Units()
+    import pyproj
+
+    try:
+        parsed = pyproj.CRS.from_user_input(crs)
+    except pyproj.exceptions.CRSError:
+        raise PirqaInputError("the cloud's CRS cannot be parsed; give it a projected CRS in "
+                              "metres or feet", source=source) from None
+    horizontal = vertical = None
+    name = "metre"
+    for axis in parsed.axis_info:
+        if axis.direction in ("up", "down"):
+            vertical = axis.unit_conversion_factor
+        elif horizontal is None:
+            if axis.unit_name in ("degree", "radian", "grad") or parsed.is_geographic:
+                raise PirqaInputError(f"the cloud's CRS ({parsed.name}) is geographic, in "
+                                      "degrees: reproject the cloud to a projected CRS in "
+                                      "metres or feet first", source=source)
+            horizontal, name = axis.unit_conversion_factor, axis.unit_name
+    horizontal = float(horizontal or 1.0)
+    # a 2-D projected CRS says nothing of z: a survey's heights are in its horizontal unit
+    return Units(horizontal=horizontal, vertical=float(vertical or horizontal), name=name)
