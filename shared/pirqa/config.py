@@ -95,6 +95,9 @@ class Settings:
     db_pool_size: int = 20
     db_max_overflow: int = 20
     log_level: str = "info"
+    # addresses of the reverse proxies whose X-Forwarded-For is believed (comma-separated, or
+    # "*"); empty: none, the client's address is the connection's
+    forwarded_allow_ips: str = ""
     # the team whose operators manage the institution's shared model (empty: nobody over
     # the API); other teams' operators manage only their own team's versions
     institution_team: str = ""

@@ -38,15 +38,40 @@ def redact(text: str) -> str:
     return text
 
 
+def _redact_arg(value: Any) -> Any:
+    return redact(value) if isinstance(value, str) else value
+
+
 def redact_record(record: logging.LogRecord) -> logging.LogRecord:
-    """Redact a record's message in place (formatting it first when it has arguments)."""
+    """Redact a record in place: its message, its arguments one by one (formatters such as
+    uvicorn's access log read ``record.args`` themselves, so their shape is kept) and the
+    text of its traceback."""
     try:
         message = record.getMessage()
     except Exception:  # noqa: BLE001 - a broken format string is logging's problem, not ours
         return record
+    if record.exc_info and not record.exc_text:
+        # formatters print exc_text when it is set: the traceback's text, redacted
+        record.exc_text = redact(logging.Formatter().formatException(record.exc_info))
+    if record.stack_info:
+        record.stack_info = redact(record.stack_info)
     clean = redact(message)
-    if clean != message:
-        record.msg, record.args = clean, ()
+    if clean == message:
+        return record
+    if isinstance(record.args, tuple):
+        args = tuple(_redact_arg(a) for a in record.args)
+    elif isinstance(record.args, dict):
+        args = {k: _redact_arg(v) for k, v in record.args.items()}
+    else:
+        args = record.args
+    record.msg, record.args = _redact_arg(record.msg), args
+    try:
+        if record.getMessage() == clean:
+            return record
+    except Exception:  # noqa: BLE001 - fall back to the formatted, redacted message
+        pass
+    # a secret the arguments did not carry as text (an object's str): keep the message only
+    record.msg, record.args = clean, ()
     return record
 
 

@@ -408,3 +408,20 @@ def test_artifacts_over_the_storage_quota_fail_the_job_and_are_not_stored(
                                       size_bytes=17 * 2**20)
         assert "600 of 1000 bytes are used" in str(refused.value)
     assert local_store.list(f"teams/{team.id}/jobs/") == []
+
+
+# ------------------------------------------ 10. keys made with the CLI were not audited
+
+
+def test_keys_and_teams_made_with_the_cli_are_audited(pg_url, client, make_team) -> None:
+    from pirqa.commands.admin import create_key, create_team
+
+    institution = make_team(roles=("operator",))
+    team_id, name = create_team(pg_url, f"cli-audited-{institution.id[:8]}")
+    key_id, _token = create_key(pg_url, team=name, role="member")
+    h = institution.auth("operator")
+    made = client.get(f"/v1/audit?action=key.create&target_id={key_id}", headers=h).json()
+    assert len(made) == 1 and made[0]["actor"].startswith("cli:")
+    assert made[0]["details"]["role"] == "member" and made[0]["team_id"] == team_id
+    assert len(client.get(f"/v1/audit?action=team.create&target_id={team_id}",
+                          headers=h).json()) == 1

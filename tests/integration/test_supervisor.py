@@ -168,3 +168,38 @@ def test_a_killed_worker_main_process_is_restarted_and_the_job_runs_once(
         workers.stop(timeout=10)
         engine.dispose()
     assert not workers.alive()
+
+
+# ------------------------------- 9. X-Forwarded-For was trusted from loopback (uvicorn's default)
+
+
+def test_x_forwarded_for_is_ignored_unless_a_proxy_is_configured(tmp_path: Path) -> None:
+    import httpx
+    from fixtures_services import start_api
+
+    from pirqa.commands.admin import create_key, create_team
+
+    settings = _settings(tmp_path)
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PIRQA_")}
+    env.update({"PIRQA_DATA_DIR": str(settings.data_dir), "PIRQA_SECRET_KEY": "embedded",
+                "PIRQA_AUTH_FAIL_BURST": "5", "PIRQA_AUTH_FAIL_PER_MINUTE": "1",
+                "PYTHONPATH": os.pathsep.join([str(REPO / "shared"), str(REPO)])})
+    proc, url = start_api(env, tmp_path / "api.log")
+    try:
+        _team_id, name = create_team(settings.database_url, "proxied")
+        op = {"Authorization": "Bearer "
+              + create_key(settings.database_url, team=name, role="operator")[1]}
+        # the audit log names the connection's address, not a forged one
+        with httpx.Client(timeout=10) as c:
+            r = c.post(f"{url}/v1/teams", headers={**op, "X-Forwarded-For": "6.6.6.6"},
+                       json={"name": "made-behind-a-forged-header"})
+            assert r.status_code == 201, r.text
+            events = c.get(f"{url}/v1/audit?action=team.create", headers=op).json()
+        assert [e["client_addr"] for e in events] == ["127.0.0.1"]
+        # the attack: a new forged address with every guess dodged the limiter
+        codes = [httpx.get(f"{url}/v1/sites", timeout=10, headers={
+            "Authorization": "Bearer pq_" + "0" * 43,
+            "X-Forwarded-For": f"10.0.0.{i}"}).status_code for i in range(8)]
+        assert codes[:5] == [401] * 5 and codes[5:] == [429] * 3, codes
+    finally:
+        proc.stop()

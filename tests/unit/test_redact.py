@@ -72,3 +72,33 @@ def test_presigned_urls_must_expire_within_the_hour(tmp_path, ttl) -> None:
     with pytest.raises(PirqaInputError, match="PRESIGN_TTL_S|positive"):
         Settings.from_env({"PIRQA_PRESIGN_TTL_S": str(ttl)}, data_dir=tmp_path)
     assert Settings.from_env({"PIRQA_PRESIGN_TTL_S": "600"}, data_dir=tmp_path).presign_ttl_s == 600
+
+
+def test_uvicorns_access_formatter_still_formats_a_redacted_line(tmp_path) -> None:
+    """Issue 15: record.args = () made uvicorn's access formatter raise on every signed
+    download (it unpacks record.args itself), and the access line was lost."""
+    from uvicorn.logging import AccessFormatter
+
+    signed = LocalStore(tmp_path, secret_key="k").presign_get("teams/t/jobs/j/mcop.npz", 60)
+    record = logging.LogRecord("uvicorn.access", logging.INFO, __file__, 1,
+                               '%s - "%s %s HTTP/%s" %d',
+                               ("127.0.0.1:5", "GET", signed, "1.1", 200), None)
+    redact.redact_record(record)
+    line = AccessFormatter("%(client_addr)s - \"%(request_line)s\" %(status_code)s",
+                           use_colors=False).format(record)
+    assert "GET /v1/blobs/teams/t/jobs/j/mcop.npz" in line and "200" in line
+    assert "sig=" + redact.MARK in line and signed.split("sig=")[1] not in line
+
+
+def test_secrets_in_traceback_text_are_redacted() -> None:
+    key = "pq_" + "A" * 43
+    try:
+        raise ValueError(f"refused {key}")
+    except ValueError:
+        import sys
+
+        record = logging.LogRecord("x", logging.ERROR, __file__, 1, "failed", (),
+                                   sys.exc_info())
+    redact.redact_record(record)
+    text = logging.Formatter().format(record)
+    assert "ValueError: refused pq_AAAAAAAA" + redact.MARK in text and key not in text

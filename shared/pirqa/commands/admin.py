@@ -9,6 +9,7 @@ schema up to date first.
 from __future__ import annotations
 
 import argparse
+import os
 
 from pirqa.errors import PirqaInputError
 
@@ -33,9 +34,27 @@ def create_team(url: str, name: str) -> tuple[str, str]:
     try:
         with make_sessionmaker(engine)() as session:
             team = teams.create(session, name=name)
+            _audit(session, action="team.create", team_id=team.id, target_type="team",
+                   target_id=team.id, details={"name": team.name})
             return team.id, team.name
     finally:
         engine.dispose()
+
+
+def _audit(session, *, action: str, team_id: str, target_type: str, target_id: str,
+           details: dict) -> None:
+    """Record what the CLI did, as the API records its own changes (actor ``cli:<user>``)."""
+    import getpass
+
+    from pirqa.db import AuditEvent
+
+    try:
+        user = getpass.getuser()
+    except (KeyError, OSError):
+        user = str(os.getuid())
+    session.add(AuditEvent(team_id=team_id, actor=f"cli:{user}", action=action,
+                           target_type=target_type, target_id=target_id, details=details))
+    session.commit()
 
 
 def create_key(url: str, *, team: str, role: str, name: str | None = None) -> tuple[str, str]:
@@ -55,7 +74,10 @@ def create_key(url: str, *, team: str, role: str, name: str | None = None) -> tu
             if row is None:
                 raise PirqaInputError(f"no team named {team!r}; create it first with "
                                       f"'pirqa admin create-team {team}'", source="--team")
-            key, token = keys.create(session, team_id=row.id, role=role, name=name)
+            key, token = keys.create(session, team_id=row.id, role=role, name=name,
+                                     commit=False)
+            _audit(session, action="key.create", team_id=row.id, target_type="api_key",
+                   target_id=key.id, details={"prefix": key.prefix, "role": role})
             return key.id, token
     finally:
         engine.dispose()

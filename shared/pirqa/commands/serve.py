@@ -86,14 +86,15 @@ def run(args: argparse.Namespace) -> int:
         if api_workers == 1:
             uvicorn.Server(uvicorn.Config(app, host=host, port=port,
                                           timeout_keep_alive=KEEP_ALIVE_S,
-                                          log_level=settings.log_level.lower())).run()
+                                          log_level=settings.log_level.lower(),
+                                          **proxy_options(settings))).run()
         else:
             # each process builds its own app from the environment (engines, pools and
             # Redis clients cannot cross a fork); /metrics adds all of them up through
             # the shared PROMETHEUS_MULTIPROC_DIR
             uvicorn.run("services.api.main:create_app", factory=True, host=host, port=port,
                         workers=api_workers, timeout_keep_alive=KEEP_ALIVE_S,
-                        log_level=settings.log_level.lower())
+                        log_level=settings.log_level.lower(), **proxy_options(settings))
     except _Terminated:
         log.info("stopping on SIGTERM")
     finally:
@@ -103,6 +104,15 @@ def run(args: argparse.Namespace) -> int:
         if metrics_dir is not None:
             shutil.rmtree(metrics_dir, ignore_errors=True)
     return 0
+
+
+def proxy_options(settings) -> dict[str, object]:
+    """uvicorn's proxy-header options: trust ``X-Forwarded-For`` only from the configured
+    proxies (``PIRQA_FORWARDED_ALLOW_IPS``). uvicorn's own default trusts it from 127.0.0.1,
+    so any local client could dodge the failed-auth limiter, lock out any address, and forge
+    the audit log's client address (issue 15)."""
+    allowed = settings.forwarded_allow_ips.strip()
+    return {"proxy_headers": bool(allowed), "forwarded_allow_ips": allowed or None}
 
 
 def _share_metrics(settings) -> Path | None:
