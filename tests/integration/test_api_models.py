@@ -127,6 +127,8 @@ def test_training_params_are_checked_at_the_door(client, make_team, pg_engine,
         assert r.status_code == 422, r.text
         message = r.json()["error"]["message"]
         assert message.startswith("params.init_from") and words in message
+    r = submit({"scope": "shared", "steps": 2})  # the team has not opted in
+    assert r.status_code == 422 and r.json()["error"]["message"].startswith("params.scope")
     r = submit({"eval_windows": 4, "steps": 2})
     assert r.status_code == 422 and "eval_windows" in r.text
     # a version the team can fine-tune is accepted (the job is queued)

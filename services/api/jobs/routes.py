@@ -43,6 +43,7 @@ def submit_job(body: JobCreate, key: WriterKey, session: SessionDep, settings: S
                                   idempotency_key=idempotency_key,
                                   max_attempts=settings.job_max_attempts,
                                   retry_after_s=settings.quota_retry_after_s,
+                                  shared_teams=settings.train_shared_teams,
                                   on_create=audited, send_later=background.add_task)
     response.status_code = 202 if created else 200
     response.headers["Location"] = f"/v1/jobs/{job.id}"

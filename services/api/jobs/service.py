@@ -136,6 +136,7 @@ def _twin(job: Job, body: _Request, idempotency_key: str | None) -> tuple[Job, b
 
 def submit(session: Session, *, team_id: str, request: JobCreate, idempotency_key: str | None,
            max_attempts: int, retry_after_s: int = 30,
+           shared_teams: tuple[str, ...] | None = None,
            on_create: Callable[[Job], None] | None = None,
            send_later: Callable[..., None] | None = None) -> tuple[Job, bool]:
     """Create and enqueue a job; return (job, created). A repeated key returns its job.
@@ -158,6 +159,10 @@ def submit(session: Session, *, team_id: str, request: JobCreate, idempotency_ke
         if existing is not None:
             return _twin(existing, body, idempotency_key)
     _check_inputs(session, team_id=team_id, body=body, pre=pre)
+    if body.kind == "train" and body.params.get("scope") == "shared" \
+            and shared_teams is not None and team_id not in shared_teams:
+        raise Invalid("params.scope: this team has not opted in to the institution's shared "
+                      "model (PIRQA_TRAIN_SHARED_TEAMS); train with scope 'team'")
     if pre.quota_storage_bytes is not None:  # a job stores artifacts: it needs room
         check_room_for_outputs(session, team_id=team_id)
     if pre.quota_queued_jobs is not None:  # locks the team row, reads the quota again
