@@ -1,7 +1,7 @@
 """Run every benchmark and write BENCHMARKS.md (machine, date, results).
 
 Each benchmark runs in its own process and leaves a JSON file; this script renders them.
-Select some with ``--only mcop,api`` (names: mcop, whole, copc, model, api, eval, soak).
+Select some with ``--only mcop,api`` (names: mcop, whole, copc, model, api, eval, soak, web).
 These machines are shared and noisy: the benchmarks compare side by side within one run and
 report medians and ratios; absolute seconds are only indicative.
 """
@@ -43,6 +43,7 @@ BENCHES = {
              _call("eval_bench", out)),
     "soak": ("Soak: many teams, many jobs, a worker killed mid-way", lambda out:
              _call("soak", out)),
+    "web": ("Web viewer: 5 M points in software WebGL", lambda out: _call("web_bench", out)),
 }
 
 

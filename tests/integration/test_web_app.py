@@ -219,8 +219,8 @@ def test_a_team_restores_a_wall_in_the_browser(browser, stack: Stack, live_api: 
     page.select_option("#job-upload", half["id"])
     # a coarse image and mesh keep the job short on a loaded two-core machine (the stack
     # declares a worker lost after 4 s without a heartbeat)
-    page.fill("#job-params", json.dumps({"guide": 2.0, "mesh_depth": 6, "tile": 256,
-                                         "pixel_size": 0.04}))
+    page.fill("#job-params", json.dumps({"guide_height": 2.0, "mesh_depth": 6, "tile": 256,
+                                         "pixel_size": 0.04, "adapt_minutes": 0.1}))
     page.click("#job-submit")
     page.wait_for_url("**/jobs/*")
     job_id = page.url.rsplit("/", 1)[-1]
@@ -248,17 +248,18 @@ def test_a_team_restores_a_wall_in_the_browser(browser, stack: Stack, live_api: 
     drawn_share = 1 - near(pixels, BACKGROUND, tol=12)
     assert near(pixels, BACKGROUND, tol=12) > 0.3, ("the viewer did not clear its canvas",
                                                     errors)
-    assert drawn_share > 0.02, f"the 3D view is blank ({drawn_share:.4f} of pixels drawn)"
+    # the whole wall is in view, small: a few thousand pixels of a blank-or-not canvas
+    assert drawn_share > 0.005, f"the 3D view is blank ({drawn_share:.4f} of pixels drawn)"
     page.select_option("#colour-mode", "provenance")
     time.sleep(0.5)
     pixels = canvas_pixels(page)
     shot(page, "3-result-provenance")
-    assert near(pixels, OBSERVED) > 0.005 and near(pixels, RESTORED) > 0.0005, (
+    assert near(pixels, OBSERVED) > 0.002 and near(pixels, RESTORED) > 0.0005, (
         near(pixels, OBSERVED), near(pixels, RESTORED), errors)
     page.wait_for_selector("#show-mesh:not([disabled])", timeout=60_000)
     page.check("#show-mesh")
     time.sleep(0.5)
-    assert 1 - near(canvas_pixels(page), BACKGROUND, tol=12) > 0.02  # the mesh is drawn
+    assert 1 - near(canvas_pixels(page), BACKGROUND, tol=12) > 0.005  # the mesh is drawn
     assert page.locator("#mcop-slider").count() == 1
     assert "observed share of the faces" in page.inner_text("#report")
     assert "completed.laz" in page.inner_text("#downloads")
@@ -381,7 +382,7 @@ def test_the_viewer_opens_millions_of_points(browser, make_team, pg_url, tmp_pat
         load_s = time.monotonic() - t0
         status = page.inner_text("#viewer-status")
         assert f"{n_points:,}" in status, status
-        assert 1 - near(canvas_pixels(page), BACKGROUND, tol=12) > 0.02
+        assert 1 - near(canvas_pixels(page), BACKGROUND, tol=12) > 0.005
         full = page.evaluate("window.pirqaViewer.measure(5, 'full')")
         coarse = page.evaluate("window.pirqaViewer.measure(20, 'coarse')")
         lod = page.evaluate("window.pirqaViewer.coarse.attributes.position.count")
@@ -394,7 +395,14 @@ def test_the_viewer_opens_millions_of_points(browser, make_team, pg_url, tmp_pat
               f"first frame {load_s:.1f} s ({status}); full cloud frame median "
               f"{statistics.median(full):.0f} ms; level of detail ({lod:,} points) frame median "
               f"{statistics.median(coarse):.0f} ms; colour switch answered in {answer_s:.2f} s")
-        assert lod <= 500_000
+        assert 20_000 <= lod <= 500_000
         assert not errors, errors
+        bench = os.environ.get("PIRQA_WEB_BENCH_OUT")
+        if bench:  # bench/web_bench.py renders these into BENCHMARKS.md
+            Path(bench).write_text(json.dumps({
+                "points": n_points, "ply_mb": ply.stat().st_size / 1e6, "load_s": load_s,
+                "full_ms": statistics.median(full), "full_frames": len(full),
+                "lod_ms": statistics.median(coarse), "lod_frames": len(coarse),
+                "lod_points": lod, "answer_s": answer_s}))
     finally:
         proc.stop()

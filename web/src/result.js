@@ -58,10 +58,11 @@ export async function resultView(root, job) {
     if (!response.ok) throw new Error(`could not download completed.ply (HTTP ${response.status})`);
     const cloud = parsePly(await response.arrayBuffer());
     const viewer = new CloudViewer(canvas, cloud);
-    viewer.frame();
+    const firstFrameMs = viewer.calibrate();
     const restored = cloud.synthesised.reduce((s, v) => s + v, 0);
     status.textContent = `${cloud.count.toLocaleString()} points, ${restored.toLocaleString()} restored · ` +
-                         `loaded in ${((performance.now() - t0) / 1000).toFixed(1)} s`;
+                         `loaded in ${((performance.now() - t0) / 1000).toFixed(1)} s · ` +
+                         `full frame ${firstFrameMs.toFixed(0)} ms, moving copy ${Math.ceil(cloud.count / viewer.stride).toLocaleString()} points`;
     window.pirqaViewer = viewer; // the browser test reads frame times from it
     mode.addEventListener("change", () => viewer.setMode(mode.value));
     if (arts["mesh.glb"]) {

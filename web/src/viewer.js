@@ -1,7 +1,9 @@
 // The 3D view of a completed cloud: three.js points, coloured as captured or by provenance
 // (observed / restored), the GLB mesh on a toggle. Level of detail: while the camera moves a
-// decimated copy is drawn (at most LOD_POINTS), the full cloud once it stops; frames are
-// drawn on demand, never in a busy loop, so the page stays responsive with millions of points.
+// decimated copy is drawn, the full cloud once it stops; the copy's size is calibrated on
+// the first full frame's time (about LOD_FRAME_MS a frame, between LOD_MIN and LOD_POINTS
+// points), so a software renderer gets a small copy and a GPU a large one. Frames are drawn
+// on demand, never in a busy loop, so the page stays responsive with millions of points.
 import * as THREE from "three";
 import { OrbitControls } from "three/examples/jsm/controls/OrbitControls.js";
 import { GLTFLoader } from "three/examples/jsm/loaders/GLTFLoader.js";
@@ -9,6 +11,8 @@ import { GLTFLoader } from "three/examples/jsm/loaders/GLTFLoader.js";
 export const OBSERVED = [59, 125, 216];
 export const RESTORED = [232, 85, 43];
 const LOD_POINTS = 500_000;
+const LOD_MIN = 20_000;
+const LOD_FRAME_MS = 40;
 
 function provenanceColours(cloud) {
   const out = new Uint8Array(cloud.count * 3);
@@ -67,7 +71,7 @@ export class CloudViewer {
     this.scene.add(this.points);
     this.camera = new THREE.PerspectiveCamera(50, 1, size / 1000, size * 100);
     this.camera.up.set(0, 0, 1);
-    this.camera.position.copy(sphere.center).add(new THREE.Vector3(size * 0.5, -size * 1.1, size * 0.5));
+    this.camera.position.copy(sphere.center).add(new THREE.Vector3(size * 0.8, -size * 1.7, size * 0.8));
     this.controls = new OrbitControls(this.camera, canvas);
     this.controls.target.copy(sphere.center);
     this.controls.addEventListener("start", () => { this.points.geometry = this.coarse; });
@@ -92,6 +96,31 @@ export class CloudViewer {
   }
 
   frame() { this.renderer.render(this.scene, this.camera); }
+
+  // Draw a full frame, wait for it, and size the moving copy from its time; return the ms.
+  // The first frame also compiles shaders and uploads the buffers: when it is slow, a second
+  // one is timed.
+  calibrate() {
+    const gl = this.renderer.getContext();
+    const timed = () => {
+      const t = performance.now();
+      this.frame();
+      gl.readPixels(0, 0, 1, 1, gl.RGBA, gl.UNSIGNED_BYTE, new Uint8Array(4));
+      return performance.now() - t;
+    };
+    const n = this.cloud.count;
+    let ms = timed();
+    if (n * LOD_FRAME_MS / ms < LOD_POINTS) ms = timed();
+    const target = Math.max(LOD_MIN, Math.min(LOD_POINTS, Math.round(n * LOD_FRAME_MS / Math.max(ms, 1))));
+    const stride = Math.max(1, Math.ceil(n / target));
+    if (stride !== this.stride) {
+      if (this.coarse !== this.full) this.coarse.dispose();
+      this.stride = stride;
+      this.coarse = stride > 1 ? geometryOf(decimate(this.cloud.positions, stride, 3),
+                                            decimate(this.colours[this.mode], stride, 3)) : this.full;
+    }
+    return ms;
+  }
 
   setMode(mode) {
     this.mode = mode;
