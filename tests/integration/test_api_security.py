@@ -309,6 +309,10 @@ def test_audit_log_records_who_did_what(client, make_team, pg_engine) -> None:
     r = client.get("/v1/audit", headers=op, params={"team_id": team.id, "limit": 100})
     assert r.status_code == 200
     events = r.json()[::-1]  # oldest first
+    # the team and its keys were made with the admin CLI's functions: audited as the CLI
+    made = [e for e in events if e["actor"].startswith("cli:")]
+    assert [e["action"] for e in made] == ["team.create", "key.create", "key.create"]
+    events = [e for e in events if not e["actor"].startswith("cli:")]
     assert [e["action"] for e in events] == [
         "site.create", "structure.create", "upload.create", "upload.commit", "job.submit",
         "job.cancel", "job.retry", "key.revoke", "structure.delete", "site.delete",

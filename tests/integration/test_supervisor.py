@@ -195,7 +195,8 @@ def test_x_forwarded_for_is_ignored_unless_a_proxy_is_configured(tmp_path: Path)
                        json={"name": "made-behind-a-forged-header"})
             assert r.status_code == 201, r.text
             events = c.get(f"{url}/v1/audit?action=team.create", headers=op).json()
-        assert [e["client_addr"] for e in events] == ["127.0.0.1"]
+        assert [e["client_addr"] for e in events if e["actor"].startswith("key:")] == [
+            "127.0.0.1"]
         # the attack: a new forged address with every guess dodged the limiter
         codes = [httpx.get(f"{url}/v1/sites", timeout=10, headers={
             "Authorization": "Bearer pq_" + "0" * 43,
