@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import shutil
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 from pirqa.errors import PirqaInputError
 from pirqa.params import CompleteParams, parse_params
@@ -56,16 +58,30 @@ def choose_model(team_id: str, version_id: str | None) -> ModelChoice:
 def record_trace(job_id: str, choice: ModelChoice) -> None:
     """Write the model the completion used into the job: ``result.model_ref`` and, for an
     unpinned job that used a version, ``model_version_id``."""
+    record_result(job_id, {"model_ref": choice.ref, "model": choice.name},
+                  version_id=choice.version_id)
+
+
+def record_result(job_id: str, values: dict[str, Any], *, version_id: str | None = None
+                  ) -> None:
+    """Add ``values`` to the job's ``result`` (and ``model_version_id`` when unset)."""
     from pirqa.db import Job
 
     with db_session() as session:
         job = session.get(Job, job_id)
         if job is None:
             return
-        job.result = {**(job.result or {}), "model_ref": choice.ref, "model": choice.name}
-        if job.model_version_id is None and choice.version_id is not None:
-            job.model_version_id = choice.version_id
+        job.result = {**(job.result or {}), **values}
+        if job.model_version_id is None and version_id is not None:
+            job.model_version_id = version_id
         session.commit()
+
+
+def outcome(stats: dict[str, Any]) -> dict[str, Any]:
+    """What a completion puts in its job's result besides the model."""
+    keys = ("method", "observed_share", "min_observed", "image_size", "adaptation",
+            "points_observed", "points_synthesised")
+    return {k: stats[k] for k in keys if k in stats}
 
 
 def load_model(ctx: JobContext, choice: ModelChoice):
@@ -86,20 +102,46 @@ def load_model(ctx: JobContext, choice: ModelChoice):
     return generator.to(device())
 
 
+def store_adapted(ctx: JobContext, result: Any, choice: ModelChoice | None, out: Path) -> Path:
+    """Store the site-adapted generator under the team's models and register it as a
+    candidate version (source "adaptation"); return the file, kept as an artifact too."""
+    from pirqa import versions
+    from pirqa.model import save_generator
+
+    data = save_generator(result.adapted)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "adapted-model.pt"
+    path.write_bytes(data)
+    key = f"teams/{ctx.job.team_id}/models/adapted-{ctx.job.id}/generator.pt"
+    ctx.store.put_bytes(key, data, content_type="application/x-pirqa-generator")
+    name = f"{choice.name if choice else 'model'} adapted (job {ctx.job.id[:8]})"
+    with db_session() as session:
+        row = versions.register_adapted(
+            session, team_id=ctx.job.team_id, name=name[:200],
+            parent_id=choice.version_id if choice else None, job_id=ctx.job.id,
+            checkpoint_key=key, checkpoint_sha256=versions.sha256_bytes(data),
+            checkpoint_bytes=len(data), adaptation=result.stats.get("adaptation", {}))
+        result.stats.setdefault("adaptation", {})["candidate_version_id"] = row.id
+    return path
+
+
 @job_task("pirqa.inference.complete")
 def complete(ctx: JobContext) -> None:
     """Restore one structure and store its clouds, mesh, MCOP files and pictures."""
-    from pirqa.complete import ARTIFACTS, complete_structure, write_artifacts
+    from pirqa.complete import ARTIFACTS, InsufficientEvidence, complete_structure, write_artifacts
     from pirqa.mcop import parse_footprint
     from pirqa.mcop.footprint import footprint_bounds
+    from pirqa.mcop.project import DEFAULT_PIXEL_SIZE
     from pirqa.mcop.units import crs_units
 
     params: CompleteParams = parse_params("complete", ctx.job.params)
     job = load_input(ctx.job.upload_id, ctx.job.structure_id)
     footprint = parse_footprint(job.footprint, source="structure footprint")
+    choice, generator = None, None
     with ctx.stage("model", until=0.05):
-        choice = choose_model(ctx.job.team_id, ctx.job.model_version_id)
-        generator = load_model(ctx, choice)
+        if params.method == "model":
+            choice = choose_model(ctx.job.team_id, ctx.job.model_version_id)
+            generator = load_model(ctx, choice)
     # settings are metres; a cloud in feet is completed in feet (its outputs stay in feet).
     # The site's CRS sizes the box a COPC survey is read in, the cloud's own the rest.
     box = crs_units(job.crs, source="site crs").length(params.crop_buffer_m)
@@ -108,19 +150,39 @@ def complete(ctx: JobContext) -> None:
     units = cloud_units(cloud, job)
     guide = units.guide(guide_in_metres(params.guide_height, job, footprint.expected_height_m))
     with ctx.stage("complete", until=0.85) as stage:
-        result = complete_structure(
-            cloud, footprint, generator, guide=guide, pixel_size=units.length(params.pixel_size),
-            height_px=params.height_px, crop_buffer=units.length(params.crop_buffer_m),
-            tile=params.tile, device=str(device()), mesh=params.mesh,
-            mesh_depth=params.mesh_depth,
-            progress=lambda name, fraction: stage.progress(fraction))
+        # unset, the pixel size is chosen to hold the guide, from 2 cm: in metres, which a
+        # cloud in other units only gets by conversion (then the rows are chosen instead)
+        pixel_size = params.pixel_size
+        if pixel_size is None and not units.metric:
+            pixel_size = DEFAULT_PIXEL_SIZE
+        try:
+            result = complete_structure(
+                cloud, footprint, generator, method=params.method, guide=guide,
+                pixel_size=units.length(pixel_size), height_px=params.height_px,
+                min_observed=params.min_observed, adapt_minutes=params.adapt_minutes,
+                crop_buffer=units.length(params.crop_buffer_m), tile=params.tile,
+                device=str(device()), mesh=params.mesh, mesh_depth=params.mesh_depth,
+                progress=lambda name, fraction: stage.progress(fraction))
+        except InsufficientEvidence as exc:  # the job fails with its message; keep the share
+            record_result(ctx.job.id, {"method": params.method,
+                                       "observed_share": round(exc.share, 4),
+                                       "min_observed": exc.minimum,
+                                       "image_size": exc.image_size})
+            raise
     with ctx.stage("store", until=1.0):
         out = ctx.workdir / "out"
-        paths = write_artifacts(result, out, model=choice.name, model_ref=choice.ref)
+        adapted = store_adapted(ctx, result, choice, out) if result.adapted is not None \
+            else None
+        paths = write_artifacts(result, out, model=choice.name if choice else "",
+                                model_ref=choice.ref if choice else "")
+        if adapted is not None:
+            paths["adapted-model.pt"] = adapted
         for i, (name, p) in enumerate(sorted(paths.items()), start=1):
             ctype = ARTIFACTS.get(name, "image/png" if name.endswith(".png") else
                                   "application/octet-stream")
             ctx.store_artifact(name.replace("/", "-"), p, ctype)
             ctx.progress(i / len(paths))
         shutil.rmtree(out, ignore_errors=True)
-        record_trace(ctx.job.id, choice)
+        if choice is not None:
+            record_trace(ctx.job.id, choice)
+        record_result(ctx.job.id, outcome(result.stats))

@@ -34,15 +34,21 @@ from pirqa.mcop.preview import preview_arrays, write_previews
 from pirqa.mcop.project import parse_guide
 from pirqa.mcop.reproject import camera_positions, reproject_arrays
 from pirqa.mesh import Mesh, estimate_normals, poisson_mesh, write_glb, write_mesh_ply
+from pirqa.params import (  # noqa: F401  (the defaults are re-exported for the CLI)
+    COMPLETION_METHODS,
+    DEFAULT_ADAPT_MINUTES,
+    DEFAULT_MIN_OBSERVED,
+    adapt_minutes_value,
+    method_value,
+    min_observed_value,
+)
 
 Progress = Callable[[str, float], None]
 
 # where each stage ends, as a share of the whole job ("adapt" only runs for the model)
 STAGES = {"crop": 0.05, "project": 0.10, "adapt": 0.45, "inpaint": 0.60, "reproject": 0.70,
           "mesh": 0.95}
-METHODS = ("model", "telea", "ns", "patchmatch")  # what ``method`` may name
-DEFAULT_MIN_OBSERVED = 0.10  # share of the faces below the guide that must have been observed
-DEFAULT_ADAPT_MINUTES = 3.0  # the CLI's and the job's site-adaptation budget
+METHODS = COMPLETION_METHODS  # what ``method`` may name
 
 
 @dataclass
@@ -62,30 +68,26 @@ def _no_progress(stage: str, fraction: float) -> None:
     pass
 
 
+def _checked(check: Callable[[Any], Any], value: Any, source: str) -> Any:
+    try:
+        return check(value)
+    except ValueError as exc:
+        raise PirqaInputError(str(exc), source=source) from None
+
+
 def check_method(method: str) -> str:
     """``method`` if it is one of :data:`METHODS`, else a PirqaInputError naming them."""
-    if method not in METHODS:
-        raise PirqaInputError(f"unknown method {method!r}; use one of {', '.join(METHODS)}",
-                              source="method")
-    return method
+    return _checked(method_value, method, "method")
 
 
 def check_adapt_minutes(minutes: float) -> float:
     """A site-adaptation budget in minutes: finite and not negative (0 disables it)."""
-    if isinstance(minutes, bool) or not isinstance(minutes, int | float) \
-            or not math.isfinite(minutes) or minutes < 0:
-        raise PirqaInputError(f"the adaptation budget must be 0 or more minutes (0: no "
-                              f"adaptation), got {minutes!r}", source="adapt_minutes")
-    return float(minutes)
+    return _checked(adapt_minutes_value, minutes, "adapt_minutes")
 
 
 def check_min_observed(share: float) -> float:
     """An evidence threshold: a share of the faces between 0 and 1."""
-    if isinstance(share, bool) or not isinstance(share, int | float) \
-            or not math.isfinite(share) or not 0 <= share <= 1:
-        raise PirqaInputError(f"the minimum observed share must be between 0 and 1 (e.g. "
-                              f"{DEFAULT_MIN_OBSERVED}), got {share!r}", source="min_observed")
-    return float(share)
+    return _checked(min_observed_value, share, "min_observed")
 
 
 def complete_structure(cloud: PointCloud, footprint: Footprint, generator=None, *,
@@ -150,7 +152,7 @@ def complete_structure(cloud: PointCloud, footprint: Footprint, generator=None, 
                              guide=parse_guide(guide))
     share = observed_share(image_in)
     if share < min_observed:
-        raise PirqaInputError(evidence_message(share, min_observed), source="min_observed")
+        raise InsufficientEvidence(share, min_observed, image_in.meta.get("image_size"))
     t = done("project", t)
     adaptation, adapted = None, None
     if method == "model" and adapt_minutes > 0:
@@ -204,23 +206,20 @@ def inpaint_channels(image: McopImage, *, method: str, generator=None, tile: int
 
 def adapt_generator(generator, image: McopImage, *, budget_s: float, adapt: Callable | None,
                     progress: Callable[[float], None]) -> tuple[dict, Any]:
-    """Fine-tune ``generator`` on ``image``'s own observed windows within ``budget_s``.
+    """Fine-tune ``generator`` on ``image``'s own observed windows within ``budget_s``
+    (:func:`pirqa.train.adapt`, or ``adapt`` with its signature).
 
-    Returns the report (budget, steps, seconds, scores before and after, adopted) and the
-    adapted generator, or None when the adaptation did not improve on the model.
+    Returns the report (budget, steps, seconds, held-out scores before and after, their
+    gain, adopted, why) and the adapted generator, or None when it was not adopted.
     """
     if adapt is None:
-        from pirqa import train
-
-        adapt = getattr(train, "adapt", None)
-        if adapt is None:  # until the site-adaptation recipe lands in pirqa.train
-            return {"budget_s": budget_s, "adopted": False,
-                    "skipped": "this installation's pirqa.train has no adapt()"}, None
+        from pirqa.train import adapt
     result = adapt(generator, image, budget_s=budget_s, progress=progress)
+    before, after = _plain(result.score_before), _plain(result.score_after)
+    gain = before - after if isinstance(before, float) and isinstance(after, float) else None
     report = {"budget_s": budget_s, "adopted": bool(result.adopted), "steps": int(result.steps),
-              "seconds": round(float(result.seconds), 3),
-              "score_before": _plain(result.score_before),
-              "score_after": _plain(result.score_after)}
+              "seconds": round(float(result.seconds), 3), "score_before": before,
+              "score_after": after, "gain": gain, "reason": str(result.reason)}
     return report, (result.generator if result.adopted else None)
 
 
@@ -259,6 +258,14 @@ def observed_share(image: McopImage, *, cell_m: float = 0.1) -> float:
     cells = seen.reshape(hp // k, k, wp // k, k).any(axis=(1, 3))
     covered = np.repeat(np.repeat(cells, k, axis=0), k, axis=1)[:h, :w]
     return float(covered[faces].mean())
+
+
+class InsufficientEvidence(PirqaInputError):
+    """Too little of the structure's faces was observed to restore it (the evidence gate)."""
+
+    def __init__(self, share: float, minimum: float, image_size: dict | None = None) -> None:
+        self.share, self.minimum, self.image_size = share, minimum, image_size
+        super().__init__(evidence_message(share, minimum), source="min_observed")
 
 
 def evidence_message(share: float, minimum: float) -> str:

@@ -115,6 +115,38 @@ GuideHeight = Annotated[
 
 
 # ---------------------------------------------------------------------------------------------
+# a completion's choices: the same checks and messages for pirqa complete and the job
+
+DEFAULT_ADAPT_MINUTES = 3.0  # site adaptation's budget
+DEFAULT_MIN_OBSERVED = 0.10  # share of the faces below the guide that must have been observed
+
+
+def method_value(value: Any) -> str:
+    """A completion method (:data:`COMPLETION_METHODS`); raise ValueError naming them."""
+    if not isinstance(value, str) or value not in COMPLETION_METHODS:
+        raise ValueError(f"unknown method {value!r}; use one of {', '.join(COMPLETION_METHODS)}")
+    return value
+
+
+def adapt_minutes_value(value: Any) -> float:
+    """A site-adaptation budget in minutes: finite and not negative (0 disables it)."""
+    if isinstance(value, bool) or not isinstance(value, int | float) \
+            or not math.isfinite(value) or value < 0:
+        raise ValueError(f"the adaptation budget must be 0 or more minutes (0: no adaptation), "
+                         f"got {value!r}")
+    return float(value)
+
+
+def min_observed_value(value: Any) -> float:
+    """An evidence threshold: a share of the faces between 0 and 1."""
+    if isinstance(value, bool) or not isinstance(value, int | float) \
+            or not math.isfinite(value) or not 0 <= value <= 1:
+        raise ValueError(f"the minimum observed share must be between 0 and 1 (e.g. "
+                         f"{DEFAULT_MIN_OBSERVED}), got {value!r}")
+    return float(value)
+
+
+# ---------------------------------------------------------------------------------------------
 # one model per job kind
 
 
@@ -140,20 +172,23 @@ class CompleteParams(_Params):
     """Params of a ``complete`` job: project, inpaint, reproject, merge and mesh one structure."""
 
     guide_height: GuideHeight = None
-    pixel_size: float = Field(0.02, ge=0.002, le=0.5, allow_inf_nan=False)
-    height_px: int | None = Field(None, ge=32, le=4096)
+    pixel_size: float | None = Field(None, ge=0.002, le=0.5, allow_inf_nan=False,
+                                     description="metres; default 0.02, coarser where the "
+                                                 "guide needs it")
+    height_px: int | None = Field(None, ge=32, le=4096,
+                                  description="image rows; default: what holds the guide")
     tile: int = Field(1024, ge=64, le=1 << 20, description="inference tile width, pixels")
     mesh: bool = True
     mesh_depth: int = Field(9, ge=5, le=11, description="Poisson octree depth of the mesh")
     crop_buffer_m: float = Field(1.5, ge=0.0, le=50.0, allow_inf_nan=False)
-    method: CompletionMethod = Field(
+    method: Annotated[CompletionMethod, BeforeValidator(method_value)] = Field(
         "model", description="inpainting: the team's model, or a classical baseline")
-    adapt_minutes: float = Field(3.0, ge=0.0, allow_inf_nan=False,
-                                 description="fine-tuning budget on this structure's own intact "
-                                             "windows (0: no adaptation)")
-    min_observed: float = Field(0.10, ge=0.0, le=1.0, allow_inf_nan=False,
-                                description="refuse a structure whose faces are observed less "
-                                            "than this share")
+    adapt_minutes: Annotated[float, BeforeValidator(adapt_minutes_value)] = Field(
+        DEFAULT_ADAPT_MINUTES, description="fine-tuning budget on this structure's own intact "
+                                           "windows (0: no adaptation)")
+    min_observed: Annotated[float, BeforeValidator(min_observed_value)] = Field(
+        DEFAULT_MIN_OBSERVED, description="refuse a structure whose faces below the guide are "
+                                          "observed less than this share")
 
 
 class TrainParams(_Params):

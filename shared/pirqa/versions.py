@@ -51,6 +51,7 @@ FINAL = (ACTIVE, RETIRED, REJECTED, FAILED)
 # versions whose training finished: their images count as seen by the scope
 SEEN_DATA = (CANDIDATE, ACTIVE, RETIRED, REJECTED)
 PROMOTABLE = (CANDIDATE, RETIRED)
+ADAPTATION = "adaptation"  # manifest["source"] of weights a completion adapted to its structure
 SHIPPED_PREFIX = "shipped:"
 
 
@@ -120,9 +121,12 @@ def for_job(session: Session, job_id: str) -> ModelVersion | None:
 
 
 def last_trained(session: Session, owner: str | None) -> ModelVersion | None:
-    """The scope's newest version whose training finished (failed ones saw nothing)."""
+    """The scope's newest version whose training finished (failed ones saw nothing; one
+    adapted to a single structure by a completion did not see the scope's images)."""
+    source = ModelVersion.manifest["source"].as_string()
     return session.scalars(select(ModelVersion).where(
-        owner_filter(owner), ModelVersion.state.in_(SEEN_DATA))
+        owner_filter(owner), ModelVersion.state.in_(SEEN_DATA),
+        or_(source.is_(None), source != ADAPTATION))
         .order_by(ModelVersion.created_at.desc(), ModelVersion.id).limit(1)).first()
 
 
@@ -188,6 +192,35 @@ def start_training(session: Session, *, owner: str | None, name: str, parent_id:
     session.add(row)
     session.flush()
     _audit(session, WORKER, "model.train", row, {"job_id": job_id, "parent_id": parent_id})
+    session.commit()
+    return row
+
+
+def register_adapted(session: Session, *, team_id: str, name: str, parent_id: str | None,
+                     job_id: str, checkpoint_key: str, checkpoint_sha256: str,
+                     checkpoint_bytes: int, adaptation: dict[str, Any]) -> ModelVersion:
+    """Record the weights a completion adapted to its structure as a ``candidate`` of the
+    team (commits); a retried job gets its earlier row back.
+
+    Only the adaptation judged them (on held-out columns of that one structure), so the gate's
+    entry says not to promote: an operator may, after looking at the numbers.
+    """
+    row = session.scalars(select(ModelVersion).where(
+        ModelVersion.job_id == job_id, ModelVersion.team_id == team_id)).first()
+    if row is not None:
+        return row
+    checkpoint = {"key": checkpoint_key, "sha256": checkpoint_sha256,
+                  "bytes": int(checkpoint_bytes)}
+    row = ModelVersion(
+        team_id=team_id, name=name, parent_id=parent_id, state=CANDIDATE,
+        metrics={"adaptation": adaptation,
+                 "gate": {"promote": False, "reason": "adapted to one structure by completion "
+                          f"job {job_id}; not compared on the team's images"}},
+        manifest={"source": ADAPTATION, "checkpoint": checkpoint}, checkpoint_key=checkpoint_key,
+        job_id=job_id, created_at=utcnow())
+    session.add(row)
+    session.flush()
+    _audit(session, WORKER, "model.adapt", row, {"job_id": job_id, "parent_id": parent_id})
     session.commit()
     return row
 

@@ -45,7 +45,8 @@ def test_complete_a_wall_over_http(stack: Stack, live_api: str, tmp_path: Path) 
                                          expected_height_m=2.0)
         upload = api.upload_file(cloud_path)
         job = api.submit_job("complete", structure["id"], upload["id"],
-                             {"guide_height": 2.0, "mesh_depth": 7, "tile": 256})
+                             {"guide_height": 2.0, "mesh_depth": 7, "tile": 256,
+                              "adapt_minutes": 0})
         seen: list[tuple[str, float]] = []
         final = api.wait_job(job["id"], timeout=600, poll=0.5,
                              on_update=lambda j: seen.append((j["stage"], j["progress"])))

@@ -154,6 +154,7 @@ class Adapted:
     seconds: float
     score_before: float
     score_after: float
+    reason: str
 
 
 class StandIn:
@@ -171,8 +172,9 @@ class StandIn:
         progress(1.0)
         torch.manual_seed(1)
         other = Generator(GeneratorConfig.named("tiny"))
-        return Adapted(generator=other, adopted=self.adopted, steps=7, seconds=0.25,
-                       score_before=0.5, score_after=0.4 if self.adopted else 0.6)
+        return Adapted(generator=other if self.adopted else generator, adopted=self.adopted,
+                       steps=7, seconds=0.25, score_before=0.5,
+                       score_after=0.375 if self.adopted else 0.625, reason="told so")
 
 
 @pytest.mark.parametrize("adopted", [True, False])
@@ -193,7 +195,8 @@ def test_adaptation_runs_first_and_is_reported(wall, generator, adopted, tmp_pat
     assert fractions == sorted(fractions)
     report = result.stats["adaptation"]
     assert report == {"budget_s": 30.0, "adopted": adopted, "steps": 7, "seconds": 0.25,
-                      "score_before": 0.5, "score_after": 0.4 if adopted else 0.6}
+                      "score_before": 0.5, "score_after": 0.375 if adopted else 0.625,
+                      "gain": 0.125 if adopted else -0.125, "reason": "told so"}
     assert (result.adapted is not None) == adopted
     # the adapted generator filled the image when adopted, the given one otherwise
     from pirqa.model import inpaint
@@ -264,3 +267,17 @@ def test_cli_refuses_the_aerial_house(tmp_path):
     assert len(lines) == 1 and "min_observed: only 2.8% of the structure's faces" in lines[0]
     assert "--min-observed 0.028" in lines[0]
     assert not out.exists()
+
+
+def test_the_real_adaptation_keeps_its_budget(wall, generator):
+    """pirqa.train.adapt itself, through the pipeline: within its budget, and reported."""
+    cloud, fp, _ = wall
+    done = complete_structure(cloud, fp, generator, guide=2.0, mesh=False, tile=256,
+                              adapt_minutes=0.25)
+    report = done.stats["adaptation"]
+    assert report["budget_s"] == 15.0 and report["seconds"] <= 15.0 + 5.0
+    assert report["reason"] and isinstance(report["adopted"], bool)
+    assert (done.adapted is not None) == report["adopted"]
+    if report["score_before"] is not None and report["score_after"] is not None:
+        assert report["gain"] == pytest.approx(report["score_before"] - report["score_after"])
+        assert report["adopted"] == (report["score_after"] < report["score_before"])
