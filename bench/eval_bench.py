@@ -12,7 +12,7 @@ evaluation windows. The default budget keeps the run under about 15 minutes on a
 ``out_path``: a ``.md`` file (the tables; ``results.json`` and the trained models go into a
 folder of the same name without the suffix) or a folder.
 
-Usage: python bench/eval_bench.py [OUT] [--steps 30] [--windows 16] [--seeds 200,201]
+Usage: python bench/eval_bench.py [OUT] [--steps 30] [--windows 200] [--seeds 200,201]
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ import time
 from pathlib import Path
 
 STEPS = 30
-WINDOWS = 16
+WINDOWS = 200  # the issue: FID over >= 200 windows in `make bench` (the paper: 500)
 SEEDS = (200, 201)
 N_POINTS = 120_000
 TRAIN = {"generator": "tiny", "batch_size": 2, "crop_width": 128}

@@ -1,7 +1,8 @@
 """Run every benchmark and write BENCHMARKS.md (machine, date, results).
 
 Each benchmark runs in its own process and leaves a JSON file; this script renders them.
-Select some with ``--only mcop,api`` (names: mcop, whole, copc, model, api, eval, soak, web).
+Select some with ``--only mcop,api`` (names: mcop, whole, copc, model, api, eval, quality, soak,
+web).
 These machines are shared and noisy: the benchmarks compare side by side within one run and
 report medians and ratios; absolute seconds are only indicative.
 """
@@ -41,6 +42,11 @@ BENCHES = {
             _call("api_load", out)),
     "eval": ("Evaluation protocol (paper §4.2) with baselines", lambda out:
              _call("eval_bench", out)),
+    "quality": ("Restoration quality: shipped model and its training snapshots vs Telea, NS, "
+                "PatchMatch, on the same held-out pixels",
+                lambda out: [sys.executable, str(HERE / "quality_bench.py"), "--checkpoints",
+                             str(ROOT / "shared/pirqa/models/pirqa-tiny-synth.pt"),
+                             "--json", str(out)]),
     "soak": ("Soak: many teams, many jobs, a worker killed mid-way", lambda out:
              _call("soak", out)),
     "web": ("Web viewer: 5 M points in software WebGL", lambda out: _call("web_bench", out)),

@@ -48,6 +48,7 @@ import numpy as np
 from pirqa.errors import PirqaInputError
 from pirqa.evaluation import DEFAULT_STEPS, N_WINDOWS, PAPER_WINDOWS  # noqa: F401  (re-exported)
 from pirqa.evaluation import baselines as bl
+from pirqa.evaluation.heldout import local_spread
 from pirqa.evaluation.masks import WINDOW, IncompleteSet, make_incomplete_set
 from pirqa.evaluation.metrics import (
     FID_SIZE,
@@ -59,7 +60,7 @@ from pirqa.evaluation.metrics import (
     psnr_from_mse,
     ssim_map,
 )
-from pirqa.mcop.image import DEPTH, McopImage
+from pirqa.mcop.image import DEPTH, ROT, McopImage
 
 DEFAULT_METHODS = bl.METHODS
 RESULTS_JSON, RESULTS_MD = "results.json", "results.md"
@@ -178,8 +179,8 @@ def score(inc: IncompleteSet, predictions: Sequence[Prediction], truth: _Truth,
     """Score one method's predictions (one per image of ``inc``) against the removed truth."""
     from pirqa.mcop.reproject import reproject_arrays
 
-    sums = dict.fromkeys(("abs_rgb", "sq_rgb", "ssim_rgb", "abs_d", "sq_d", "ssim_d", "abs_m"),
-                         0.0)
+    sums = dict.fromkeys(("abs_rgb", "sq_rgb", "ssim_rgb", "abs_d", "sq_d", "ssim_d", "abs_m",
+                          "bias_rgb", "spread_fill", "spread_truth"), 0.0)
     count, covered = 0, 0
     comp_rgb, comp_depth, per_image = [], [], []
     for k, (item, pred) in enumerate(zip(inc.items, predictions, strict=True)):
@@ -204,6 +205,9 @@ def score(inc: IncompleteSet, predictions: Sequence[Prediction], truth: _Truth,
         sums["abs_m"] += float(np.abs(channels[DEPTH][removed]
                                       - item.original.depth[removed]).sum())
         sums["ssim_rgb"] += float(ssim_map(p_rgb, truth.rgb[k])[removed].sum())
+        sums["bias_rgb"] += float(np.abs(e_rgb.mean(axis=1)).mean()) * 255.0 * n
+        sums["spread_fill"] += float(local_spread(p_rgb)[removed].sum())
+        sums["spread_truth"] += float(local_spread(truth.rgb[k])[removed].sum())
         sums["ssim_d"] += float(ssim_map(p_d, truth.depth[k])[removed].sum())
         comp_rgb.append(p_rgb)
         comp_depth.append(p_d)
@@ -212,7 +216,9 @@ def score(inc: IncompleteSet, predictions: Sequence[Prediction], truth: _Truth,
         pts = reproject_arrays(image, done)[0]
         per_image.append(chamfer(pts, truth.points[k]))
     texture = {"mae": sums["abs_rgb"] / count, "ssim": sums["ssim_rgb"] / count,
-               "psnr": psnr_from_mse(sums["sq_rgb"] / count)}
+               "psnr": psnr_from_mse(sums["sq_rgb"] / count),
+               "color_bias": sums["bias_rgb"] / count,  # /255, per image, pixel-weighted
+               "spread_ratio": sums["spread_fill"] / max(sums["spread_truth"], 1e-9)}
     geometry = {"mae": sums["abs_d"] / count, "ssim": sums["ssim_d"] / count,
                 "psnr": psnr_from_mse(sums["sq_d"] / count), "mae_m": sums["abs_m"] / count}
     if features is not None and truth.windows:
@@ -247,6 +253,9 @@ def _complete_learned(generator, inc: IncompleteSet, tile: int | None) -> list[P
     out = []
     for item in inc.items:
         channels = inpaint(generator, item.incomplete.channels, item.incomplete.mask, tile=tile)
+        # scored with the guide's rotation, as `pirqa complete` and the classical fills are
+        # (a model that bends its own rotation must not be judged on a different camera)
+        channels[ROT] = item.incomplete.channels[ROT]
         out.append(Prediction(channels=channels, covered=item.removed.copy()))
     return out
 
@@ -541,6 +550,16 @@ def render_markdown(report: dict[str, Any]) -> str:
             cells.append(f"**{text}**" if v is not None and v == best[key] and len(ran) > 1
                          else text)
         lines.append(f"| {r['label']} | {' | '.join(cells)} |")
+    lines += ["", "## Table 3: does the fill keep the site's colours and texture?", "",
+              "Colour bias: |mean colour error| over the removed pixels, x255 (0 = the "
+              "truth's mean colour). Spread ratio: colour standard deviation in 5x5 "
+              "neighbourhoods of the removed pixels, fill over truth (1 = as varied as the "
+              "stones; a flat fill is near 0).", "",
+              "| Method | colour bias (/255) | spread ratio |", "|---|---|---|"]
+    for r in rows:
+        if r["status"] == "ok":
+            lines.append(f"| {r['label']} | {_fmt(r['texture'].get('color_bias'), 1)} | "
+                         f"{_fmt(r['texture'].get('spread_ratio'), 2)} |")
     lines += ["", "## Run details", "",
               "| Method | Status | Train s | Complete s | Steps | Coverage | Depth MAE (cm) |",
               "|---|---|---|---|---|---|---|"]
