@@ -111,9 +111,9 @@ class Settings:
     train_schedule_interval_s: int = 3600
     train_steps: int = 2000
     train_batch_size: int = 4
-    train_crop_width: int = 256
+    train_crop_width: int = 128  # the CPU recipe's crops (issue 11)
     train_generator: str = "tiny"
-    train_method: str = "ours"
+    train_method: str = "ours_cpu"  # the same recipe as the shipped model and adaptation
     # where the trainer trains and evaluates: cpu, cuda, cuda:N; empty: the first visible
     # GPU, else the CPU
     train_device: str = ""

@@ -194,9 +194,10 @@ class CompleteParams(_Params):
 class TrainParams(_Params):
     """Params of a ``train`` job. ``None`` means: the method's (or the parent's) choice."""
 
-    method: TrainMethod = "ours"
+    method: TrainMethod = Field("ours_cpu", description="the training recipe (default: the "
+                                "CPU-first recipe of the shipped model and site adaptation)")
     steps: int = Field(2000, ge=1, le=1_000_000)
-    crop_width: int = Field(256, ge=16, le=1 << 16)
+    crop_width: int = Field(128, ge=16, le=1 << 16)
     batch_size: int = Field(4, ge=1, le=256)
     seed: int = Field(0, ge=0, le=2**31 - 1)
     generator: Generator | None = Field(

@@ -46,7 +46,7 @@ def _img(i: str, sha: str = "", structure: str | None = None) -> ImageSource:
 
 def test_params_defaults_and_values() -> None:
     p = train_params({})
-    assert (p.method, p.steps, p.init_from, p.scope, p.data) == ("ours", 2000, "active",
+    assert (p.method, p.steps, p.init_from, p.scope, p.data) == ("ours_cpu", 2000, "active",
                                                                   "team", None)
     assert p.checkpoint_interval == 100  # about 20 checkpoints a run
     p = train_params({"steps": 7, "discriminator": "patch", "use_sim": False,
