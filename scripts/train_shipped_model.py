@@ -2,11 +2,12 @@
 
     python scripts/train_shipped_model.py --steps N [--work /tmp/shiptrain]
 
-1. Training data: the eroded inputs of ``pirqa synth`` structures, seeds 100-105, one wall,
-   one building and one tower per seed (18 structures), intact heights 1.6-3.0 m, projected
+1. Training data: the eroded inputs of ``pirqa synth`` structures, seeds 100-107, one wall,
+   one building and one tower per seed (24 structures), intact heights 1.6-3.0 m, projected
    at 2 cm into 256-row MCOP images. No truth is used: training is self-supervised.
-2. ``pirqa train --method ours_no_sim --config tiny --crop-width 128 --seed 0`` (checkpoints in the
-   work folder; re-running resumes).
+2. ``pirqa train --method ours_cpu --config tiny --seed 0`` (``--adv-start`` sets where the
+   adversarial fine-tune starts; checkpoints in the work folder, snapshots every 200 steps;
+   re-running resumes).
 3. The generator of the last checkpoint is written to ``shared/pirqa/models/pirqa-tiny-synth.pt``.
 
 Seeds from 9000 up are never used for training: the demo and the held-out tests use them.
