@@ -39,6 +39,21 @@ def text_problem(value: str, *, where: str) -> str | None:
             "remove control characters and send it again")
 
 
+def clean_name(value: str, *, field: str) -> str:
+    """A name without its surrounding blanks; a name of blanks only is refused (``" "`` was
+    stored as ``""``). Raises :class:`pirqa.errors.PirqaInputError`."""
+    from pirqa.errors import PirqaInputError
+
+    name = value.strip()
+    if not name:
+        raise PirqaInputError("must not be empty or blank; give a name people can read",
+                              source=field)
+    problem = text_problem(name, where=field)
+    if problem:
+        raise PirqaInputError(problem, source=field)
+    return name
+
+
 def json_problem(document: Any, *, where: str = "body") -> str | None:
     """The first unsafe string (key or value) or non-finite number in a parsed JSON document
     (``json.loads`` reads ``NaN``, ``Infinity`` and ``1e999`` as floats), or None."""

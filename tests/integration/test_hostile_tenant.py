@@ -425,3 +425,41 @@ def test_keys_and_teams_made_with_the_cli_are_audited(pg_url, client, make_team)
     assert made[0]["details"]["role"] == "member" and made[0]["team_id"] == team_id
     assert len(client.get(f"/v1/audit?action=team.create&target_id={team_id}",
                           headers=h).json()) == 1
+
+
+# ----------------------------------------------------------------- 11. input hygiene
+
+
+def _wall(coords) -> dict:
+    return {"type": "FeatureCollection", "features": [{
+        "type": "Feature", "properties": {},
+        "geometry": {"type": "LineString", "coordinates": coords}}]}
+
+
+def test_names_and_footprints_are_what_they_look_like(client, make_team) -> None:
+    team = make_team(roles=("member",))
+    h = team.auth()
+    # a blank name was stored as ""
+    _is_clear_422(client.post("/v1/sites", headers=h, json={"name": " ", "crs": "EPSG:32718"}),
+                  mentions="blank")
+    site = _site(client, h)
+    _is_clear_422(client.patch(f"/v1/sites/{site}", headers=h, json={"name": "   "}),
+                  mentions="blank")
+    # right-to-left overrides and ANSI escapes make listings lie
+    for name in ("wall\u202egnp.exe", "\x1b[31mred\x1b[0m"):
+        _is_clear_422(client.post("/v1/sites", headers=h, json={"name": name,
+                                                               "crs": "EPSG:32718"}),
+                      mentions="control character")
+    # string or boolean coordinates were read as numbers
+    for coords in ([["0", "0"], ["4", "0"]], [[True, 0], [4, False]]):
+        r = client.post(f"/v1/sites/{site}/structures", headers=h,
+                        json={"name": "w", "footprint": _wall(coords)})
+        _is_clear_422(r, mentions="numbers")
+    # a 10^6-vertex footprint was accepted (the structures list then weighed 10.6 MB)
+    many = [[i * 1e-3, (i % 2) * 1e-3] for i in range(1_000_000)]
+    r = client.post(f"/v1/sites/{site}/structures", headers=h,
+                    json={"name": "w", "footprint": _wall(many)})
+    _is_clear_422(r, mentions="1,000,000 vertices")
+    ok = client.post(f"/v1/sites/{site}/structures", headers=h,
+                     json={"name": "  wall  ", "footprint": _wall([[0, 0], [4, 0]])})
+    assert ok.status_code == 201 and ok.json()["name"] == "wall"

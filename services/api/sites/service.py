@@ -5,6 +5,7 @@ from sqlalchemy.orm import Session
 
 from pirqa.db import Site, Structure, utcnow
 from pirqa.errors import PirqaInputError
+from pirqa.sanitize import clean_name
 from pirqa.storage import ObjectStore
 from services.api.sites.schemas import SiteCreate, SiteUpdate
 
@@ -40,7 +41,8 @@ def list_sites(session: Session, *, team_id: str, limit: int, offset: int) -> li
 def create(session: Session, *, team_id: str, body: SiteCreate) -> Site:
     epsg, wkt, _name = normalise_crs(body.crs)
     now = utcnow()
-    site = Site(team_id=team_id, name=body.name.strip(), crs=body.crs.strip(), crs_epsg=epsg,
+    site = Site(team_id=team_id, name=clean_name(body.name, field="name"),
+                crs=body.crs.strip(), crs_epsg=epsg,
                 crs_wkt=wkt, description=body.description, created_at=now, updated_at=now)
     session.add(site)
     session.commit()
@@ -50,7 +52,7 @@ def create(session: Session, *, team_id: str, body: SiteCreate) -> Site:
 def update(session: Session, *, site: Site, body: SiteUpdate) -> Site:
     changes = body.model_dump(exclude_unset=True)
     if changes.get("name") is not None:
-        site.name = changes["name"].strip()
+        site.name = clean_name(changes["name"], field="name")
     if "description" in changes:
         site.description = changes["description"]
     site.updated_at = utcnow()

@@ -7,6 +7,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from pirqa.db import Job, Site, Structure, utcnow
+from pirqa.sanitize import clean_name
 from pirqa.storage import ObjectStore
 from services.api.structures.schemas import StructureCreate, StructureUpdate
 
@@ -41,7 +42,8 @@ def list_structures(session: Session, *, site: Site, limit: int, offset: int) ->
 def create(session: Session, *, site: Site, body: StructureCreate) -> Structure:
     footprint, height = validate_footprint(body.footprint, site_crs=site.crs)
     now = utcnow()
-    row = Structure(team_id=site.team_id, site_id=site.id, name=body.name.strip(),
+    row = Structure(team_id=site.team_id, site_id=site.id,
+                    name=clean_name(body.name, field="name"),
                     footprint=footprint,
                     expected_height_m=body.expected_height_m if body.expected_height_m
                     is not None else height,
@@ -60,7 +62,7 @@ def update(session: Session, *, structure: Structure, body: StructureUpdate) -> 
         if "expected_height_m" not in changes and height is not None:
             structure.expected_height_m = height
     if changes.get("name") is not None:
-        structure.name = changes["name"].strip()
+        structure.name = clean_name(changes["name"], field="name")
     if "expected_height_m" in changes:
         structure.expected_height_m = changes["expected_height_m"]
     if "notes" in changes:

@@ -17,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import numbers
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -62,6 +63,11 @@ class Footprint:
         return "polygon" if self.closed else "linestring"
 
 
+# a footprint is drawn roughly by a person: thousands of vertices at most (10^6 made the
+# structures list weigh 10.6 MB)
+MAX_VERTICES = 20_000
+
+
 def _number(value, name: str, *, positive: bool = False) -> float | None:
     if value is None:
         return None
@@ -73,6 +79,18 @@ def _number(value, name: str, *, positive: bool = False) -> float | None:
 
 
 def _coords(raw, what: str) -> np.ndarray:
+    if not isinstance(raw, list | tuple | np.ndarray):
+        raise FootprintError(f"{what} coordinates must be a list of [x, y] numbers")
+    if len(raw) > MAX_VERTICES:
+        raise FootprintError(f"{what} has {len(raw):,} vertices, more than {MAX_VERTICES:,}; "
+                             "a footprint is drawn roughly: simplify it (QGIS: Simplify)")
+    for position in raw:
+        # NumPy would read "1.5" and true as numbers: a footprint's coordinates are numbers
+        if not isinstance(position, list | tuple | np.ndarray) or not all(
+                isinstance(c, numbers.Real) and not isinstance(c, bool | np.bool_)
+                for c in position):
+            raise FootprintError(f"{what} coordinates must be [x, y] numbers, got "
+                                 f"{str(position)[:60]}")
     try:
         arr = np.asarray(raw, dtype=np.float64)
     except (TypeError, ValueError):
