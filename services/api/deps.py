@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from collections.abc import AsyncIterator
 from dataclasses import replace
-from typing import Annotated
+from typing import Annotated, Any
 
 from fastapi import Depends, Request
 from fastapi.concurrency import run_in_threadpool
@@ -17,7 +17,7 @@ from pirqa.config import Settings
 from pirqa.storage import ObjectStore
 from services.api.auth import service as auth
 from services.api.auth.service import Principal
-from services.api.errors import ApiError, Forbidden, Unauthorized
+from services.api.errors import ApiError, Forbidden, Invalid, Unauthorized
 
 # Dependencies that do no I/O are ``async def``: FastAPI runs a plain ``def`` dependency in
 # a worker thread, and every such hop costs a thread hand-over and a turn at the GIL, which
@@ -46,6 +46,35 @@ async def get_settings_dep(request: Request) -> Settings:
 
 async def get_store(request: Request) -> ObjectStore:
     return request.app.state.store
+
+
+def _query_names(dependant: Any) -> set[str]:
+    """The query parameters a route (and every dependency it uses) declares."""
+    names = {p.alias for p in dependant.query_params}
+    for sub in dependant.dependencies:
+        names |= _query_names(sub)
+    return names
+
+
+_QUERY_NAMES: dict[int, frozenset[str]] = {}
+
+
+async def refuse_unknown_query(request: Request) -> None:
+    """422 for a query parameter the route does not take (a misspelt filter would otherwise
+    be ignored in silence and return everything)."""
+    if not request.query_params:
+        return
+    route = request.scope.get("route")
+    dependant = getattr(route, "dependant", None)
+    if dependant is None or not request.url.path.startswith("/v1/"):
+        return
+    allowed = _QUERY_NAMES.get(id(route))
+    if allowed is None:
+        allowed = _QUERY_NAMES.setdefault(id(route), frozenset(_query_names(dependant)))
+    unknown = sorted(set(request.query_params) - allowed)
+    if unknown:
+        raise Invalid(f"unknown query parameter(s) {', '.join(unknown)}; this route takes "
+                      f"{', '.join(sorted(allowed)) or 'none'}")
 
 
 SessionDep = Annotated[Session, Depends(get_session)]

@@ -111,6 +111,11 @@ def install_handlers(app: FastAPI) -> None:
     async def _validation(_request: Request, exc: RequestValidationError) -> JSONResponse:
         errors = [{"loc": list(e.get("loc", ())), "msg": e.get("msg", ""),
                    "type": e.get("type", "")} for e in exc.errors()]
+        if any(e["type"] == "json_invalid" for e in errors):  # not JSON at all: 400
+            where = next(e for e in errors if e["type"] == "json_invalid")
+            return JSONResponse(error_body(400, "the request body is not valid JSON ("
+                                           f"{where['msg']}); send a JSON object", "bad_json"),
+                                status_code=400)
         return JSONResponse(error_body(422, _describe(errors), "invalid", details=errors),
                             status_code=422)
 

@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import contextlib
 import gc
+import json
 import logging
 import re
 from collections.abc import AsyncIterator
 from typing import Any
 
-from fastapi import FastAPI
+from fastapi import Depends, FastAPI
 from fastapi.responses import JSONResponse
 from sqlalchemy import Engine
 
@@ -21,6 +22,7 @@ from pirqa.storage import ObjectStore, store_from_settings
 from services.api import blobs, health, ratelimit
 from services.api.artifacts.routes import router as artifacts_router
 from services.api.audit.routes import router as audit_router
+from services.api.deps import refuse_unknown_query
 from services.api.errors import error_body, install_handlers
 from services.api.jobs.events import router as job_events_router
 from services.api.jobs.routes import router as jobs_router
@@ -147,6 +149,64 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
         yield
 
 
+# where a created resource can be read: (POST path, Location template of its "id")
+CREATED_AT = [
+    (re.compile(r"^/v1/sites$"), "/v1/sites/{id}"),
+    (re.compile(r"^/v1/sites/[^/]+/structures$"), "/v1/structures/{id}"),
+    (re.compile(r"^/v1/uploads$"), "/v1/uploads/{id}"),
+    (re.compile(r"^/v1/teams$"), "/v1/teams/{id}"),
+    (re.compile(r"^/v1/webhooks$"), "/v1/webhooks/{id}"),
+    # a key has no page of its own: its team's list of keys
+    (re.compile(r"^/v1/teams/([^/]+)/keys$"), "/v1/teams/{0}/keys"),
+    (re.compile(r"^/v1/keys/[^/]+/rotate$"), "/v1/keys"),
+]
+
+
+class CreatedLocation:
+    """Add ``Location`` to every 201 that lacks one, from the created resource's ``id``."""
+
+    def __init__(self, app: Any) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Any, receive: Any, send: Any) -> None:
+        template, groups = None, ()
+        if scope["type"] == "http" and scope["method"] == "POST":
+            for rx, t in CREATED_AT:
+                if m := rx.match(scope["path"]):
+                    template, groups = t, m.groups()
+                    break
+        if template is None:
+            await self.app(scope, receive, send)
+            return
+        held: dict[str, Any] = {}
+        chunks: list[bytes] = []
+
+        async def located(message: Any) -> None:
+            if message["type"] == "http.response.start":
+                headers = message.get("headers") or []
+                if message["status"] != 201 or any(k.lower() == b"location" for k, _ in headers):
+                    await send(message)
+                    return
+                held["start"] = message
+                return
+            if "start" not in held or message["type"] != "http.response.body":
+                await send(message)
+                return
+            chunks.append(message.get("body", b""))
+            if message.get("more_body"):
+                return
+            body = b"".join(chunks)
+            start = held.pop("start")
+            with contextlib.suppress(ValueError, TypeError, KeyError, AttributeError):
+                where = template.format(*groups, id=json.loads(body)["id"])
+                start = {**start, "headers": [*start.get("headers", []),
+                                              (b"location", where.encode())]}
+            await send(start)
+            await send({"type": "http.response.body", "body": body, "more_body": False})
+
+        await self.app(scope, receive, located)
+
+
 def create_app(settings: Settings | None = None, *, store: ObjectStore | None = None,
                engine: Engine | None = None) -> FastAPI:
     """Build the API for ``settings`` (default: the process's); ``store``/``engine`` override
@@ -154,7 +214,7 @@ def create_app(settings: Settings | None = None, *, store: ObjectStore | None = 
     settings = settings or get_settings()
     # /docs and /redoc are the web package's own pages (their assets are local, not a CDN's)
     app = FastAPI(title="Pirqa", version=pirqa.__version__, lifespan=_lifespan,
-                  docs_url=None, redoc_url=None,
+                  docs_url=None, redoc_url=None, dependencies=[Depends(refuse_unknown_query)],
                   description="Restore eroded archaeological structures in point clouds. "
                               "Authenticate with `Authorization: Bearer <API key>` "
                               "(the Authorize button here).")
@@ -175,6 +235,7 @@ def create_app(settings: Settings | None = None, *, store: ObjectStore | None = 
     web.install(app, settings)
     app.openapi = lambda: _openapi(app)  # type: ignore[method-assign]
     app.add_middleware(RequestSanitiser, limit=MAX_JSON_BODY)
+    app.add_middleware(CreatedLocation)
     _connect_queue(settings)
     _instrument(app, settings)
     return app

@@ -247,3 +247,50 @@ def test_the_openapi_schema_shows_each_kinds_params(client) -> None:
         components["CompleteParams"]["properties"])
     assert {"steps", "scope", "init_from"} <= set(components["TrainParams"]["properties"])
     assert components["CompleteParams"]["additionalProperties"] is False
+
+
+def test_jobs_filter_by_structure_and_unknown_query_parameters_are_refused(client, inputs,
+                                                                             make_team) -> None:
+    team, st, up = inputs
+    h = team.auth()
+    site = client.post("/v1/sites", headers=h, json={"name": "t", "crs": "EPSG:32719"}).json()
+    other = client.post(f"/v1/sites/{site['id']}/structures", headers=h,
+                        json={"name": "w2", "footprint": WALL_FOOTPRINT}).json()["id"]
+    mine = _submit(client, team, st, up).json()["id"]
+    theirs = _submit(client, team, other, up).json()["id"]
+    got = client.get(f"/v1/jobs?structure_id={st}", headers=h)
+    assert got.status_code == 200 and [j["id"] for j in got.json()] == [mine]
+    assert [j["id"] for j in client.get(f"/v1/jobs?structure_id={other}",
+                                        headers=h).json()] == [theirs]
+    # a misspelt filter is a 422 naming it, not every job
+    r = client.get(f"/v1/jobs?structure={st}", headers=h)
+    assert r.status_code == 422 and "structure" in r.json()["error"]["message"]
+    assert "structure_id" in r.json()["error"]["message"]  # the ones it takes
+    assert client.get("/v1/sites?colour=red", headers=h).status_code == 422
+    assert client.get("/v1/sites?limit=5", headers=h).status_code == 200
+
+
+def test_unparsable_json_is_a_400(client, inputs) -> None:
+    team, _, _ = inputs
+    r = client.post("/v1/jobs", headers={**team.auth(), "Content-Type": "application/json"},
+                    content=b'{"kind": "project",')
+    assert r.status_code == 400, r.text
+    assert "not valid JSON" in r.json()["error"]["message"]
+
+
+def test_every_201_says_where_the_new_resource_is(client, make_team) -> None:
+    team = make_team(roles=("operator", "member"))
+    h = team.auth()
+    site = client.post("/v1/sites", headers=h, json={"name": "l", "crs": "EPSG:32719"})
+    assert site.status_code == 201
+    assert site.headers["location"] == f"/v1/sites/{site.json()['id']}"
+    assert client.get(site.headers["location"], headers=h).json()["id"] == site.json()["id"]
+    st = client.post(f"/v1/sites/{site.json()['id']}/structures", headers=h,
+                     json={"name": "w", "footprint": WALL_FOOTPRINT})
+    assert st.headers["location"] == f"/v1/structures/{st.json()['id']}"
+    assert client.get(st.headers["location"], headers=h).status_code == 200
+    up = client.post("/v1/uploads", headers=h, json={"filename": "c.ply", "size_bytes": 10,
+                                                "sha256": "0" * 64})
+    assert up.status_code == 201, up.text
+    assert up.headers["location"] == f"/v1/uploads/{up.json()['id']}"
+    assert client.get(up.headers["location"], headers=h).status_code == 200

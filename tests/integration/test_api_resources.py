@@ -214,7 +214,7 @@ def test_footprint_that_is_not_an_object_is_422(client, make_team) -> None:
     ("get", "/v1/no-such-route", {}, 404),
     ("delete", "/v1/sites", {}, 405),
     ("post", "/v1/sites", {"content": b"{not json", "headers": {
-        "content-type": "application/json"}}, 422),
+        "content-type": "application/json"}}, 400),  # not JSON at all: 400, as the spec says
     ("post", "/v1/sites", {"json": {"name": "x"}}, 422),
     ("post", "/v1/sites", {"json": {"name": "x", "crs": "EPSG:4326", "colour": "red"}}, 422),
     ("get", "/v1/sites?limit=0", {}, 422),

@@ -55,11 +55,12 @@ def list_jobs(key: CurrentKey, session: SessionDep,
               state: Literal["queued", "running", "succeeded", "failed", "cancelled"]
               | None = None,
               kind: JobKind | None = None,
+              structure_id: Annotated[str | None, Query(max_length=36)] = None,
               limit: Annotated[int, Query(ge=1, le=1000)] = 100,
               offset: Annotated[int, Query(ge=0, le=MAX_OFFSET)] = 0) -> list[Job]:
-    """List the team's jobs, newest first."""
-    return service.list_jobs(session, team_id=key.team_id, state=state, kind=kind, limit=limit,
-                             offset=offset)
+    """List the team's jobs, newest first (of one structure with ``structure_id``)."""
+    return service.list_jobs(session, team_id=key.team_id, state=state, kind=kind,
+                             structure_id=structure_id, limit=limit, offset=offset)
 
 
 @router.get("/v1/jobs/{job_id}", response_model=JobPublic)

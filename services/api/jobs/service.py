@@ -43,8 +43,10 @@ def get(session: Session, *, team_id: str, job_id: str) -> Job | None:
 
 
 def list_jobs(session: Session, *, team_id: str, state: str | None, kind: str | None,
-              limit: int, offset: int) -> list[Job]:
+              limit: int, offset: int, structure_id: str | None = None) -> list[Job]:
     stmt = select(Job).where(Job.team_id == team_id)
+    if structure_id:
+        stmt = stmt.where(Job.structure_id == structure_id)
     if state:
         stmt = stmt.where(Job.state == state)
     if kind:
