@@ -1,4 +1,5 @@
-"""A small HTTP client of the Pirqa API, used by the demo, the benchmarks and the tests."""
+"""The Python client of the Pirqa API (README, "The Python client"); the demo, the benchmarks
+and the tests use it. Job params follow the models of :mod:`pirqa.params`."""
 
 from __future__ import annotations
 

@@ -102,3 +102,31 @@ def test_cli_roles_match_the_database() -> None:
     from pirqa.db import ROLES
 
     assert admin.ROLES == ROLES
+
+
+def test_admin_lists_and_revokes_keys(embedded, monkeypatch, capsys) -> None:
+    from pirqa.cli import main
+
+    settings, _app, client = embedded
+    monkeypatch.setenv("PIRQA_DATABASE_URL", settings.database_url)
+    from pirqa.config import get_settings
+
+    get_settings.cache_clear()
+    try:
+        create_team(settings.database_url, "keyed")
+        key_id, token = create_key(settings.database_url, team="keyed", role="member")
+        headers = {"Authorization": f"Bearer {token}"}
+        assert client.get("/v1/me", headers=headers).status_code == 200
+        assert main(["admin", "list-keys", "--team", "keyed"]) == 0
+        listed = capsys.readouterr().out
+        assert key_id in listed and "active" in listed and token not in listed
+        prefix = token[:11]
+        assert main(["admin", "revoke-key", "--team", "keyed", prefix]) == 0
+        assert f"revoked {prefix}" in capsys.readouterr().out
+        assert client.get("/v1/me", headers=headers).status_code == 401
+        assert main(["admin", "list-keys", "--team", "keyed"]) == 0
+        assert "revoked" in capsys.readouterr().out
+        assert main(["admin", "revoke-key", "--team", "keyed", "pq_nothing"]) == 2
+        assert "has no key with id or prefix" in capsys.readouterr().err
+    finally:
+        get_settings.cache_clear()

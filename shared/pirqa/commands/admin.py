@@ -1,7 +1,8 @@
 """``pirqa admin``: bootstrap teams and API keys, and migrate the database.
 
 ``pirqa admin create-team NAME``, ``pirqa admin create-key --team NAME --role ROLE`` (the key
-is the last line printed, and is shown only this once) and ``pirqa admin migrate``. They act on
+is the last line printed, and is shown only this once), ``pirqa admin list-keys --team NAME``,
+``pirqa admin revoke-key --team NAME KEY`` (id or prefix) and ``pirqa admin migrate``. They act on
 the database of the settings (``PIRQA_DATABASE_URL``, default the embedded SQLite), bringing its
 schema up to date first.
 """
@@ -83,6 +84,61 @@ def create_key(url: str, *, team: str, role: str, name: str | None = None) -> tu
         engine.dispose()
 
 
+def list_keys(url: str, *, team: str) -> list[dict]:
+    """The API keys of the team named ``team`` (prefix, role, state; never the key)."""
+    from pirqa.db import make_engine, make_sessionmaker
+    from services.api.auth import service as keys
+    from services.api.teams import service as teams
+
+    migrate(url)
+    engine = make_engine(url)
+    try:
+        with make_sessionmaker(engine)() as session:
+            row = _team(session, teams, team)
+            return [{"id": k.id, "prefix": k.prefix, "role": k.role, "name": k.name or "",
+                     "state": "active" if keys.is_active(k) else
+                     ("revoked" if k.revoked_at is not None else "expired"),
+                     "created_at": k.created_at.isoformat(timespec="seconds")}
+                    for k in keys.list_keys(session, team_id=row.id)]
+    finally:
+        engine.dispose()
+
+
+def revoke_key(url: str, *, team: str, key: str) -> list[str]:
+    """Revoke the team's key with id or prefix ``key`` (and the keys rotated from it); return
+    the prefixes revoked now."""
+    from pirqa.db import make_engine, make_sessionmaker
+    from services.api.auth import service as keys
+    from services.api.teams import service as teams
+
+    migrate(url)
+    engine = make_engine(url)
+    try:
+        with make_sessionmaker(engine)() as session:
+            row = _team(session, teams, team)
+            found = [k for k in keys.list_keys(session, team_id=row.id)
+                     if key in (k.id, k.prefix)]
+            if len(found) != 1:
+                raise PirqaInputError(f"team {team!r} has no key with id or prefix {key!r}; "
+                                      f"see 'pirqa admin list-keys --team {team}'",
+                                      source="KEY")
+            revoked = keys.revoke(session, key=found[0])
+            _audit(session, action="key.revoke", team_id=row.id, target_type="api_key",
+                   target_id=found[0].id, details={"prefix": found[0].prefix,
+                                                  "revoked": [k.prefix for k in revoked]})
+            return [k.prefix for k in revoked]
+    finally:
+        engine.dispose()
+
+
+def _team(session, teams, name: str):
+    row = teams.get_by_name(session, name=name)
+    if row is None:
+        raise PirqaInputError(f"no team named {name!r}; create it first with "
+                              f"'pirqa admin create-team {name}'", source="--team")
+    return row
+
+
 def register(sub) -> None:
     p = sub.add_parser("admin", help="create teams and API keys, migrate the database")
     asub = p.add_subparsers(dest="admin_command", metavar="ACTION")
@@ -97,6 +153,15 @@ def register(sub) -> None:
     k.add_argument("--role", required=True, choices=ROLES)
     k.add_argument("--name", default=None, help="a label for the key")
     k.set_defaults(func=_run_create_key)
+
+    ls = asub.add_parser("list-keys", help="list a team's API keys (prefixes, never the keys)")
+    ls.add_argument("--team", required=True, help="the team's name")
+    ls.set_defaults(func=_run_list_keys)
+
+    rv = asub.add_parser("revoke-key", help="revoke an API key (and the keys rotated from it)")
+    rv.add_argument("--team", required=True, help="the team's name")
+    rv.add_argument("key", metavar="KEY", help="the key's id or prefix (see list-keys)")
+    rv.set_defaults(func=_run_revoke_key)
 
     m = asub.add_parser("migrate", help="bring the database schema up to date")
     m.set_defaults(func=_run_migrate)
@@ -118,6 +183,22 @@ def _run_create_key(args: argparse.Namespace) -> int:
     key_id, token = create_key(_url(), team=args.team, role=args.role, name=args.name)
     print(f"created {args.role} key {key_id} for team {args.team!r}; it is shown only once:")
     print(token)
+    return 0
+
+
+def _run_list_keys(args: argparse.Namespace) -> int:
+    rows = list_keys(_url(), team=args.team)
+    for k in rows:
+        print(f"{k['prefix']}  {k['id']}  {k['role']:<8} {k['state']:<7} {k['created_at']}  "
+              f"{k['name']}")
+    if not rows:
+        print(f"team {args.team!r} has no API keys")
+    return 0
+
+
+def _run_revoke_key(args: argparse.Namespace) -> int:
+    revoked = revoke_key(_url(), team=args.team, key=args.key)
+    print(f"revoked {', '.join(revoked)}" if revoked else f"{args.key} was revoked already")
     return 0
 
 
