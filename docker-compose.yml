@@ -7,20 +7,28 @@
 #   docker compose exec api pirqa admin create-team NAME
 #   docker compose exec api pirqa admin create-key --team NAME --role member
 #
-# Published ports: the API (8000), Grafana (3000) and Prometheus (9090, loopback only).
-# Secrets come from the environment (or an .env file); the defaults are for a laptop only.
+# Published ports: the API (8000), MinIO's S3 API (9000, for presigned URLs) and, on loopback
+# only, Grafana (3000, over HTTP: reach it through an SSH tunnel or a TLS proxy) and
+# Prometheus (9090). Secrets and the public S3 address come from the environment (or an
+# .env file): compose refuses to start while one is unset.
 
 name: pirqa
 
 x-pirqa-env: &pirqa-env
-  PIRQA_DATABASE_URL: postgresql://pirqa:${POSTGRES_PASSWORD:-pirqa}@postgres:5432/pirqa
+  PIRQA_DATABASE_URL: postgresql://pirqa:${POSTGRES_PASSWORD:?set POSTGRES_PASSWORD (in .env)}@postgres:5432/pirqa
   PIRQA_BROKER_URL: redis://redis:6379/0
   PIRQA_S3_ENDPOINT: minio:9000
   PIRQA_S3_ACCESS_KEY: ${MINIO_ROOT_USER:-pirqa}
-  PIRQA_S3_SECRET_KEY: ${MINIO_ROOT_PASSWORD:-pirqa-minio-secret}
+  PIRQA_S3_SECRET_KEY: ${MINIO_ROOT_PASSWORD:?set MINIO_ROOT_PASSWORD (in .env)}
   PIRQA_S3_BUCKET: pirqa
   PIRQA_S3_SECURE: "false"
-  PIRQA_SECRET_KEY: ${PIRQA_SECRET_KEY:-change-me}
+  # where clients reach MinIO (presigned downloads and part uploads are signed for it):
+  # minio:9000 is reachable inside this network only; e.g. https://files.example.org behind
+  # the reverse proxy that also fronts the API, or http://<host>:9000
+  PIRQA_S3_PUBLIC_ENDPOINT: ${PIRQA_S3_PUBLIC_ENDPOINT:?set PIRQA_S3_PUBLIC_ENDPOINT, the address clients reach MinIO at}
+  # the reverse proxy's address: X-Forwarded-For is believed from it only
+  PIRQA_FORWARDED_ALLOW_IPS: ${PIRQA_FORWARDED_ALLOW_IPS:-}
+  PIRQA_SECRET_KEY: ${PIRQA_SECRET_KEY:?set PIRQA_SECRET_KEY (in .env)}
   PIRQA_DATA_DIR: /var/lib/pirqa
   PROMETHEUS_MULTIPROC_DIR: /tmp/pirqa-metrics
   # the longest job must finish well within Redis's visibility timeout
@@ -78,7 +86,7 @@ services:
     image: postgres:16.4-bookworm
     environment:
       POSTGRES_USER: pirqa
-      POSTGRES_PASSWORD: ${POSTGRES_PASSWORD:-pirqa}
+      POSTGRES_PASSWORD: ${POSTGRES_PASSWORD:?set POSTGRES_PASSWORD (in .env)}
       POSTGRES_DB: pirqa
     volumes:
       - postgres-data:/var/lib/postgresql/data
@@ -108,9 +116,11 @@ services:
     command: ["server", "/data", "--console-address", ":9001"]
     environment:
       MINIO_ROOT_USER: ${MINIO_ROOT_USER:-pirqa}
-      MINIO_ROOT_PASSWORD: ${MINIO_ROOT_PASSWORD:-pirqa-minio-secret}
+      MINIO_ROOT_PASSWORD: ${MINIO_ROOT_PASSWORD:?set MINIO_ROOT_PASSWORD (in .env)}
     volumes:
       - minio-data:/data
+    ports:
+      - "9000:9000"  # the S3 API only (buckets private: presigned URLs open one object)
     healthcheck:
       test: ["CMD", "mc", "ready", "local"]
       interval: 5s
@@ -125,7 +135,7 @@ services:
         condition: service_healthy
     environment:
       MINIO_ROOT_USER: ${MINIO_ROOT_USER:-pirqa}
-      MINIO_ROOT_PASSWORD: ${MINIO_ROOT_PASSWORD:-pirqa-minio-secret}
+      MINIO_ROOT_PASSWORD: ${MINIO_ROOT_PASSWORD:?set MINIO_ROOT_PASSWORD (in .env)}
     entrypoint: ["/bin/sh", "-c"]
     command:
       - >-
@@ -260,6 +270,7 @@ services:
     user: "65534:65534"
     volumes:
       - ./deploy/prometheus.yml:/etc/prometheus/prometheus.yml:ro
+      - ./deploy/alerts.yml:/etc/prometheus/alerts.yml:ro
       - prometheus-data:/prometheus
     ports:
       - "127.0.0.1:9090:9090"
@@ -277,14 +288,14 @@ services:
     image: grafana/grafana:11.3.0
     user: "472:0"
     environment:
-      GF_SECURITY_ADMIN_PASSWORD: ${GRAFANA_ADMIN_PASSWORD:-change-me}
+      GF_SECURITY_ADMIN_PASSWORD: ${GRAFANA_ADMIN_PASSWORD:?set GRAFANA_ADMIN_PASSWORD (in .env)}
       GF_USERS_ALLOW_SIGN_UP: "false"
     volumes:
       - ./deploy/grafana/provisioning:/etc/grafana/provisioning:ro
       - ./deploy/grafana/dashboards:/var/lib/grafana/dashboards:ro
       - grafana-data:/var/lib/grafana
     ports:
-      - "3000:3000"
+      - "127.0.0.1:3000:3000"
     depends_on:
       prometheus:
         condition: service_healthy

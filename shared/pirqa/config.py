@@ -44,6 +44,9 @@ class Settings:
     s3_bucket: str = "pirqa"
     s3_secure: bool = False
     s3_region: str = ""
+    # the address clients reach the S3 server at, for presigned URLs ("https://files.x.org");
+    # empty: s3_endpoint (right when clients and services see the server at one address)
+    s3_public_endpoint: str = ""
     # Celery broker; empty selects the embedded local broker (pirqa.queue decides its form)
     broker_url: str = ""
     # uploads

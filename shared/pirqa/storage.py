@@ -549,13 +549,23 @@ class S3Store(ObjectStore):
 
     def __init__(self, *, endpoint: str, access_key: str, secret_key: str, bucket: str,
                  secure: bool = False, region: str | None = None,
-                 create_bucket: bool = True) -> None:
+                 create_bucket: bool = True, public_endpoint: str = "") -> None:
         from minio import Minio
 
         endpoint = re.sub(r"^https?://", "", endpoint).rstrip("/")
         self.client = Minio(endpoint, access_key=access_key or None,
                             secret_key=secret_key or None, secure=secure,
                             region=region or None)
+        # presigned URLs go to clients: sign them for the address clients reach (a host
+        # name inside a Docker network, minio:9000, is no use outside it). Signing needs no
+        # request, given the region.
+        self.presigner = self.client
+        if public_endpoint:
+            public_secure = not public_endpoint.startswith("http://") and (
+                public_endpoint.startswith("https://") or secure)
+            self.presigner = Minio(re.sub(r"^https?://", "", public_endpoint).rstrip("/"),
+                                   access_key=access_key or None, secret_key=secret_key or None,
+                                   secure=public_secure, region=region or "us-east-1")
         self.bucket = bucket
         if create_bucket:
             self.ensure_bucket()
@@ -742,9 +752,9 @@ class S3Store(ObjectStore):
     def presign_get(self, key: str, ttl_s: int, *, filename: str | None = None) -> str:
         headers = ({"response-content-disposition": f'attachment; filename="{filename}"'}
                    if filename else None)
-        return self.client.presigned_get_object(self.bucket, check_key(key),
-                                                expires=timedelta(seconds=ttl_s),
-                                                response_headers=headers)
+        return self.presigner.presigned_get_object(self.bucket, check_key(key),
+                                                   expires=timedelta(seconds=ttl_s),
+                                                   response_headers=headers)
 
     def presign_put(self, key: str, ttl_s: int, *, size: int) -> str:
         return self._presign_sized_put(key, ttl_s, size, {})
@@ -770,14 +780,15 @@ class S3Store(ObjectStore):
 
         if not 1 <= int(ttl_s) <= 604800:
             raise PirqaInputError("a presigned URL lives 1 s to 7 days", source="ttl_s")
-        region = self.client._get_region(self.bucket)
-        creds = self.client._provider.retrieve() if self.client._provider else None
+        client = self.presigner
+        region = client._get_region(self.bucket)
+        creds = client._provider.retrieve() if client._provider else None
         if creds is None:
             raise PirqaInputError("presigned URLs need S3 credentials", source="s3_access_key")
         if creds.session_token:
             query = {**query, "X-Amz-Security-Token": creds.session_token}
-        url = self.client._base_url.build(method="PUT", region=region, bucket_name=self.bucket,
-                                          object_name=check_key(key), query_params=query)
+        url = client._base_url.build(method="PUT", region=region, bucket_name=self.bucket,
+                                     object_name=check_key(key), query_params=query)
         date = mtime.utcnow()
         scope = signer._get_scope(date, region, "s3")
         signed_headers = "content-length;host"
@@ -801,11 +812,12 @@ class S3Store(ObjectStore):
 
 def make_store(*, s3_endpoint: str, s3_access_key: str, s3_secret_key: str, s3_bucket: str,
                s3_secure: bool, local_root: str | os.PathLike[str], secret_key: str,
-               s3_region: str = "") -> ObjectStore:
+               s3_region: str = "", s3_public_endpoint: str = "") -> ObjectStore:
     """Build the store the settings describe: S3 if an endpoint is given, else a local folder."""
     if s3_endpoint:
         return S3Store(endpoint=s3_endpoint, access_key=s3_access_key, secret_key=s3_secret_key,
-                       bucket=s3_bucket, secure=s3_secure, region=s3_region)
+                       bucket=s3_bucket, secure=s3_secure, region=s3_region,
+                       public_endpoint=s3_public_endpoint)
     return LocalStore(local_root, secret_key=secret_key)
 
 
@@ -814,6 +826,7 @@ def store_from_settings(settings: Any) -> ObjectStore:
     return make_store(s3_endpoint=settings.s3_endpoint, s3_access_key=settings.s3_access_key,
                       s3_secret_key=settings.s3_secret_key, s3_bucket=settings.s3_bucket,
                       s3_secure=settings.s3_secure, s3_region=settings.s3_region,
+                      s3_public_endpoint=settings.s3_public_endpoint,
                       local_root=settings.objects_dir, secret_key=resolve_secret_key(settings))
 
 

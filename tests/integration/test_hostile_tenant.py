@@ -463,3 +463,29 @@ def test_names_and_footprints_are_what_they_look_like(client, make_team) -> None
     ok = client.post(f"/v1/sites/{site}/structures", headers=h,
                      json={"name": "  wall  ", "footprint": _wall([[0, 0], [4, 0]])})
     assert ok.status_code == 201 and ok.json()["name"] == "wall"
+
+
+# ------------------------------- 12. presigned URLs were signed for minio:9000 (compose)
+
+
+def test_presigned_urls_are_signed_for_the_public_endpoint(seaweed) -> None:  # noqa: F811
+    """The services reach the S3 server at one address (here 127.0.0.1), clients at another
+    (here localhost, as a public host name would be): URLs name, and are signed for, the
+    clients' one, and work there."""
+    from urllib.parse import urlsplit
+
+    from pirqa.storage import S3Store
+
+    port = seaweed.endpoint.rsplit(":", 1)[1]
+    store = S3Store(endpoint=seaweed.endpoint, access_key=seaweed.access_key,
+                    secret_key=seaweed.secret_key, bucket="pirqa-hostile",
+                    public_endpoint=f"http://localhost:{port}")
+    key = "teams/t/jobs/j/preview.png"
+    store.put_bytes(key, b"png bytes")
+    url = store.presign_get(key, 60)
+    assert urlsplit(url).netloc == f"localhost:{port}"
+    assert httpx.get(url, timeout=10).content == b"png bytes"
+    put = store.presign_put(key + ".2", 60, size=3)
+    assert urlsplit(put).netloc == f"localhost:{port}"
+    assert httpx.put(put, content=b"abc", timeout=10).status_code == 200
+    assert store.get_bytes(key + ".2") == b"abc"

@@ -138,8 +138,8 @@ def test_app_services_run_as_non_root(services: dict) -> None:
 
 def test_only_the_needed_ports_are_published(services: dict) -> None:
     published = {name: svc["ports"] for name, svc in services.items() if "ports" in svc}
-    assert published == {"api": ["8000:8000"], "grafana": ["3000:3000"],
-                         "prometheus": ["127.0.0.1:9090:9090"]}
+    assert published == {"api": ["8000:8000"], "grafana": ["127.0.0.1:3000:3000"],
+                         "minio": ["9000:9000"], "prometheus": ["127.0.0.1:9090:9090"]}
 
 
 def test_environment_points_at_the_compose_services(services: dict) -> None:
@@ -200,3 +200,42 @@ def test_dashboard_uses_only_metrics_pirqa_defines() -> None:
     for panel in dashboard["panels"]:
         for target in panel["targets"]:
             assert "job_id" not in target["expr"] and "team" not in target["expr"]
+
+
+# ------------------------------------------------------------- issue 15 (finding 12)
+
+
+def test_secrets_and_the_public_s3_endpoint_must_be_set() -> None:
+    """``${VAR:?}``: compose refuses to start while a secret is unset (it defaulted to
+    ``change-me``); presigned URLs need the address clients reach MinIO at."""
+    text = (ROOT / "docker-compose.yml").read_text()
+    assert "change-me" not in text
+    for var in ("POSTGRES_PASSWORD", "MINIO_ROOT_PASSWORD", "PIRQA_SECRET_KEY",
+                "GRAFANA_ADMIN_PASSWORD", "PIRQA_S3_PUBLIC_ENDPOINT"):
+        assert re.search(r"\$\{" + var + r":\?[^}]+\}", text), var
+        assert not re.search(r"\$\{" + var + r":-", text), var
+    env = yaml.safe_load(text)["services"]["api"]["environment"]
+    assert "PIRQA_S3_PUBLIC_ENDPOINT" in env and "PIRQA_FORWARDED_ALLOW_IPS" in env
+    from pirqa.config import Settings
+
+    assert {"s3_public_endpoint", "forwarded_allow_ips"} <= set(Settings.__dataclass_fields__)
+
+
+def test_grafana_listens_on_loopback_and_minio_serves_presigned_urls(services: dict) -> None:
+    assert services["grafana"]["ports"] == ["127.0.0.1:3000:3000"]
+    assert services["minio"]["ports"] == ["9000:9000"]  # S3 API only, not the console
+
+
+def test_prometheus_loads_alert_rules_on_metrics_pirqa_defines(services: dict) -> None:
+    config = yaml.safe_load((ROOT / "deploy" / "prometheus.yml").read_text())
+    assert config["rule_files"] == ["/etc/prometheus/alerts.yml"]
+    assert "./deploy/alerts.yml:/etc/prometheus/alerts.yml:ro" in \
+        services["prometheus"]["volumes"]
+    rules = yaml.safe_load((ROOT / "deploy" / "alerts.yml").read_text())
+    alerts = {r["alert"]: r for g in rules["groups"] for r in g["rules"]}
+    assert {"PirqaJobFailureRateHigh", "PirqaQueueStalled", "PirqaWorkerDown",
+            "PirqaDiskFillingUp"} <= set(alerts)
+    used = set(re.findall(r"\bpirqa_[a-z_]+", " ".join(r["expr"] for r in alerts.values())))
+    assert used and used <= metrics.metric_names(), used - metrics.metric_names()
+    for rule in alerts.values():
+        assert rule["for"] and rule["labels"]["severity"] in ("warning", "critical")
