@@ -29,6 +29,7 @@ bench: install
 
 lint: install
 	$(VENV)/bin/ruff check shared services tests bench
+	$(VENV)/bin/mypy
 
 # rebuild the web app (services/api/web/static/, committed) from web/ with npm; only needed
 # after changing web/src or web/package.json

@@ -137,7 +137,8 @@ class EmbeddedWorkers:
             with contextlib.suppress(ProcessLookupError, PermissionError):
                 os.killpg(proc.pid, signal.SIGKILL)  # its pool children, if any survived
             return
-        if now < self._due[i] or self._stopping.is_set():
+        due = self._due[i]
+        if (due is not None and now < due) or self._stopping.is_set():
             return
         try:
             self.procs[i] = self._spawn(i)

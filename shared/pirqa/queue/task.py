@@ -78,9 +78,9 @@ def is_transient(exc: BaseException) -> bool:
 def backoff_s(retries: int, *, base: float = 1.0, maximum: float = 300.0,
               rng: random.Random | None = None) -> float:
     """Exponential back-off with full jitter: a delay in [base·2^n / 2, base·2^n], capped."""
-    rng = rng or random
     ceiling = min(maximum, base * (2.0 ** max(0, retries)))
-    return ceiling / 2 + rng.random() * ceiling / 2
+    draw = rng.random() if rng is not None else random.random()
+    return ceiling / 2 + draw * ceiling / 2
 
 
 # ---------------------------------------------------------------------------------------------
@@ -349,6 +349,8 @@ class PirqaTask(Task):
                          job.state if job else "gone")
                 return {"job_id": job_id, "outcome": "skipped"}
             job = get_job(session, job_id)
+            if job is None:  # deleted between its start and this read
+                return {"job_id": job_id, "outcome": "missing"}
             return JobInfo(id=job.id, team_id=job.team_id, kind=job.kind,
                            attempts=job.attempts, max_attempts=job.max_attempts,
                            params=dict(job.params or {}), structure_id=job.structure_id,
