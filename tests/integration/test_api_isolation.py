@@ -34,6 +34,8 @@ def world(client, make_team, pg_engine, local_store):
         "filename": "open.ply", "size_bytes": len(data), "sha256": sha256_hex(data)}).json()
     job = client.post("/v1/jobs", headers=h, json={
         "kind": "project", "structure_id": st["id"], "upload_id": committed["id"]}).json()
+    hook = client.post("/v1/webhooks", headers=h,
+                       json={"url": "http://127.0.0.1:9/hook"}).json()
     key = artifact_key(a.id, job["id"], "preview.png")
     local_store.put_bytes(key, b"png", content_type="image/png")
     from services.api.models import service as models
@@ -44,7 +46,8 @@ def world(client, make_team, pg_engine, local_store):
         model = models.create(s, team_id=a.id, name="a-walls")
     ids = {"site_id": site["id"], "structure_id": st["id"], "upload_id": open_upload["id"],
            "n": "1", "job_id": job["id"], "name": "preview.png", "model_id": model.id,
-           "team_id": a.id, "key_id": client.get("/v1/me", headers=h).json()["key"]["id"]}
+           "team_id": a.id, "key_id": client.get("/v1/me", headers=h).json()["key"]["id"],
+           "webhook_id": hook["id"]}
     return a, b, ids
 
 
@@ -61,6 +64,7 @@ def _bodies(ids) -> dict[tuple[str, str], dict]:
         ("post", "/v1/jobs"): {"json": {"kind": "project", "structure_id": ids["structure_id"],
                                         "upload_id": ids["upload_id"]}},
         ("post", "/v1/teams"): {"json": {"name": "viewer-made"}},
+        ("post", "/v1/webhooks"): {"json": {"url": "http://127.0.0.1:9/intruder"}},
         ("post", "/v1/teams/{team_id}/keys"): {"json": {"role": "operator"}},
     }
 
