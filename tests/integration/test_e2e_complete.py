@@ -54,7 +54,9 @@ def test_complete_a_wall_over_http(stack: Stack, live_api: str, tmp_path: Path) 
         assert final["progress"] == 1.0
         progress = [p for _, p in seen]
         assert progress == sorted(progress)
-        assert {"model", "complete", "store"} <= {s for s, _ in seen if s}
+        # the long stages are seen by a 0.5 s poll; "model" takes milliseconds once the worker
+        # holds the model from an earlier job, so a poll may miss it
+        assert {"complete", "store"} <= {s for s, _ in seen if s}
         arts = {a["name"]: a for a in api.artifacts(job["id"])}
         assert {"completed.ply", "completed.laz", "mesh.ply", "mesh.glb", "input.mcop.npz",
                 "output.mcop.npz", "before_after.png", "report.json"} <= set(arts)
