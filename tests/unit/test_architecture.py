@@ -6,7 +6,8 @@
 - geometry (``pirqa.mcop``, ``pirqa.io``) loads neither torch nor the database or the queue;
   the API, the job params and the patch bank never load torch;
 - each worker's entry point registers its own tasks, not the other services';
-- the import graph of the library and the services has no cycle.
+- the import graph of the library and the services has no cycle, counting imports inside
+  functions and ``importlib.import_module`` calls.
 """
 
 from __future__ import annotations
@@ -27,8 +28,12 @@ ENTRY_POINTS = {"projector": "pirqa.projection.project", "inferencer": "pirqa.in
                 "trainer": "pirqa.training.train"}
 
 
-def _module_name(path: Path) -> str:
-    root = REPO / "shared" if path.is_relative_to(LIBRARY) else REPO
+def _module_name(path: Path, roots: tuple[Path, ...] = ()) -> str:
+    """The dotted name of ``path``: under ``shared/`` for the library, else under the repo
+    (or under the first of ``roots`` holding it)."""
+    root = next((r for r in roots if path.is_relative_to(r)), None)
+    if root is None:
+        root = REPO / "shared" if path.is_relative_to(LIBRARY) else REPO
     parts = list(path.relative_to(root).with_suffix("").parts)
     if parts[-1] == "__init__":
         parts.pop()
@@ -39,12 +44,29 @@ def _sources(root: Path) -> list[Path]:
     return sorted(p for p in root.rglob("*.py") if "migrations" not in p.parts)
 
 
+def _dynamic_import(node: ast.Call, modules: set[str] | frozenset[str]) -> list[str]:
+    """What ``importlib.import_module(...)`` / ``__import__(...)`` may load: the named module,
+    or for an f-string every module under its constant prefix."""
+    func = node.func
+    name = func.attr if isinstance(func, ast.Attribute) else getattr(func, "id", None)
+    if name not in {"import_module", "__import__"} or not node.args:
+        return []
+    arg = node.args[0]
+    if isinstance(arg, ast.Constant) and isinstance(arg.value, str):
+        return [arg.value]
+    if isinstance(arg, ast.JoinedStr) and arg.values and isinstance(arg.values[0], ast.Constant):
+        prefix = str(arg.values[0].value)
+        return sorted(m for m in modules if m.startswith(prefix))
+    return []
+
+
 def _imports(path: Path, *, modules: set[str] | frozenset[str] = frozenset(),
-             top_level: bool = False) -> list[tuple[int, str]]:
-    """(line, module) of each import in ``path``; relative imports resolved. ``from a import
+             top_level: bool = False, roots: tuple[Path, ...] = ()) -> list[tuple[int, str]]:
+    """(line, module) of each import in ``path``; relative imports resolved; imports inside
+    functions too unless ``top_level``, and ``importlib.import_module`` calls. ``from a import
     b`` is an import of ``a.b`` where that is one of ``modules``, else of ``a`` and ``a.b``."""
     tree = ast.parse(path.read_text(), filename=str(path))
-    here = _module_name(path).split(".")
+    here = _module_name(path, roots).split(".")
     package = here if path.name == "__init__.py" else here[:-1]
     found: list[tuple[int, str]] = []
     for node in (tree.body if top_level else ast.walk(tree)):
@@ -59,6 +81,8 @@ def _imports(path: Path, *, modules: set[str] | frozenset[str] = frozenset(),
                 found.append((node.lineno, base))
             # "from pirqa.queue import reconciler" imports a submodule
             found += [(node.lineno, sub) for sub in subs]
+        elif isinstance(node, ast.Call):
+            found += [(node.lineno, m) for m in _dynamic_import(node, modules)]
     return found
 
 
@@ -90,13 +114,6 @@ def test_no_service_imports_another() -> None:
                 if parts[0] == "services" and len(parts) > 1 and parts[1] != service.name:
                     offences.append(f"{path.relative_to(REPO)}:{line} imports {name}")
     assert offences == []
-
-
-# late cycles (every edge that closes them is an import inside a function) still to break;
-# a new one fails the test. pirqa.train.evaluate -> evaluation.heldout -> evaluation.baselines
-# -> pirqa.train (baselines.train_config): issue 11's evaluation, to move train_config out of
-# baselines.
-KNOWN_LATE_CYCLES = [{"pirqa.train", "pirqa.evaluation.heldout", "pirqa.evaluation.baselines"}]
 
 
 def _cycles(graph: dict[str, list[str]]) -> list[set[str]]:
@@ -132,18 +149,47 @@ def _cycles(graph: dict[str, list[str]]) -> list[set[str]]:
     return cycles
 
 
+def _import_graph(roots: tuple[Path, ...], *, top_level: bool = False,
+                  names: tuple[Path, ...] = ()) -> dict[str, list[str]]:
+    """module -> the modules of ``roots`` it imports (anywhere in it unless ``top_level``)."""
+    known = {_module_name(p, names): p for root in roots for p in _sources(root)}
+    return {m: sorted({n for _, n in _imports(p, modules=set(known), top_level=top_level,
+                                              roots=names) if n in known and n != m})
+            for m, p in known.items()}
+
+
 def test_the_import_graph_has_no_cycle() -> None:
-    """No cycle among module-level imports; among all imports (a late import inside a
-    function that closes a cycle is still a cycle) none but the known ones listed above."""
-    known = {_module_name(p): p for p in [*_sources(LIBRARY), *_sources(SERVICES)]}
+    """No cycle in the import graph of the library and the services, counting imports
+    inside functions (a late import that closes a cycle is still a cycle) and
+    ``importlib.import_module`` calls; no exceptions."""
+    graph = _import_graph((LIBRARY, SERVICES))
+    assert len(graph) > 100  # the whole house: every module of shared/pirqa and services
+    assert "pirqa.train" in graph["pirqa.evaluation.harness"]
+    assert [sorted(c) for c in _cycles(graph)] == []
 
-    def graph(*, top_level: bool) -> dict[str, list[str]]:
-        return {m: sorted({n for _, n in _imports(p, modules=set(known), top_level=top_level)
-                           if n in known and n != m}) for m, p in known.items()}
 
-    assert _cycles(graph(top_level=True)) == []
-    late = _cycles(graph(top_level=False))
-    assert [c for c in late if c not in KNOWN_LATE_CYCLES] == []
+def test_the_cycle_check_sees_late_and_dynamic_imports(tmp_path: Path) -> None:
+    """The graph builder finds a cycle closed by an import inside a function and one closed
+    by ``importlib.import_module`` on an f-string, and none in an acyclic package."""
+    pkg = tmp_path / "pkg"
+    pkg.mkdir()
+    files = {"__init__.py": "", "a.py": "from pkg import b\n",
+             "b.py": "def f():\n    from pkg.c import g\n    return g\n",
+             "c.py": "from . import a\ndef g():\n    pass\n",
+             "d.py": "import importlib\n"
+                     "def load(n):\n    return importlib.import_module(f'pkg.plug.{n}')\n",
+             "plug/__init__.py": "", "plug/e.py": "import pkg.d\n", "plug/f.py": ""}
+    for name, text in files.items():
+        (pkg / name).parent.mkdir(exist_ok=True)
+        (pkg / name).write_text(text)
+    graph = _import_graph((pkg,), names=(tmp_path,))
+    assert graph["pkg.b"] == ["pkg.c"]
+    assert sorted(map(sorted, _cycles(graph))) == [["pkg.a", "pkg.b", "pkg.c"],
+                                                   ["pkg.d", "pkg.plug.e"]]
+    assert _cycles(_import_graph((pkg,), names=(tmp_path,), top_level=True)) == []
+    (pkg / "c.py").write_text("def g():\n    pass\n")
+    (pkg / "plug" / "e.py").write_text("")
+    assert _cycles(_import_graph((pkg,), names=(tmp_path,))) == []
 
 
 def _fresh(code: str) -> dict:

@@ -16,7 +16,7 @@ import torch
 from pirqa.cli import main
 from pirqa.errors import PirqaInputError
 from pirqa.evaluation import baselines as bl
-from pirqa.evaluation.harness import evaluation_windows, parse_methods, run_eval
+from pirqa.evaluation.harness import evaluation_windows, parse_methods, run_eval, train_config
 from pirqa.evaluation.masks import make_incomplete_set, mask_windows
 from pirqa.evaluation.metrics import chamfer
 from pirqa.mcop import parse_footprint, project_cloud
@@ -154,9 +154,9 @@ def test_methods_are_parsed_and_checked():
     assert parse_methods("ours, telea,ours") == ["ours", "telea"]
     with pytest.raises(PirqaInputError, match="unknown method"):
         parse_methods("ours,acl")
-    assert bl.train_config("ssii").observation == "mask"
-    assert not bl.train_config("ssii").use_sim
-    assert bl.train_config("no_sim") == replace(bl.train_config("ours"), use_sim=False)
+    assert train_config("ssii").observation == "mask"
+    assert not train_config("ssii").use_sim
+    assert train_config("no_sim") == replace(train_config("ours"), use_sim=False)
 
 
 # ------------------------------------------------------------------------------- the harness

@@ -31,7 +31,6 @@ sources are the observed pixels only (never the erased values).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 
@@ -60,18 +59,6 @@ LABELS = {
 }
 ROW_ORDER = ("acl_spc", "p2c", "point", "telea", "ns", "patchmatch", "ssii", "uair",
              "ssii_patch", "no_sim", "ours", "given")
-
-
-def train_config(method: str, **overrides: Any):
-    """The :class:`pirqa.train.TrainConfig` of a learned method."""
-    from pirqa.train import TrainConfig
-
-    if method == "ssii":
-        return TrainConfig.for_method("ssii_patch", observation="mask", **overrides)
-    name = {"no_sim": "ours_no_sim"}.get(method, method)
-    if method not in LEARNED:
-        raise PirqaInputError(f"{method!r} is not a learned method", source="method")
-    return TrainConfig.for_method(name, **overrides)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -333,5 +320,4 @@ def sample_mesh(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray, *,
 
 __all__ = ["CLASSICAL", "EXEMPLAR", "LABELS", "LEARNED", "METHODS", "NOT_RUN", "OPENCV", "POINT",
            "ROW_ORDER", "classical_inpaint", "patchmatch_inpaint",
-           "PoissonBaseline", "image_camera", "opencv_inpaint", "project_into", "sample_mesh",
-           "train_config"]
+           "PoissonBaseline", "image_camera", "opencv_inpaint", "project_into", "sample_mesh"]

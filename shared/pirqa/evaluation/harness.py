@@ -260,6 +260,17 @@ def _complete_learned(generator, inc: IncompleteSet, tile: int | None) -> list[P
     return out
 
 
+def train_config(method: str, **overrides: Any):
+    """The :class:`pirqa.train.TrainConfig` of a learned method (:data:`bl.LEARNED`)."""
+    from pirqa.train import TrainConfig
+
+    if method not in bl.LEARNED:
+        raise PirqaInputError(f"{method!r} is not a learned method", source="method")
+    if method == "ssii":
+        return TrainConfig.for_method("ssii_patch", observation="mask", **overrides)
+    return TrainConfig.for_method({"no_sim": "ours_no_sim"}.get(method, method), **overrides)
+
+
 def _run_method(key: str, inc: IncompleteSet, *, steps: int, seed: int,
                 train_overrides: dict[str, Any], model_dir: Path | None,
                 given_model: str | os.PathLike | None, log: Callable[[str], None]
@@ -268,9 +279,9 @@ def _run_method(key: str, inc: IncompleteSet, *, steps: int, seed: int,
     if key in bl.LEARNED:
         from pirqa.train import train
 
-        config = bl.train_config(key, max_steps=steps, seed=seed,
-                                 checkpoint_every=max(steps, 1), log_every=max(steps // 4, 1),
-                                 **train_overrides)
+        config = train_config(key, max_steps=steps, seed=seed,
+                              checkpoint_every=max(steps, 1), log_every=max(steps // 4, 1),
+                              **train_overrides)
         t = time.perf_counter()
 
         def train_log(record: dict[str, Any]) -> None:
@@ -580,4 +591,4 @@ def render_markdown(report: dict[str, Any]) -> str:
 
 __all__ = ["DEFAULT_METHODS", "DEFAULT_STEPS", "N_WINDOWS", "PAPER_WINDOWS", "MethodResult",
            "Prediction", "evaluation_windows", "machine_info", "parse_methods", "render_markdown",
-           "run_eval", "score"]
+           "run_eval", "score", "train_config"]
