@@ -3,12 +3,14 @@
 Nothing here is mocked: the S3 server is ``weed server -s3`` on loopback, the broker is the
 machine's Redis (a database number locked for this test run), the database is a fresh
 PostgreSQL database, and the workers are ``celery worker`` processes started the way
-``pirqa worker`` starts them. Every process is stopped by its pid (process group) at teardown.
+``pirqa worker`` starts them. Every process is stopped by its pid (process group) at teardown,
+and dies with pytest when pytest itself is killed (:func:`spawn`: no teardown runs then).
 """
 
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import json
 import os
 import shutil
@@ -16,6 +18,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 import uuid
 from collections.abc import Callable, Iterator
@@ -36,6 +39,45 @@ FAST_JOBS_ENV = {
     "PIRQA_RECONCILE_INTERVAL_S": "1",
     "PIRQA_JOB_MAX_ATTEMPTS": "3",
 }
+
+
+# ------------------------------------------------------------- processes die with pytest
+
+_PR_SET_PDEATHSIG = 1
+_LIBC = ctypes.CDLL(None, use_errno=True)  # loaded now: a forked child must not load libraries
+# a Celery worker started here passes it on to its pool children and beat (the hooks of
+# pirqa.queue.hooks: each dies with the worker's main process)
+PARENT_PID_ENV = "PIRQA_DIE_WITH_PARENT"
+
+
+def _die_with(parent: int) -> Callable[[], None]:
+    def preexec() -> None:  # runs in the child between fork and exec: no allocation, no locks
+        _LIBC.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+        if os.getppid() != parent:  # the parent died before the prctl: die now
+            os._exit(1)
+    return preexec
+
+
+def spawn(argv: list[str], **kwargs: Any) -> subprocess.Popen:
+    """``subprocess.Popen`` for every process a test or fixture starts: its own process group
+    (teardown SIGKILLs the group), and the kernel SIGKILLs it when pytest dies
+    (``PR_SET_PDEATHSIG``, kept across exec), so a ``kill -9`` of pytest, which runs no
+    teardown, leaves no worker or S3 server consuming the shared Redis and PostgreSQL
+    (a killed suite run left two training workers and two SeaweedFS servers that broke the
+    next run). Celery workers also get :data:`PARENT_PID_ENV`, so their pool children and
+    beat die with them.
+
+    The death signal fires when the *thread* that started the child ends, so only pytest's
+    main thread may start processes (a thread pool's thread would take them with it).
+    """
+    if threading.current_thread() is not threading.main_thread():
+        raise RuntimeError("start test processes from pytest's main thread: a child dies with "
+                           "the thread that started it (PR_SET_PDEATHSIG)")
+    given = kwargs.pop("env", None)
+    env = dict(os.environ if given is None else given)
+    env[PARENT_PID_ENV] = str(os.getpid())
+    return subprocess.Popen(argv, env=env, start_new_session=True,
+                            preexec_fn=_die_with(os.getpid()), **kwargs)
 
 
 def free_port() -> int:
@@ -79,6 +121,50 @@ def stop_process(proc: subprocess.Popen, *, timeout: float = 10.0, group: bool =
             proc.kill()
     with contextlib.suppress(subprocess.TimeoutExpired):
         proc.wait(timeout=5)
+
+
+def children(pid: int) -> set[int]:
+    """The pids of ``pid``'s children (every thread's), from /proc."""
+    out: set[int] = set()
+    for task in os.listdir(f"/proc/{pid}/task"):
+        with contextlib.suppress(FileNotFoundError):
+            out |= {int(k) for k in Path(f"/proc/{pid}/task/{task}/children").read_text().split()}
+    return out
+
+
+def descendants(pid: int) -> set[int]:
+    """The pids of ``pid``'s children, their children, and so on."""
+    found: set[int] = set()
+    todo = [pid]
+    while todo:
+        try:
+            kids = children(todo.pop())
+        except FileNotFoundError:
+            continue
+        todo += sorted(kids - found)
+        found |= kids
+    return found
+
+
+def running(pid: int) -> bool:
+    """True if ``pid`` is a live process (not gone, not a zombie)."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (FileNotFoundError, IndexError):
+        return False
+    return state not in ("Z", "X")
+
+
+def kill9_alone(proc: subprocess.Popen, family: set[int], *, what: str,
+                timeout: float = 30.0) -> float:
+    """SIGKILL ``proc`` alone (not its group: what it started must die on its own), then wait
+    until no pid of ``family`` runs; return how many seconds that took."""
+    t0 = time.monotonic()
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait(timeout=10)
+    wait_for(lambda: not any(running(p) for p in family), timeout=timeout, interval=0.2,
+             what=what)
+    return time.monotonic() - t0
 
 
 def tail(path: Path, n: int = 60) -> str:
@@ -134,8 +220,7 @@ def start_seaweedfs(root: Path) -> S3Server:
             "-s3.port.iceberg=0", "-s3.port.lance=0", f"-s3.config={config}",
             "-master.volumeSizeLimitMB=64", "-volume.max=0"]
     with open(log, "wb") as out:
-        proc = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT, cwd=root,
-                                start_new_session=True)
+        proc = spawn(argv, stdout=out, stderr=subprocess.STDOUT, cwd=root)
     server = S3Server(endpoint=f"127.0.0.1:{ports['s3']}", access_key=access, secret_key=secret,
                       bucket="pirqa-test", proc=proc, log=log)
     client = server.client()
@@ -246,8 +331,7 @@ class Proc:
 
     def start(self, env: dict[str, str]) -> Proc:
         out = open(self.log, "ab")  # noqa: SIM115 - the child keeps it
-        self.proc = subprocess.Popen(self.argv, env=env, stdout=out, stderr=subprocess.STDOUT,
-                                     cwd=REPO, start_new_session=True)
+        self.proc = spawn(self.argv, env=env, stdout=out, stderr=subprocess.STDOUT, cwd=REPO)
         out.close()
         return self
 

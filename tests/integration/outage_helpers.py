@@ -16,7 +16,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import psycopg
-from fixtures_services import PG_ADMIN_URL, S3Server, free_port, stop_process, tail, wait_for
+from fixtures_services import PG_ADMIN_URL, S3Server, free_port, spawn, stop_process, tail, wait_for
 
 # every outage test of every session on this machine takes this lock, so that two of them
 # never break the same service at once
@@ -69,8 +69,7 @@ class RestartableSeaweed:
 
     def start(self, timeout: float = 90) -> None:
         with open(self.log, "ab") as out:
-            proc = subprocess.Popen(self.argv(), stdout=out, stderr=subprocess.STDOUT,
-                                    cwd=self.root, start_new_session=True)
+            proc = spawn(self.argv(), stdout=out, stderr=subprocess.STDOUT, cwd=self.root)
         self.server.proc = proc
         client = self.server.client()
 

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import httpx
 import pytest
-from fixtures_services import free_port, stop_process, wait_for
+from fixtures_services import free_port, spawn, stop_process, wait_for
 
 pytestmark = pytest.mark.integration
 
@@ -51,9 +51,8 @@ def test_serve_embedded_starts_and_stops_its_workers(tmp_path: Path) -> None:
         if name.startswith("PIRQA_") and name != "PIRQA_DATA_DIR":
             del env[name]  # nothing configured: the embedded default
     port = free_port()
-    proc = subprocess.Popen([sys.executable, "-m", "pirqa.cli", "serve", "--host", "127.0.0.1",
-                             "--port", str(port)], env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, start_new_session=True)
+    proc = spawn([sys.executable, "-m", "pirqa.cli", "serve", "--host", "127.0.0.1",
+                  "--port", str(port)], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     base = f"http://127.0.0.1:{port}"
     try:
         _wait_healthy(proc, base, what="pirqa serve")
@@ -90,10 +89,9 @@ def test_serve_runs_several_api_processes_on_postgres(tmp_path: Path, pg_url: st
     env.update({"PIRQA_DATA_DIR": str(data_dir), "PIRQA_DATABASE_URL": pg_url})
     team = make_team(roles=("member",))
     port = free_port()
-    proc = subprocess.Popen([sys.executable, "-m", "pirqa.cli", "serve", "--host", "127.0.0.1",
-                             "--port", str(port), "--workers", "no", "--api-workers", "2"],
-                            env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            start_new_session=True)
+    proc = spawn([sys.executable, "-m", "pirqa.cli", "serve", "--host", "127.0.0.1",
+                  "--port", str(port), "--workers", "no", "--api-workers", "2"],
+                 env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     base = f"http://127.0.0.1:{port}"
     try:
         _wait_healthy(proc, base, what="pirqa serve --api-workers 2")

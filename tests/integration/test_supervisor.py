@@ -16,7 +16,16 @@ import time
 from pathlib import Path
 
 import pytest
-from fixtures_services import free_port, stop_process, wait_for, write_wall
+from fixtures_services import (
+    descendants,
+    free_port,
+    kill9_alone,
+    running,
+    spawn,
+    stop_process,
+    wait_for,
+    write_wall,
+)
 from sqlalchemy.orm import Session
 
 import pirqa.queue as q
@@ -30,36 +39,6 @@ from pirqa.storage import store_from_settings, upload_key
 pytestmark = pytest.mark.integration
 
 REPO = Path(__file__).resolve().parents[2]
-
-
-def _descendants(pid: int) -> set[int]:
-    out: set[int] = set()
-    todo = [pid]
-    while todo:
-        p = todo.pop()
-        try:
-            tasks = os.listdir(f"/proc/{p}/task")
-        except FileNotFoundError:
-            continue
-        for t in tasks:
-            try:
-                kids = Path(f"/proc/{p}/task/{t}/children").read_text().split()
-            except FileNotFoundError:
-                continue
-            for k in map(int, kids):
-                if k not in out:
-                    out.add(k)
-                    todo.append(k)
-    return out
-
-
-def _running(pid: int) -> bool:
-    """True if ``pid`` is a live process (not gone, not a zombie)."""
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except (FileNotFoundError, IndexError):
-        return False
-    return state != "Z"
 
 
 def _settings(root: Path) -> Settings:
@@ -77,24 +56,20 @@ def test_kill9_of_pirqa_serve_leaves_no_worker_or_beat_behind(tmp_path: Path) ->
     env.update({"PIRQA_DATA_DIR": str(settings.data_dir), "PIRQA_SECRET_KEY": "embedded",
                 "PYTHONPATH": os.pathsep.join([str(REPO / "shared"), str(REPO)])})
     log = open(tmp_path / "serve.log", "wb")  # noqa: SIM115
-    serve = subprocess.Popen([sys.executable, "-m", "pirqa.cli", "serve", "--port", str(port),
-                              "--workers", "yes"], env=env, stdout=log,
-                             stderr=subprocess.STDOUT, cwd=REPO, start_new_session=True)
+    serve = spawn([sys.executable, "-m", "pirqa.cli", "serve", "--port", str(port),
+                   "--workers", "yes"], env=env, stdout=log, stderr=subprocess.STDOUT, cwd=REPO)
     try:
         # four worker main processes, their pool children and beat
-        wait_for(lambda: len(_descendants(serve.pid)) >= 9, timeout=120, interval=0.5,
+        wait_for(lambda: len(descendants(serve.pid)) >= 9, timeout=120, interval=0.5,
                  what="the embedded workers, their pool children and beat")
         time.sleep(2)
-        family = _descendants(serve.pid)
+        family = descendants(serve.pid)
         assert not stale.exists()  # swept before the workers started
-        os.kill(serve.pid, signal.SIGKILL)
-        serve.wait(timeout=10)
-        wait_for(lambda: not any(_running(p) for p in family), timeout=30, interval=0.3,
-                 what="every worker, pool child and beat to die with pirqa serve")
-        print(f"kill -9 of pirqa serve: {len(family)} descendants, "
-              f"{sum(_running(p) for p in family)} left")
+        took = kill9_alone(serve, family,
+                           what="every worker, pool child and beat to die with pirqa serve")
+        print(f"kill -9 of pirqa serve: {len(family)} descendants, all gone in {took:.1f} s")
     finally:
-        for p in _descendants(serve.pid) | {serve.pid}:
+        for p in descendants(serve.pid) | {serve.pid}:
             try:
                 os.kill(p, signal.SIGKILL)
             except ProcessLookupError:
@@ -146,7 +121,7 @@ def test_a_killed_worker_main_process_is_restarted_and_the_job_runs_once(
         os.kill(old.pid, signal.SIGKILL)  # the main process only, as a crash would
         wait_for(lambda: workers.restarts[index] == 1 and workers.procs[index].poll() is None,
                  timeout=30, interval=0.2, what="the projection worker to be started again")
-        assert not _running(old.pid)  # reaped: no zombie
+        assert not running(old.pid)  # reaped: no zombie
         assert workers.procs[index].pid != old.pid
         with Session(engine) as session:
             job = create_job(session, team_id=team_id, kind="project",

@@ -1,0 +1,101 @@
+"""The integration fixtures' processes die with pytest, even when pytest is killed with -9.
+
+A suite run stopped with ``pkill`` on pytest ran no teardown: two Celery training workers
+and two SeaweedFS servers stayed alive, kept consuming from a Redis database number, and
+broke the next run once it locked that number again. Here a child pytest starts the whole
+``stack`` (SeaweedFS, four Celery workers with their pool children and beat) and ``live_api``,
+is killed with -9, and not one of the processes it started may survive.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+from fixtures_services import (
+    children,
+    descendants,
+    drop_database,
+    kill9_alone,
+    running,
+    spawn,
+    stop_process,
+    tail,
+    unlock_redis_db,
+    wait_for,
+)
+
+pytestmark = pytest.mark.integration
+
+HERE = Path(__file__).resolve().parent
+
+CHILD_TEST = """
+import json, os, sys, time
+from pathlib import Path
+
+sys.path.insert(0, {here!r})
+from fixtures_services import live_api, redis_db, seaweed, stack  # noqa: F401
+
+
+def test_hold_the_stack(stack, live_api, redis_db):
+    import redis
+
+    token = redis.Redis("127.0.0.1", 6379, db=redis_db).get("pirqa:test-lock").decode()
+    facts = {{"pid": os.getpid(), "database_url": stack.database_url, "redis_db": redis_db,
+             "token": token, "weed": stack.s3.proc.pid,
+             "procs": {{name: p.proc.pid for name, p in stack.procs.items()}}}}
+    tmp = Path({out!r} + ".tmp")
+    tmp.write_text(json.dumps(facts))
+    tmp.rename({out!r})
+    time.sleep(900)  # killed long before
+"""
+
+
+def test_kill9_of_pytest_leaves_none_of_its_fixture_processes(tmp_path: Path) -> None:
+    out = tmp_path / "facts.json"
+    test_file = tmp_path / "test_child.py"
+    test_file.write_text(textwrap.dedent(CHILD_TEST.format(here=str(HERE), out=str(out))))
+    (tmp_path / "pytest.ini").write_text("[pytest]\n")
+    log = tmp_path / "child.log"
+    with open(log, "wb") as f:
+        child = spawn([sys.executable, "-m", "pytest", "-q", "-s", "-p", "no:cacheprovider",
+                       "-c", str(tmp_path / "pytest.ini"), "--rootdir", str(tmp_path),
+                       "--basetemp", str(tmp_path / "basetemp"), str(test_file)],
+                      stdout=f, stderr=subprocess.STDOUT, cwd=tmp_path)
+    family: set[int] = set()
+    facts: dict = {}
+    try:
+        def started() -> bool:
+            if child.poll() is not None:
+                raise RuntimeError(f"the child pytest exited with {child.returncode}:\n"
+                                   f"{tail(log)}")
+            return out.exists()
+
+        wait_for(started, timeout=300, interval=0.5, what="the child pytest's stack")
+        facts = json.loads(out.read_text())
+        time.sleep(2)  # the last pool children are up
+        family = descendants(child.pid)
+        started_pids = {facts["weed"], *facts["procs"].values()}
+        assert started_pids <= family, (started_pids, family)
+        # every Celery worker has its pool child, the beat worker its beat process too
+        for name, pid in facts["procs"].items():
+            if name != "api":
+                assert children(pid), f"the {name} worker has no pool child"
+        assert len(family) >= 11, family  # weed, api, 4 workers, 4 pool children, beat
+        took = kill9_alone(child, family, what="every process of the killed pytest to die")
+        print(f"kill -9 of pytest: {len(family)} processes under it, all gone in {took:.1f} s")
+    finally:
+        for pid in family:  # only processes this test's child started
+            if running(pid):
+                os.kill(pid, signal.SIGKILL)
+        stop_process(child, timeout=2, group=False)
+        if facts:
+            drop_database(facts["database_url"])
+            unlock_redis_db(facts["redis_db"], facts["token"])
