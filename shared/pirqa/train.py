@@ -657,9 +657,17 @@ def train(config: TrainConfig, images: Iterable[Any], *,
     generator.train()
     discriminator.train()
     t_last, steps_since = time.perf_counter(), 0
+    slowest = 0.0  # the slowest of the recent steps: a step must fit in what is left
+
+    def out_of_time() -> bool:
+        if not config.time_budget_s:
+            return False
+        return time.perf_counter() - t_start + slowest >= config.time_budget_s
+
     while step < config.max_steps:
-        if config.time_budget_s and time.perf_counter() - t_start >= config.time_budget_s:
+        if out_of_time():
             break
+        t_step = time.perf_counter()
         rng = step_rng(config.seed, rank, step)
         aug_gen = torch.Generator().manual_seed(int(rng.integers(2 ** 62)))
 
@@ -749,6 +757,7 @@ def train(config: TrainConfig, images: Iterable[Any], *,
                   "spread": spread.item()}
         result.history.append(losses)
         TRAIN_ITERATIONS.inc()
+        slowest = max(0.8 * slowest, time.perf_counter() - t_step)
         if step % config.log_every == 0 or step == config.max_steps:
             now = time.perf_counter()
             speed = steps_since / max(now - t_last, 1e-9)
@@ -763,8 +772,7 @@ def train(config: TrainConfig, images: Iterable[Any], *,
                 log({**losses, "lr": lr_now, "it_per_s": speed, "world_size": world})
 
         # --- eval ------------------------------------------------------------------------
-        at_end = step == config.max_steps or bool(
-            config.time_budget_s and time.perf_counter() - t_start >= config.time_budget_s)
+        at_end = step == config.max_steps or out_of_time()
         if eval_data and rank == 0 and (at_end or (config.eval_every
                                                     and step % config.eval_every == 0)):
             result.evaluation = evaluate(generator, eval_data, n_windows=config.eval_windows,

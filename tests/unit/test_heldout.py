@@ -70,3 +70,16 @@ def test_no_usable_crop_is_a_clear_error():
     mask = np.zeros((16, 40), bool)
     with pytest.raises(PirqaInputError, match="no held-out crop"):
         make_cases([("empty", ch, mask)], n=2, width=32)
+
+
+def test_fid_sees_a_flat_fill_and_is_zero_for_the_truth(images):
+    from pirqa.evaluation.metrics import InceptionFeatures
+
+    cases = make_cases(images, n=8, width=64, seed=0)
+    scores = score_methods(cases, {"truth": _oracle(cases), "mean": mean_fill},
+                           fid=InceptionFeatures(), fid_per_case=4, fid_size=32)
+    assert scores.fid_windows == 32
+    assert scores.fid["truth"] == pytest.approx(0.0, abs=1e-6)
+    assert scores.fid["mean"] > 1.0
+    assert scores.summary()["mean"]["fid"] == scores.fid["mean"]
+    assert "| FID |" in scores.table().replace(" FID |", "| FID |", 1) or "FID" in scores.table()

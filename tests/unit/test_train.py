@@ -192,3 +192,20 @@ def test_ddp_on_cpu_with_gloo(walls, tmp_path):
     ckpt = read_checkpoint((tmp_path / "ckpt" / LAST).read_bytes())
     assert ckpt["world_size"] == 2 and ckpt["step"] == 2
     assert sorted(p.name for p in (tmp_path / "ckpt").iterdir()) == [GENERATOR, LAST]
+
+
+def test_a_time_budget_is_kept_when_steps_are_slow(walls):
+    """A step that would not fit in what is left of the budget is not started: the run ends
+    inside its budget even when each step is slow (the adaptation's overrun of 23 % under
+    load came from starting a step at the limit)."""
+    import time
+
+    slow = [(f"s{i}", *wall_image(64, 400, seed=40 + i)) for i in range(2)]
+    config = replace(FAST, window=32, crop_width=256, batch_size=4, max_steps=10**6,
+                     time_budget_s=10.0, checkpoint_every=10**6, log_every=10**6)
+    train(replace(config, max_steps=1, time_budget_s=0.0), slow)  # first-use costs paid
+    t0 = time.perf_counter()
+    result = train(config, slow)
+    took = time.perf_counter() - t0
+    assert result.step >= 2  # steps of about 2 s each here
+    assert took <= 10.0, f"{took:.1f} s for a 10 s budget ({result.step} steps)"

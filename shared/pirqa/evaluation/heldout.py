@@ -18,6 +18,11 @@ trained model, an untrained one, a mean fill and OpenCV are compared on equal te
    ``score`` = colour error + depth error in units of the crop's depth spread (lower is
    better; what the gate compares).
 4. **Paired differences** between two methods with a bootstrap 95 % interval over the cases.
+5. **FID** (optional, ``score_methods(..., fid=InceptionFeatures())``): windows of
+   ``FID_WINDOW`` pixels centred on hidden pixels, the completion pasted into the truth
+   (only the hidden pixels change), against the same windows of the truth: a set measure
+   that sees whether restored texture looks like the site's, where a per-pixel error
+   rewards a blur. Use >= 200 windows for a stable figure (``FID_PER_CASE`` per case).
 
 Everything is seeded: the same images, seed and count give the same cases.
 """
@@ -37,6 +42,8 @@ from pirqa.evaluation.metrics import ssim_map
 DEPTH, ROT = 3, 4
 NEAR_PX = 4  # hidden pixels within this many pixels of a shown one are "near the evidence"
 SPREAD_SIZE = 5
+FID_WINDOW = 64  # pixels; resized to Inception's 299
+FID_PER_CASE = 4
 METRICS = ("score", "depth_mae", "depth_near", "depth_far", "rgb_mae", "color_bias",
            "spread_ratio", "ssim")
 LOWER_IS_BETTER = {"score": True, "depth_mae": True, "depth_near": True, "depth_far": True,
@@ -217,6 +224,8 @@ class HeldoutScores:
 
     cases: list[Case]
     values: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)
+    fid: dict[str, float] = field(default_factory=dict)  # per method, when measured
+    fid_windows: int = 0
 
     @property
     def methods(self) -> list[str]:
@@ -241,20 +250,25 @@ class HeldoutScores:
 
     def summary(self) -> dict[str, dict[str, float]]:
         """``{method: {metric: mean over cases}}`` plus ``n_cases``."""
-        return {m: {**{k: self.mean(m, k) for k in METRICS}, "n_cases": len(self.cases)}
+        return {m: {**{k: self.mean(m, k) for k in METRICS}, "n_cases": len(self.cases),
+                    **({"fid": self.fid[m], "fid_windows": self.fid_windows}
+                       if m in self.fid else {})}
                 for m in self.values}
 
     def table(self, reference: str | None = None) -> str:
         """A markdown table of the means (and, against ``reference``, the paired score
         difference with its interval)."""
-        head = "| method | " + " | ".join(METRICS) + (" | score - " + reference + " [95 %] |"
-                                                     if reference else " |")
-        lines = [head, "|" + "---|" * (len(METRICS) + 1 + bool(reference))]
+        fid_col = bool(self.fid)
+        head = ("| method | " + " | ".join(METRICS) + (" | FID" if fid_col else "")
+                + (" | score - " + reference + " [95 %] |" if reference else " |"))
+        lines = [head, "|" + "---|" * (len(METRICS) + 1 + fid_col + bool(reference))]
         for m in self.values:
             cells = [f"{self.mean(m, k):.4f}" if k in ("score", "rgb_mae", "ssim",
                                                        "spread_ratio")
                      else f"{self.mean(m, k) * 100:.2f} cm" if k.startswith("depth")
                      else f"{self.mean(m, k):.1f}" for k in METRICS]
+            if fid_col:
+                cells.append(f"{self.fid[m]:.1f}" if m in self.fid else "")
             if reference:
                 p = self.paired(m, reference)
                 cells.append(f"{p['mean']:+.4f} [{p['lo']:+.4f}, {p['hi']:+.4f}]")
@@ -262,11 +276,46 @@ class HeldoutScores:
         return "\n".join(lines)
 
 
-def score_methods(cases: Sequence[Case], methods: Mapping[str, Method]) -> HeldoutScores:
-    """Run every method on every case and collect the metrics."""
+def fid_windows(cases: Sequence[Case], *, per_case: int = 0, size: int = 0,
+                seed: int = 0) -> list[tuple[int, int, int]]:
+    """``(case, row, column)`` of the top-left corners of FID windows: ``per_case`` windows of
+    ``size`` pixels per case, each centred on a random hidden pixel (clipped to the crop)."""
+    per_case, size = per_case or FID_PER_CASE, size or FID_WINDOW
+    rng = np.random.default_rng([seed, 23])
+    out = []
+    for k, case in enumerate(cases):
+        rows, cols = np.nonzero(case.hidden)
+        h, w = case.hidden.shape
+        if h < size or w < size:
+            raise PirqaInputError(f"crops of {h} x {w} cannot hold {size}-pixel FID windows",
+                                  source="fid")
+        for j in rng.integers(0, len(rows), size=per_case):
+            out.append((k, int(np.clip(rows[j] - size // 2, 0, h - size)),
+                        int(np.clip(cols[j] - size // 2, 0, w - size))))
+    return out
+
+
+def _cut(images: Sequence[np.ndarray], windows: Sequence[tuple[int, int, int]],
+         size: int) -> np.ndarray:
+    return np.stack([np.clip(images[k][:3, r:r + size, c:c + size], 0.0, 1.0)
+                     for k, r, c in windows])
+
+
+def score_methods(cases: Sequence[Case], methods: Mapping[str, Method], *,
+                  fid: Callable[[np.ndarray], np.ndarray] | None = None,
+                  fid_per_case: int = 0, fid_size: int = 0) -> HeldoutScores:
+    """Run every method on every case and collect the metrics.
+
+    ``fid``: a feature extractor (``pirqa.evaluation.metrics.InceptionFeatures()``) to also
+    measure each method's FID on windows around the hidden pixels (module docstring, 5)."""
+    from pirqa.evaluation.metrics import fid as frechet
+
     scores = HeldoutScores(list(cases))
+    size = fid_size or FID_WINDOW
+    windows = fid_windows(cases, per_case=fid_per_case, size=size) if fid else []
+    real = fid(_cut([c.channels for c in cases], windows, size)) if fid else None
     for name, method in methods.items():
-        rows = []
+        rows, pasted = [], []
         for case in cases:
             shown_channels = case.channels.copy()
             shown_channels[:DEPTH + 1, ~case.shown] = 0.0
@@ -276,9 +325,17 @@ def score_methods(cases: Sequence[Case], methods: Mapping[str, Method]) -> Heldo
                 raise ValueError(f"method {name!r} returned {out.shape}, expected "
                                  f"{case.channels.shape}")
             rows.append(case_metrics(case, out))
+            if fid:
+                paste = case.channels[:3].copy()
+                paste[:, case.hidden] = out[:3, case.hidden]
+                pasted.append(paste)
         scores.values[name] = {k: np.array([r[k] for r in rows]) for k in METRICS}
+        if fid:
+            scores.fid[name] = frechet(fid(_cut(pasted, windows, size)), real)
+    scores.fid_windows = len(windows)
     return scores
 
 
-__all__ = ["METRICS", "Case", "HeldoutScores", "classical_methods", "case_metrics",
-           "local_spread", "make_cases", "mean_fill", "model_method", "score_methods"]
+__all__ = ["FID_PER_CASE", "FID_WINDOW", "METRICS", "Case", "HeldoutScores", "case_metrics",
+           "classical_methods", "fid_windows", "local_spread", "make_cases", "mean_fill",
+           "model_method", "score_methods"]
