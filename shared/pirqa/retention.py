@@ -1,7 +1,7 @@
 """Retention: stale unfinished uploads are aborted, and objects no row refers to are deleted.
 
 :func:`run_retention` (the beat task ``pirqa.maintenance.retention``, every
-``retention_interval_s``) does three sweeps over the object store and the database:
+``retention_interval_s``) does four sweeps over the object store and the database:
 
 1. **stale uploads**: an upload still ``created`` (never committed) ``upload_retention_s`` after
    it was created is aborted: its multipart upload and parts are dropped from the store, its
@@ -13,7 +13,9 @@
 3. **orphaned objects**: an object under ``teams/<team>/jobs/<job>/`` whose job row is gone (a
    worker stored it after its structure or site was deleted), or under
    ``teams/<team>/uploads/<upload>/`` whose upload is gone or aborted, older than
-   :data:`ORPHAN_GRACE_S`, is deleted.
+   :data:`ORPHAN_GRACE_S`, is deleted;
+4. **the local store's leftovers** (the embedded default): what a process killed while
+   writing left in its ``tmp/`` folder (``LocalStore.sweep_tmp``).
 
 Deleting a row first and its objects second (services/api) means the worst case is an object
 without a row, which sweep 3 removes; never a row whose object is gone.
@@ -32,7 +34,7 @@ from sqlalchemy.orm import Session
 
 from pirqa.db import AuditEvent, Job, Upload, utcnow
 from pirqa.queue.app import app, current_settings, db_session, open_store
-from pirqa.storage import ObjectStore
+from pirqa.storage import LocalStore, ObjectStore
 
 log = logging.getLogger("pirqa.retention")
 
@@ -48,11 +50,12 @@ class RetentionReport:
     uploads_aborted: list[str] = field(default_factory=list)
     multipart_aborted: list[str] = field(default_factory=list)
     objects_deleted: list[str] = field(default_factory=list)
+    tmp_removed: list[str] = field(default_factory=list)
 
     def as_dict(self) -> dict[str, list[str]]:
         return {"uploads_aborted": self.uploads_aborted,
                 "multipart_aborted": self.multipart_aborted,
-                "objects_deleted": self.objects_deleted}
+                "objects_deleted": self.objects_deleted, "tmp_removed": self.tmp_removed}
 
 
 def abort_stale_uploads(session: Session, store: ObjectStore, *, older_than_s: float,
@@ -137,7 +140,7 @@ def _existing(session: Session, column: Any, ids: set[str], *where: Any) -> set[
 def run_retention(session: Session, store: ObjectStore, *, upload_retention_s: float,
                   grace_s: float = ORPHAN_GRACE_S, now: datetime | None = None
                   ) -> RetentionReport:
-    """The three sweeps of the module docstring, in order."""
+    """The four sweeps of the module docstring, in order."""
     now = now or utcnow()
     report = RetentionReport()
     report.uploads_aborted = abort_stale_uploads(session, store, older_than_s=upload_retention_s,
@@ -145,6 +148,8 @@ def run_retention(session: Session, store: ObjectStore, *, upload_retention_s: f
     report.multipart_aborted = abort_orphaned_multipart(
         session, store, older_than_s=upload_retention_s, now=now)
     report.objects_deleted = delete_orphaned_objects(session, store, grace_s=grace_s, now=now)
+    if isinstance(store, LocalStore):
+        report.tmp_removed = store.sweep_tmp(older_than_s=grace_s, now=now.timestamp())
     if report.uploads_aborted or report.multipart_aborted or report.objects_deleted:
         log.info("retention: aborted %d uploads and %d multipart uploads, deleted %d objects",
                  len(report.uploads_aborted), len(report.multipart_aborted),

@@ -36,6 +36,7 @@ from pathlib import Path
 from typing import IO, Any, BinaryIO
 from urllib.parse import quote, urlencode
 
+from pirqa import faults
 from pirqa.errors import PirqaError, PirqaInputError
 
 CHUNK = 1024 * 1024
@@ -314,6 +315,31 @@ class LocalStore(ObjectStore):
             raise ObjectNotFoundError(f"no multipart upload {upload_id!r}")
         return self.root / "multipart" / upload_id
 
+    def sweep_tmp(self, *, older_than_s: float = 3600.0,
+                  now: float | None = None) -> list[str]:
+        """Remove what writers killed mid-way left in ``tmp/``; return the names removed.
+
+        The folder of an ended multipart upload (``done-*``: the rename that ended the upload
+        came first, so nothing reads it again) goes at any age; a half-written object only
+        once it is older than ``older_than_s`` (a live writer's file is younger)."""
+        now = time.time() if now is None else now
+        removed = []
+        with contextlib.suppress(FileNotFoundError):
+            for entry in os.scandir(self.root / "tmp"):
+                try:
+                    old = now - entry.stat(follow_symlinks=False).st_mtime > older_than_s
+                except FileNotFoundError:
+                    continue
+                if entry.name.startswith("done-") and entry.is_dir(follow_symlinks=False):
+                    shutil.rmtree(entry.path, ignore_errors=True)
+                elif old and entry.is_file(follow_symlinks=False):
+                    with contextlib.suppress(FileNotFoundError):
+                        os.unlink(entry.path)
+                else:
+                    continue
+                removed.append(entry.name)
+        return sorted(removed)
+
     def _write(self, dest: Path, stream: IO[bytes], length: int | None) -> tuple[int, str]:
         dest.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(dir=self.root / "tmp")
@@ -436,10 +462,12 @@ class LocalStore(ObjectStore):
         with streams:
             _size, etag = self._write(self._path(key), streams, None)
         self._write_meta(key, info["content_type"], f"{etag}-{len(numbers)}")
+        faults.step(faults.COMPLETE_JOINED)
         # one rename ends the multipart upload (as S3's complete does, all at once): a crash
         # before it leaves every part in place, after it none; the folder is removed later
         done = self.root / "tmp" / f"done-{upload_id}"
         os.replace(d, done)
+        faults.step(faults.COMPLETE_ENDED)
         shutil.rmtree(done, ignore_errors=True)
         return self.stat(key)
 
@@ -723,6 +751,7 @@ class S3Store(ObjectStore):
                 [Part(part_number=p.n, etag=p.etag) for p in sorted(chosen, key=lambda p: p.n)])
         except Exception as exc:
             raise self._not_found(exc, f"multipart upload {upload_id!r}") from exc
+        faults.step(faults.COMPLETE_JOINED)  # S3 joined the parts; the answer is not used yet
         return self.stat(key)
 
     def abort_multipart(self, key: str, upload_id: str) -> None:

@@ -49,3 +49,26 @@ def test_stale_uploads_orphans_and_multipart_on_the_local_store(sqlite_engine, t
     assert store.list_multipart() == []
     assert [o.key for o in store.list("teams/")] == [kept]
     assert store.exists("tmp-part") and lost
+
+
+def test_what_killed_writers_left_in_the_local_stores_tmp_is_swept(sqlite_engine,
+                                                                   tmp_path) -> None:
+    """A process killed in complete_multipart after its rename leaves ``tmp/done-<id>`` (the
+    ended upload's parts), one killed while writing an object a half-written file; nothing
+    swept either."""
+    import os
+    import time
+
+    store = LocalStore(tmp_path / "objects", secret_key="k")
+    tmp = store.root / "tmp"
+    (tmp / ("done-" + "a" * 32)).mkdir()
+    (tmp / ("done-" + "a" * 32) / "00001").write_bytes(b"part")
+    half_old, half_new = tmp / "tmpold", tmp / "tmpnew"
+    half_old.write_bytes(b"half")
+    half_new.write_bytes(b"being written")
+    two_hours_ago = time.time() - 7200
+    os.utime(half_old, (two_hours_ago, two_hours_ago))
+    with Session(sqlite_engine) as s:
+        report = run_retention(s, store, upload_retention_s=7 * 86400)
+    assert report.tmp_removed == ["done-" + "a" * 32, "tmpold"]
+    assert sorted(p.name for p in tmp.iterdir()) == ["tmpnew"]  # a live writer's file stays

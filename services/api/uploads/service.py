@@ -9,6 +9,7 @@ from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
+from pirqa import faults
 from pirqa.db import Upload, UploadPart, new_id, utcnow
 from pirqa.storage import ObjectNotFoundError, ObjectStore, PartInfo, upload_key
 from services.api.errors import Conflict, Invalid, TooLarge
@@ -204,7 +205,9 @@ def commit(session: Session, *, upload: Upload, store: ObjectStore) -> Upload:
         # the API's own record is exact; a part sent to a presigned URL is known from the store
         chosen.append(PartInfo(n=n, etag=mine.etag if mine is not None else have.etag,
                                size=size))
+    faults.step(faults.COMMIT_BEFORE_COMPLETE)
     info = store.complete_multipart(upload.object_key, upload.multipart_id or "", chosen)
+    faults.step(faults.COMMIT_AFTER_COMPLETE)
     digest = store.sha256(upload.object_key)
     if info.size != upload.size_bytes or digest != upload.sha256:
         _restart(session, upload=upload, store=store)

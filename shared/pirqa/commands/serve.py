@@ -57,6 +57,10 @@ def run(args: argparse.Namespace) -> int:
     from pirqa.config import get_settings
 
     settings = get_settings()
+    from pirqa import faults
+
+    if armed := faults.check_env():
+        print(f"pirqa: crash test: this process stops itself at {armed}", file=sys.stderr)
     api_workers = args.api_workers if args.api_workers is not None else settings.api_workers
     if api_workers < 1:
         print("pirqa: error: --api-workers must be at least 1", file=sys.stderr)
