@@ -7,8 +7,11 @@ object store, calls the MCOP library and stores the outputs under the job's pref
 
 from __future__ import annotations
 
+from celery import Task
+
 from pirqa.params import ProjectParams, parse_params
-from pirqa.queue.task import JobContext, job_task
+from pirqa.queue.app import PREVIEW_TASK, app, current_settings, db_session, open_store
+from pirqa.queue.task import JobContext, backoff_s, is_transient, job_task
 from pirqa.worker.inputs import cloud_units, fetch_cloud, guide_in_metres, load_input
 
 MCOP_NAME = "mcop.npz"
@@ -50,3 +53,18 @@ def project(ctx: JobContext) -> None:
         for i, preview in enumerate(previews, start=1):
             ctx.store_artifact(preview.name, preview, PREVIEW_TYPE)
             ctx.progress(i / len(previews))
+
+
+@app.task(name=PREVIEW_TASK, bind=True, ignore_result=True, max_retries=6)
+def preview(self: Task, upload_id: str) -> None:
+    """Render the committed upload's top-down view (the app draws footprints on it)."""
+    from pirqa.worker.preview import render_upload_preview
+
+    settings = current_settings()
+    try:
+        render_upload_preview(db_session, open_store(settings), upload_id,
+                              max_px=settings.preview_max_px)
+    except Exception as exc:
+        if is_transient(exc) and self.request.retries < self.max_retries:
+            raise self.retry(exc=exc, countdown=backoff_s(self.request.retries)) from None
+        raise

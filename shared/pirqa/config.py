@@ -59,6 +59,10 @@ class Settings:
     retention_interval_s: int = 3600
     # HMAC key for the local store's signed URLs; empty: made once and kept in data_dir
     secret_key: str = ""
+    # the top-down preview the projector renders at each commit: its longer side in pixels,
+    # and how long a preview may stay pending before asking for it sends it again
+    preview_max_px: int = 1024
+    preview_resend_after_s: int = 600
     # jobs
     job_max_attempts: int = 3
     # the most points one job may read (checked from the file's header before decoding; a
@@ -133,10 +137,13 @@ class Settings:
                      "train_min_new_structures", "train_schedule_interval_s", "train_steps",
                      "train_batch_size", "train_crop_width", "events_max_s",
                      "webhook_max_attempts", "webhook_backoff_s", "webhook_timeout_s",
-                     "webhook_interval_s"):
+                     "webhook_interval_s", "preview_max_px", "preview_resend_after_s"):
             if getattr(self, name) <= 0:
                 raise PirqaInputError(f"must be positive, got {getattr(self, name)}",
                                       source=ENV_PREFIX + name.upper())
+        if self.preview_max_px > 8192:
+            raise PirqaInputError(f"a preview may have at most 8192 pixels a side, got "
+                                  f"{self.preview_max_px}", source=ENV_PREFIX + "PREVIEW_MAX_PX")
         if self.presign_ttl_s > MAX_PRESIGN_TTL_S:
             raise PirqaInputError(f"presigned URLs must expire within {MAX_PRESIGN_TTL_S} s, "
                                   f"got {self.presign_ttl_s}", source=ENV_PREFIX + "PRESIGN_TTL_S")

@@ -91,6 +91,11 @@ def upload_key(team_id: str, upload_id: str, filename: str) -> str:
     return f"teams/{team_id}/uploads/{upload_id}/{safe_filename(filename)}"
 
 
+def preview_key(upload_key_: str) -> str:
+    """Key of an upload's top-down preview: under the upload's own prefix, beside the file."""
+    return upload_key_.rsplit("/", 1)[0] + "/preview/topdown.png"
+
+
 def artifact_key(team_id: str, job_id: str, name: str) -> str:
     """Key of a job's artifact (re-runs of the job write the same key)."""
     return f"teams/{team_id}/jobs/{job_id}/{safe_filename(name)}"

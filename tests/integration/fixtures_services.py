@@ -477,6 +477,19 @@ def stack(tmp_path_factory: pytest.TempPathFactory, seaweed: S3Server,
         drop_database(database_url)
 
 
+def admin(stack: Stack, *args: str) -> str:
+    """Run ``pirqa admin ARGS`` on the stack's database; its last line (a key, an id)."""
+    out = subprocess.run([sys.executable, "-m", "pirqa.cli", "admin", *args], env=stack.env,
+                         capture_output=True, text=True, timeout=60, check=True)
+    return out.stdout.strip().splitlines()[-1]
+
+
+def member_key(stack: Stack, team: str) -> str:
+    """A new team on the stack and a member's key of it."""
+    admin(stack, "create-team", team)
+    return admin(stack, "create-key", "--team", team, "--role", "member")
+
+
 # ------------------------------------------------------------------------- input data
 
 

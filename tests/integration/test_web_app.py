@@ -24,7 +24,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
-from fixtures_services import REPO, Stack
+from fixtures_services import REPO, Stack, member_key
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 
@@ -161,9 +161,10 @@ def test_a_team_restores_a_wall_in_the_browser(browser, stack: Stack, live_api: 
     assert "outside the cloud" in page.inner_text("#flash")
     page.click("text=Clear drawing")
     canvas = page.locator("#draw").bounding_box()
+    scale = canvas["width"] / page.eval_on_selector("#draw", "c => c.width")  # shown larger
     for x, y in sample.footprint["features"][0]["geometry"]["coordinates"]:
         cx, cy = world_to_canvas(x, y, lo, hi)
-        page.mouse.click(canvas["x"] + cx, canvas["y"] + cy)
+        page.mouse.click(canvas["x"] + cx * scale, canvas["y"] + cy * scale)
     assert page.inner_text("#draw-status") == "Footprint ready."
     page.fill("#structure-name", "wall A")
     page.fill("#structure-height", "2.0")
@@ -290,6 +291,76 @@ def test_a_team_restores_a_wall_in_the_browser(browser, stack: Stack, live_api: 
     other.click("nav >> text=Webhooks")
     expect(other.locator(f"[data-webhook] >> text={job_id[:8]}")).to_be_visible()
     expect(other.locator("[data-webhook]")).to_contain_text("delivered")
+    assert not errors, errors
+
+
+def test_a_footprint_is_drawn_on_a_laz_surveys_preview(browser, stack: Stack, live_api: str,
+                                                       tmp_path: Path) -> None:
+    """LAS/LAZ, which the browser cannot decode: the upload's top-down view comes from the
+    projector; a file that looks like LAS but is not a cloud is told on the uploads page; the
+    footprint drawn on the view lands where the wall is, and the API checked it."""
+    from PIL import Image
+
+    from pirqa.client import PirqaClient
+    from pirqa.io import write_cloud
+    from pirqa.synth import make_structure
+
+    key = member_key(stack, f"webpv-{tmp_path.name[-12:]}")
+    sample = make_structure("wall", seed=9202, n_points=150_000, height_m=2.0)
+    survey = tmp_path / "survey.laz"
+    write_cloud(survey, sample.input)
+    fake = tmp_path / "broken.las"
+    fake.write_bytes(b"LASF" + b"not a cloud at all " * 40)
+
+    errors: list[str] = []
+    page = new_page(browser, errors)
+    page.goto(live_api + "/")
+    sign_in(page, key)
+    # a file that passes the browser's look at its first bytes: the projector's reader says why
+    page.click("nav >> text=Uploads")
+    page.set_input_files("#upload-file", str(fake))
+    page.click("#upload-start")
+    expect(page.locator("#flash")).to_contain_text("broken.las could not be read as a point "
+                                                   "cloud: truncated", timeout=120_000)
+    expect(page.locator("#uploads .preview")).to_contain_text("not a readable cloud")
+
+    with PirqaClient(live_api, key) as api:
+        site = api.create_site("Mawchu Llacta", "EPSG:32718")
+        upload = api.upload_file(survey)
+    page.goto(f"{live_api}/sites/{site['id']}")
+    # the newest readable upload is chosen, its view fetched with the key, drawn on
+    expect(page.locator("#draw-status")).to_contain_text("Click to draw", timeout=120_000)
+    assert page.input_value("#survey") == upload["id"]
+    with PirqaClient(live_api, key) as api:
+        preview = api.http.get(f"/v1/uploads/{upload['id']}/preview").json()
+    assert page.eval_on_selector("#draw", "c => [c.width, c.height]") == [preview["width"],
+                                                                          preview["height"]]
+    canvas = page.locator("#draw").bounding_box()
+    scale = canvas["width"] / preview["width"]
+    x0, y1, cell = preview["extent"][0], preview["extent"][3], preview["cell_size"]
+    truth = np.array(sample.footprint["features"][0]["geometry"]["coordinates"])
+    for x, y in truth:
+        page.mouse.click(canvas["x"] + (x - x0) / cell * scale,
+                         canvas["y"] + (y1 - y) / cell * scale)
+    assert page.inner_text("#draw-status") == "Footprint ready."
+    # the view is the wall's: the canvas pixels under the clicks are not blank
+    import base64
+
+    url = page.evaluate("document.querySelector('#draw').toDataURL('image/png')")
+    drawn = np.asarray(Image.open(io.BytesIO(base64.b64decode(url.split(",", 1)[1])))
+                       .convert("RGB")).astype(int)
+    assert (np.abs(drawn - np.array([0x22, 0x22, 0x22])).max(axis=-1) > 10).mean() > 0.05
+    page.fill("#structure-name", "wall A")
+    shot(page, "6-drawn-on-preview")
+    with page.expect_request(lambda r: r.url.endswith("/structures") and r.method == "POST") \
+            as request:
+        page.click("text=Create structure")
+    assert json.loads(request.value.post_data)["upload_id"] == upload["id"]
+    page.wait_for_selector("#structures td:text('wall A')")
+    with PirqaClient(live_api, key) as api:
+        (structure,) = api.http.get(f"/v1/sites/{site['id']}/structures").json()
+    got = np.array(structure["footprint"]["features"][0]["geometry"]["coordinates"])
+    assert np.abs(got - truth).max() < 2 * cell  # within two pixels of the view
     assert not errors, errors
 
 

@@ -188,6 +188,6 @@ export async function readCloudFile(file) {
   const kind = await sniff(file);
   if (kind === "ply") return parsePly(await file.arrayBuffer());
   if (kind === "xyz") return parseXyz(await file.text());
-  throw new CloudError(`${file.name} is LAS/LAZ: the browser cannot draw its top-down view; ` +
-                       "drop a GeoJSON footprint instead (the upload itself works)");
+  throw new CloudError(`${file.name} is LAS/LAZ: upload it, then choose it under "Survey upload" ` +
+                       "(its top-down view is rendered on the server), or drop a GeoJSON footprint");
 }

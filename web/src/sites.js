@@ -1,6 +1,7 @@
 // Sites and their structures; a structure's footprint is drawn on a top-down view of the
-// cloud (made in the browser from the PLY/XYZ file) or dropped in as a GeoJSON file.
-import { del, get, post } from "./api.js";
+// cloud (the preview the projector renders when an upload is committed, or one made in the
+// browser from a PLY/XYZ file) or dropped in as a GeoJSON file.
+import { api, del, get, post } from "./api.js";
 import { CloudError, readCloudFile, topDown } from "./cloud.js";
 import { flash, guarded, h, when } from "./dom.js";
 import { navigate } from "./main.js";
@@ -40,6 +41,7 @@ class FootprintEditor {
   constructor(onChange) {
     this.canvas = h("canvas", { width: 640, height: 400, id: "draw" });
     this.view = null;
+    this.uploadId = null; // the upload whose preview is shown (the API checks against it)
     this.points = [];
     this.others = [];
     this.closed = false;
@@ -47,26 +49,49 @@ class FootprintEditor {
     this.canvas.addEventListener("click", (e) => this.click(e));
   }
 
-  setCloud(cloud) {
-    this.view = topDown(cloud);
-    this.canvas.width = this.view.width;
-    this.canvas.height = this.view.height;
-    this.image = new ImageData(this.view.rgba, this.view.width, this.view.height);
+  // a view: its size in pixels, the world position of its north-west corner, the world
+  // units a pixel covers, the cloud's own bounds, and what to paint (ImageData or a bitmap)
+  show(view, uploadId) {
+    this.view = view;
+    this.uploadId = uploadId;
+    this.canvas.width = view.width;
+    this.canvas.height = view.height;
+    // shown at a size one can draw on (a sparse survey's view has few, large cells)
+    const scale = Math.min(960 / view.width, 640 / view.height);
+    this.canvas.style.width = `${Math.round(view.width * scale)}px`;
+    this.canvas.style.height = `${Math.round(view.height * scale)}px`;
     this.draw();
+    this.onChange();
+  }
+
+  // the top-down view made here from a PLY/XYZ file read in the browser
+  setCloud(cloud) {
+    const v = topDown(cloud);
+    this.show({ width: v.width, height: v.height, x0: v.bounds.x0, y1: v.bounds.y1,
+                cell: v.span / v.size, bounds: v.bounds,
+                image: new ImageData(v.rgba, v.width, v.height) }, null);
+  }
+
+  // the preview the projector rendered at the upload's commit (any format, any size)
+  setPreview(preview, bitmap, uploadId) {
+    const [x0, y0, x1, y1] = preview.cloud_bounds;
+    this.show({ width: preview.width, height: preview.height, x0: preview.extent[0],
+                y1: preview.extent[3], cell: preview.cell_size, bounds: { x0, y0, x1, y1 },
+                bitmap }, uploadId);
   }
 
   toWorld(px, py) {
     const v = this.view;
-    return [v.bounds.x0 + px / v.size * v.span, v.bounds.y1 - py / v.size * v.span];
+    return [v.x0 + px * v.cell, v.y1 - py * v.cell];
   }
 
   toPixel([x, y]) {
     const v = this.view;
-    return [(x - v.bounds.x0) / v.span * v.size, (v.bounds.y1 - y) / v.span * v.size];
+    return [(x - v.x0) / v.cell, (v.y1 - y) / v.cell];
   }
 
   click(e) {
-    if (!this.view) { flash("Choose the cloud file first: the footprint is drawn on its top-down view."); return; }
+    if (!this.view) { flash("Choose a survey upload or a cloud file first: the footprint is drawn on its top-down view."); return; }
     const r = this.canvas.getBoundingClientRect();
     const px = (e.clientX - r.left) * this.canvas.width / r.width;
     const py = (e.clientY - r.top) * this.canvas.height / r.height;
@@ -98,7 +123,7 @@ class FootprintEditor {
     }
     if (this.view) {
       const { x0, y0, x1, y1 } = this.view.bounds;
-      const pad = 0.05 * this.view.span;
+      const pad = 0.05 * Math.max(x1 - x0, y1 - y0); // as the API's check
       const out = this.points.filter(([x, y]) => x < x0 - pad || x > x1 + pad || y < y0 - pad || y > y1 + pad);
       if (out.length) {
         return `The footprint lies outside the cloud: ${out.length} of its ${this.points.length} ` +
@@ -123,10 +148,11 @@ class FootprintEditor {
     if (!this.view) {
       ctx.fillStyle = "#aaa";
       ctx.font = "15px system-ui";
-      ctx.fillText("Choose the cloud file (PLY or XYZ) to see it from above", 20, 40);
+      ctx.fillText("Choose a survey upload (or a PLY/XYZ file) to see it from above", 20, 40);
       return;
     }
-    ctx.putImageData(this.image, 0, 0);
+    if (this.view.image) ctx.putImageData(this.view.image, 0, 0);
+    else ctx.drawImage(this.view.bitmap, 0, 0);
     const path = (pts, closed, colour) => {
       if (!pts.length) return;
       ctx.strokeStyle = colour; ctx.fillStyle = colour; ctx.lineWidth = 2;
@@ -149,14 +175,50 @@ function footprintPoints(fp) {
   return null;
 }
 
+const sleep = (ms) => new Promise((r) => setTimeout(r, ms));
+
+// Wait for an upload's preview (rendered by the projector after the commit); null if the page
+// was left meanwhile. A file that is not a readable cloud is an error saying why.
+export async function waitPreview(upload, { still = () => true, timeoutMs = 300_000 } = {}) {
+  const until = Date.now() + timeoutMs;
+  for (let wait = 300; ; wait = Math.min(wait * 1.5, 3000)) {
+    const p = await get(`/v1/uploads/${upload.id}/preview`);
+    if (p.state === "ready") return p;
+    if (p.state === "failed") {
+      throw new Error(`${upload.filename} could not be read as a point cloud: ${p.error}`);
+    }
+    if (!still()) return null;
+    if (Date.now() > until) throw new Error(`The top-down view of ${upload.filename} is still being rendered; try again in a minute.`);
+    await sleep(wait);
+  }
+}
+
 export async function sitePage(view, siteId) {
   const site = await get(`/v1/sites/${siteId}`);
   const structures = await get(`/v1/sites/${siteId}/structures`);
+  const uploads = (await get("/v1/uploads")).filter((u) => u.state === "committed");
   const status = h("p", { class: "muted", id: "draw-status" });
   const editor = new FootprintEditor(() => { status.textContent = editor.problem() || "Footprint ready."; });
   editor.others = structures.map((s) => footprintPoints(s.footprint)).filter(Boolean);
-  if (local.cloud) editor.setCloud(local.cloud);
   editor.draw();
+
+  let asked = 0; // the newest survey choice wins over a slower earlier one
+  async function showUpload(id) {
+    const upload = uploads.find((u) => u.id === id);
+    if (!upload) return;
+    const mine = ++asked;
+    status.textContent = `Rendering the top-down view of ${upload.filename}…`;
+    const preview = await waitPreview(upload, { still: () => mine === asked && editor.canvas.isConnected });
+    if (!preview || mine !== asked) return;
+    const blob = await (await api("GET", preview.image_url)).blob();
+    editor.setPreview(preview, await createImageBitmap(blob), upload.id);
+    status.textContent = `${upload.filename}: ${preview.points.toLocaleString()} points, ` +
+      `${preview.cell_size.toFixed(2)} units a pixel. Click to draw the footprint.`;
+  }
+  const survey = h("select", { id: "survey", onchange: () => guarded(async () => {
+    if (survey.value) await showUpload(survey.value);
+  }) }, h("option", { value: "" }, uploads.length ? "— choose an upload —" : "— no uploads yet —"),
+  ...uploads.slice().reverse().map((u) => h("option", { value: u.id }, `${u.filename} (${when(u.committed_at)})`)));
 
   const file = h("input", { type: "file", id: "cloud-file", accept: ".ply,.xyz,.txt,.xyzrgb,.las,.laz",
     onchange: () => guarded(async () => {
@@ -170,6 +232,8 @@ export async function sitePage(view, siteId) {
         status.textContent = "";
         throw err instanceof CloudError ? err : new Error(`Could not read ${f.name}: ${err.message}`);
       }
+      asked++;
+      survey.value = "";
       editor.setCloud(local.cloud);
       status.textContent = `${f.name}: ${local.cloud.count.toLocaleString()} points. Click to draw the footprint.`;
     }) });
@@ -201,6 +265,7 @@ export async function sitePage(view, siteId) {
       if (why) throw new Error(why);
       const body = { name: name.value, footprint: editor.geojson() };
       if (height.value) body.expected_height_m = Number(height.value);
+      if (editor.uploadId) body.upload_id = editor.uploadId; // the API checks it lies on the cloud
       await post(`/v1/sites/${siteId}/structures`, body);
       navigate(`/sites/${siteId}`, true);
     });
@@ -222,6 +287,17 @@ export async function sitePage(view, siteId) {
       h("th", {}, "Height (m)"), h("th", {}, "Id"), h("th", {})), rows)
       : h("p", { class: "muted" }, "No structures yet."),
     h("h2", {}, "New structure"),
-    h("div", { class: "toolbar" }, h("label", {}, "Cloud file (top-down view)", file), h("label", {}, "Shape", shape)),
+    h("div", { class: "toolbar" }, h("label", {}, "Survey upload (top-down view)", survey),
+      h("label", {}, "…or a PLY/XYZ file", file), h("label", {}, "Shape", shape)),
     h("div", { class: "draw-wrap" }, editor.canvas), status, drop, form);
+  if (local.cloud) {
+    editor.setCloud(local.cloud);
+    status.textContent = `${local.name}: ${local.cloud.count.toLocaleString()} points. Click to draw the footprint.`;
+  } else {
+    const newest = uploads.filter((u) => u.preview_state !== "failed").pop(); // the newest survey
+    if (newest) {
+      survey.value = newest.id;
+      guarded(() => showUpload(newest.id));
+    }
+  }
 }

@@ -4,7 +4,7 @@
 import { ApiError, del, get, post, session } from "./api.js";
 import { CloudError, readCloudFile, sniff } from "./cloud.js";
 import { bytes, flash, guarded, h, when } from "./dom.js";
-import { local } from "./sites.js";
+import { local, waitPreview } from "./sites.js";
 
 const PARALLEL = 4;
 const fileKey = (f) => `pirqa.upload:${f.name}:${f.size}:${f.lastModified}`;
@@ -102,25 +102,34 @@ export async function uploadsPage(view) {
     if (!file) throw new Error("Choose a cloud file first.");
     start.disabled = true;
     try {
-      await uploadFile(file, ui);
+      const committed = await uploadFile(file, ui);
       try { // keep its top-down view for drawing footprints on
         local.cloud = await readCloudFile(file);
         local.name = file.name;
       } catch (err) { if (!(err instanceof CloudError)) throw err; }
-      flash(`${file.name} is uploaded.`, "info");
+      flash(`${file.name} is uploaded; its top-down view is being rendered…`, "info");
       await refresh();
+      // the projector reads the whole file now: a file that passed the browser's look at its
+      // first bytes but is not a readable cloud is told here, with the reader's reason
+      await waitPreview(committed, { still: () => table.isConnected });
+      if (table.isConnected) flash(`${file.name} is uploaded; its top-down view is ready for drawing footprints.`, "info");
     } catch (err) {
       stage.textContent = "";
       throw err;
-    } finally { start.disabled = false; }
+    } finally {
+      start.disabled = false;
+      if (table.isConnected) await refresh();
+    }
   }) }, "Upload");
   const table = h("table", { id: "uploads" });
   async function refresh() {
     const list = await get("/v1/uploads");
     table.replaceChildren(h("tr", {}, h("th", {}, "File"), h("th", {}, "Size"), h("th", {}, "State"),
-      h("th", {}, "Id"), h("th", {}, "Created"), h("th", {})),
-      ...list.map((u) => h("tr", {}, h("td", {}, u.filename), h("td", {}, bytes(u.size_bytes)),
+      h("th", {}, "Top-down view"), h("th", {}, "Id"), h("th", {}, "Created"), h("th", {})),
+      ...list.map((u) => h("tr", { dataset: { upload: u.id } }, h("td", {}, u.filename), h("td", {}, bytes(u.size_bytes)),
         h("td", {}, u.state === "created" ? `${u.parts_received.length}/${u.part_count} parts` : u.state),
+        h("td", { class: u.preview_state === "failed" ? "preview error-text" : "preview" },
+          { ready: "ready", pending: "rendering…", failed: `not a readable cloud: ${u.preview_error}` }[u.preview_state] || ""),
         h("td", { class: "mono" }, u.id), h("td", {}, when(u.created_at)),
         h("td", {}, h("button", { class: "danger", onclick: () => guarded(async () => {
           if (!confirm(`Delete ${u.filename}?`)) return;

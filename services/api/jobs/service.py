@@ -16,6 +16,7 @@ from services.api.errors import Conflict, Invalid, not_found
 from services.api.jobs.schemas import JobCreate
 from services.api.models import service as models
 from services.api.quotas import check_jobs, check_room_for_outputs
+from services.api.uploads.service import check_footprint_on
 
 log = logging.getLogger("pirqa.api.jobs")
 
@@ -99,6 +100,12 @@ def _check_inputs(session: Session, *, team_id: str, body: _Request, pre: _Prefl
         if pre.upload_state != "committed":
             raise Conflict(f"upload {body.upload_id} is {pre.upload_state}, not committed; "
                            "send its parts and commit it before submitting a job")
+    if body.structure_id is not None and body.upload_id is not None:
+        # a footprint off the cloud would fail in the worker: say so at the door
+        structure, upload = session.get(Structure, body.structure_id), \
+            session.get(Upload, body.upload_id)
+        if structure is not None and upload is not None:
+            check_footprint_on(upload, structure.footprint)
     if body.model_version_id is not None and models.get(
             session, team_id=team_id, model_id=body.model_version_id) is None:
         raise not_found("model version", body.model_version_id)

@@ -11,6 +11,7 @@ from services.api.errors import COMMON_ERRORS, MAX_OFFSET, error_responses, not_
 from services.api.sites import service as sites
 from services.api.structures import service
 from services.api.structures.schemas import StructureCreate, StructurePublic, StructureUpdate
+from services.api.uploads import service as uploads
 
 router = APIRouter(tags=["structures"], responses=error_responses(*COMMON_ERRORS, 403, 404))
 
@@ -26,12 +27,19 @@ def _structure(session, key, structure_id: str) -> Structure:
              responses=error_responses(422))
 def create_structure(site_id: str, body: StructureCreate, key: CurrentKey,
                      session: SessionDep) -> Structure:
-    """Add a structure to a site; its footprint is validated as the MCOP core needs it."""
+    """Add a structure to a site; its footprint is validated as the MCOP core needs it.
+
+    With ``upload_id``, a footprint off that upload's cloud is a 422."""
     site = sites.get(session, team_id=key.team_id, site_id=site_id)
     if site is None:
         raise not_found("site", site_id)
     require_writer(key)
-    row = service.create(session, site=site, body=body)
+    upload = None
+    if body.upload_id is not None:
+        upload = uploads.get(session, team_id=key.team_id, upload_id=body.upload_id)
+        if upload is None:
+            raise not_found("upload", body.upload_id)
+    row = service.create(session, site=site, body=body, upload=upload)
     audit.record(session, key=key, action="structure.create", target_type="structure",
                  target_id=row.id, details={"site_id": site.id, "name": row.name})
     return row

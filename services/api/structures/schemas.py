@@ -14,6 +14,10 @@ class StructureCreate(BaseModel):
                     "(building) Feature, in the site's CRS")
     expected_height_m: float | None = Field(default=None, gt=0, le=1000)
     notes: str | None = Field(default=None, max_length=10000)
+    upload_id: str | None = Field(
+        default=None, min_length=1, max_length=64,
+        description="the upload whose top-down view the footprint was drawn on: a footprint "
+                    "off its cloud is refused (422 footprint_outside_cloud)")
 
 
 class StructureUpdate(BaseModel):

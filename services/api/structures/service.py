@@ -6,7 +6,7 @@ import sqlalchemy as sa
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from pirqa.db import Job, Site, Structure, utcnow
+from pirqa.db import Job, Site, Structure, Upload, utcnow
 from pirqa.sanitize import clean_name
 from pirqa.storage import ObjectStore
 from services.api.structures.schemas import StructureCreate, StructureUpdate
@@ -39,8 +39,15 @@ def list_structures(session: Session, *, site: Site, limit: int, offset: int) ->
                                 .limit(limit).offset(offset)))
 
 
-def create(session: Session, *, site: Site, body: StructureCreate) -> Structure:
+def create(session: Session, *, site: Site, body: StructureCreate,
+           upload: Upload | None = None) -> Structure:
+    """Add a structure; with ``upload`` (the one it was drawn on), its footprint must lie on
+    that upload's cloud."""
+    from services.api.uploads.service import check_footprint_on
+
     footprint, height = validate_footprint(body.footprint, site_crs=site.crs)
+    if upload is not None:
+        check_footprint_on(upload, footprint)
     now = utcnow()
     row = Structure(team_id=site.team_id, site_id=site.id,
                     name=clean_name(body.name, field="name"),

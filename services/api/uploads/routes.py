@@ -4,16 +4,23 @@ import hashlib
 import tempfile
 from typing import IO, Annotated
 
-from fastapi import APIRouter, Path, Query, Request, Response
+from fastapi import APIRouter, BackgroundTasks, Path, Query, Request, Response
 from starlette.concurrency import run_in_threadpool
 
 from pirqa.db import Upload
+from pirqa.queue import send
 from services.api.audit import service as audit
 from services.api.deps import CurrentKey, SessionDep, SettingsDep, StoreDep, WriterKey
 from services.api.deps import require_writer as _require_writer
 from services.api.errors import COMMON_ERRORS, MAX_OFFSET, Invalid, error_responses, not_found
 from services.api.uploads import service
-from services.api.uploads.schemas import PartPublic, PresignedPart, UploadCreate, UploadPublic
+from services.api.uploads.schemas import (
+    PartPublic,
+    PresignedPart,
+    PreviewPublic,
+    UploadCreate,
+    UploadPublic,
+)
 
 router = APIRouter(tags=["uploads"], responses=error_responses(*COMMON_ERRORS, 403, 404))
 
@@ -114,6 +121,7 @@ async def put_part(upload_id: str, n: PartNumber, request: Request, key: Current
                 store=store))
         except service.CommitFinished:
             await run_in_threadpool(_audit_commit, session, key, upload)
+            await run_in_threadpool(send.send_preview, upload.id)
             raise
     return PartPublic(n=part.n, size_bytes=part.size_bytes, sha256=part.sha256, etag=part.etag)
 
@@ -132,15 +140,50 @@ def presign_part(upload_id: str, n: PartNumber, request: Request, key: CurrentKe
 
 @router.post("/v1/uploads/{upload_id}/commit", response_model=UploadPublic,
              responses=error_responses(409, 422))
-def commit_upload(upload_id: str, key: CurrentKey, session: SessionDep,
-                  store: StoreDep) -> Upload:
-    """Join the parts and check the size and sha256; the upload is usable afterwards."""
+def commit_upload(upload_id: str, key: CurrentKey, session: SessionDep, store: StoreDep,
+                  background: BackgroundTasks) -> Upload:
+    """Join the parts and check the size and sha256; the upload is usable afterwards.
+
+    The projector then renders its top-down preview (``GET .../preview``); a file that is not
+    a readable cloud shows there (and in ``preview_state``/``preview_error``) as failed."""
     upload = _for_write(session, key, upload_id, lock=True)
     was = upload.state
     upload = service.commit(session, upload=upload, store=store)
     if was != "committed":
         _audit_commit(session, key, upload)
+        background.add_task(send.send_preview, upload.id)
     return upload
+
+
+@router.get("/v1/uploads/{upload_id}/preview", response_model=PreviewPublic,
+            responses=error_responses(409))
+def read_preview(upload_id: str, key: CurrentKey, session: SessionDep, settings: SettingsDep,
+                 background: BackgroundTasks) -> PreviewPublic:
+    """The committed upload's top-down view: its state, georeferencing and image URL.
+
+    A footprint is drawn on it in the cloud's CRS. 409 while the upload is not committed."""
+    upload = _get(session, key, upload_id)
+    if service.preview_due(session, upload=upload,
+                           resend_after_s=settings.preview_resend_after_s):
+        background.add_task(send.send_preview, upload.id)
+    meta = upload.preview or {}
+    ready = upload.preview_state == service.PREVIEW_READY
+    return PreviewPublic(
+        upload_id=upload.id, state=upload.preview_state or service.PREVIEW_PENDING,
+        error=upload.preview_error,
+        image_url=f"/v1/uploads/{upload.id}/preview.png" if ready else None,
+        **{k: meta.get(k) for k in ("width", "height", "cell_size", "extent", "cloud_bounds",
+                                    "z_range", "points", "points_drawn", "crs")})
+
+
+@router.get("/v1/uploads/{upload_id}/preview.png", responses={
+    **error_responses(409), 200: {"content": {"image/png": {}}, "description": "the image"}})
+def read_preview_image(upload_id: str, key: CurrentKey, session: SessionDep,
+                       store: StoreDep) -> Response:
+    """The top-down view as a PNG (transparent where no point fell); 409 until it is ready."""
+    upload = _get(session, key, upload_id)
+    return Response(service.preview_image(upload=upload, store=store), media_type="image/png",
+                    headers={"Cache-Control": "private, max-age=3600"})
 
 
 def _audit_commit(session, key, upload: Upload) -> None:

@@ -25,6 +25,10 @@ class UploadPublic(BaseModel):
     state: str
     created_at: datetime
     committed_at: datetime | None
+    preview_state: str | None = Field(
+        None, description="the top-down preview rendered at commit: pending, ready or failed "
+                          "(a file that is not a readable cloud); see /preview")
+    preview_error: str | None = Field(None, description="why the preview failed")
 
 
 class PartPublic(BaseModel):
@@ -40,3 +44,23 @@ class PresignedPart(BaseModel):
     url: str
     size_bytes: int = Field(description="the part must have exactly this many bytes")
     expires_at: datetime
+
+
+class PreviewPublic(BaseModel):
+    """An upload's top-down view: row 0 of the image is its north edge; pixel (row, col)
+    covers x0 + col * cell_size .. and y1 - row * cell_size .. of ``extent``."""
+
+    upload_id: str
+    state: str = Field(description="pending, ready or failed")
+    error: str | None = Field(None, description="why the cloud could not be read")
+    image_url: str | None = Field(None, description="the PNG (same authorisation), when ready")
+    width: int | None = None
+    height: int | None = None
+    cell_size: float | None = Field(None, description="world units a pixel covers")
+    extent: list[float] | None = Field(None, description="x0, y0, x1, y1 the image covers")
+    cloud_bounds: list[float] | None = Field(None, description="x0, y0, x1, y1 of the points")
+    z_range: list[float] | None = None
+    points: int | None = Field(None, description="points in the cloud")
+    points_drawn: int | None = Field(None, description="points read to draw it (a COPC "
+                                                       "survey: its coarse levels)")
+    crs: str | None = None

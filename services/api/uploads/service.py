@@ -11,13 +11,14 @@ from sqlalchemy.orm import Session
 
 from pirqa import faults
 from pirqa.db import Upload, UploadPart, new_id, utcnow
-from pirqa.storage import ObjectNotFoundError, ObjectStore, PartInfo, upload_key
-from services.api.errors import Conflict, Invalid, TooLarge
+from pirqa.storage import ObjectNotFoundError, ObjectStore, PartInfo, preview_key, upload_key
+from services.api.errors import ApiError, Conflict, Invalid, TooLarge
 from services.api.quotas import check_storage
 from services.api.uploads.schemas import UploadCreate
 
 MAX_PARTS = 10000  # the S3 limit
 MiB = 1024 * 1024
+PREVIEW_PENDING, PREVIEW_READY, PREVIEW_FAILED = "pending", "ready", "failed"
 
 
 class CommitFinished(Conflict):
@@ -154,6 +155,8 @@ def _mark_committed(session: Session, *, upload: Upload) -> Upload:
     upload.state = "committed"
     upload.committed_at = utcnow()
     upload.multipart_id = None
+    # the projector renders the top-down preview once the caller sends the request
+    upload.preview_state, upload.preview_sent_at = PREVIEW_PENDING, upload.committed_at
     session.commit()
     return upload
 
@@ -233,9 +236,57 @@ def delete(session: Session, *, upload: Upload, store: ObjectStore) -> None:
     if upload.state == "created" and upload.multipart_id:
         store.abort_multipart(upload.object_key, upload.multipart_id)
     store.delete(upload.object_key)
+    store.delete(preview_key(upload.object_key))
     upload.state = "aborted"
     upload.aborted_at = utcnow()
     upload.multipart_id = None
     for part in list(upload.parts):
         session.delete(part)
     session.commit()
+
+
+def preview_due(session: Session, *, upload: Upload, resend_after_s: float) -> bool:
+    """Whether the preview of committed ``upload`` should be sent to the projector now: never
+    asked (committed before previews existed), or pending for longer than ``resend_after_s``
+    (its message was lost). Records the send; the caller sends after the answer."""
+    if upload.state != "committed":
+        raise Conflict(f"upload {upload.id} is {upload.state}, not committed; its top-down "
+                       "preview is rendered once it is committed")
+    now = utcnow()
+    stale = upload.preview_state == PREVIEW_PENDING and (
+        upload.preview_sent_at is None
+        or (now - upload.preview_sent_at).total_seconds() > resend_after_s)
+    if upload.preview_state is not None and not stale:
+        return False
+    upload.preview_state, upload.preview_sent_at = PREVIEW_PENDING, now
+    session.commit()
+    return True
+
+
+def preview_image(*, upload: Upload, store: ObjectStore) -> bytes:
+    """The PNG of a ready preview; 409 while pending or failed."""
+    if upload.preview_state != PREVIEW_READY or not upload.preview:
+        why = f": {upload.preview_error}" if upload.preview_error else ""
+        raise Conflict(f"the preview of upload {upload.id} is "
+                       f"{upload.preview_state or 'not rendered'}{why}", code="preview_not_ready")
+    try:
+        return store.get_bytes(upload.preview["key"])
+    except ObjectNotFoundError:
+        raise ApiError(f"the preview image of upload {upload.id} is missing from the object "
+                       "store; ask for /preview again in a while", status_code=503,
+                       code="preview_missing") from None
+
+
+def check_footprint_on(upload: Upload, footprint: dict) -> None:
+    """422 (``footprint_outside_cloud``) if the footprint lies off the upload's cloud, as its
+    preview's bounds tell; nothing to check while the preview is not ready."""
+    from pirqa.errors import FootprintError
+    from pirqa.mcop.footprint import check_within, parse_footprint
+
+    if upload.preview_state != PREVIEW_READY or not (upload.preview or {}).get("cloud_bounds"):
+        return
+    try:
+        check_within(parse_footprint(footprint, source="footprint"),
+                     upload.preview["cloud_bounds"], what=f"the cloud of {upload.filename}")
+    except FootprintError as exc:
+        raise Invalid(exc.message, code="footprint_outside_cloud") from None

@@ -177,6 +177,13 @@ class Upload(Base):
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
     committed_at: Mapped[datetime | None]
     aborted_at: Mapped[datetime | None]
+    # the top-down preview the projector renders at commit (pirqa.topdown): "pending",
+    # "ready" or "failed" (None: none asked, e.g. before the commit); its metadata (extent,
+    # cloud bounds, size, object key) and, when failed, why
+    preview_state: Mapped[str | None] = mapped_column(String(16))
+    preview: Mapped[dict[str, Any] | None] = mapped_column(JSON)
+    preview_error: Mapped[str | None] = mapped_column(Text)
+    preview_sent_at: Mapped[datetime | None]
 
     parts: Mapped[list[UploadPart]] = relationship(
         back_populates="upload", order_by="UploadPart.n", cascade="all, delete-orphan")

@@ -535,6 +535,31 @@ def outside_message(cloud, footprint: Footprint) -> str:
             f"y {flo[1]:.2f}..{fhi[1]:.2f}; check that both use the same CRS")
 
 
+OUTSIDE_MARGIN = 0.05  # of the cloud's longer side: the web app's editor uses the same
+
+
+def check_within(footprint: Footprint, cloud_bounds, *, margin: float = OUTSIDE_MARGIN,
+                 what: str = "the cloud") -> None:
+    """Refuse a footprint with a vertex beyond ``cloud_bounds`` (x0, y0, x1, y1) grown by
+    ``margin`` of the cloud's longer side: drawn off the survey, or in another CRS.
+
+    Raises :class:`FootprintError` naming how many vertices are out and both extents.
+    """
+    x0, y0, x1, y1 = (float(v) for v in cloud_bounds)
+    pad = margin * max(x1 - x0, y1 - y0)
+    c = footprint.coords
+    out = (c[:, 0] < x0 - pad) | (c[:, 0] > x1 + pad) | (c[:, 1] < y0 - pad) | (c[:, 1] > y1 + pad)
+    if not out.any():
+        return
+    flo, fhi = c.min(axis=0), c.max(axis=0)
+    raise FootprintError(
+        f"the footprint lies outside {what}: {int(out.sum())} of its {len(c)} vertices are "
+        f"beyond its extent (x {x0:.2f}..{x1:.2f}, y {y0:.2f}..{y1:.2f}); the footprint "
+        f"spans x {flo[0]:.2f}..{fhi[0]:.2f}, y {flo[1]:.2f}..{fhi[1]:.2f}. Draw it on the "
+        f"structure, or check that the footprint and the survey use the same CRS",
+        source="footprint")
+
+
 def declared_crs(obj: Any) -> str | None:
     """The CRS a GeoJSON footprint declares in its (GeoJSON 2008) ``crs`` member, or None.
 

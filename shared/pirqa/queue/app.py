@@ -40,6 +40,8 @@ GPU_QUEUES = ("inference", "training")
 JOB_TASKS: dict[str, str] = dict(zip(JOB_KINDS, ("pirqa.projection.project",
                                                  "pirqa.inference.complete",
                                                  "pirqa.training.train"), strict=True))
+# the projector renders a committed upload's top-down preview (pirqa.worker.preview)
+PREVIEW_TASK = "pirqa.projection.preview"
 RECONCILE_TASK = "pirqa.maintenance.reconcile"
 # services.trainer: submits a fine-tuning job per team with enough new structures
 TRAIN_SCHEDULE_TASK = "pirqa.maintenance.schedule_training"

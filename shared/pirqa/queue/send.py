@@ -7,7 +7,7 @@ import uuid
 
 from pirqa import metrics
 from pirqa.errors import PirqaInputError
-from pirqa.queue.app import JOB_TASKS, app, current_settings
+from pirqa.queue.app import JOB_TASKS, PREVIEW_TASK, app, current_settings
 
 log = logging.getLogger("pirqa.queue")
 
@@ -54,3 +54,18 @@ def send_job(job_id: str, kind: str, *, task_id: str) -> bool:
     metrics.JOBS_SUBMITTED.labels(kind).inc()
     return sent
 
+
+
+def send_preview(upload_id: str) -> bool:
+    """Ask the projector for the top-down preview of committed upload ``upload_id``; False
+    (logged) on a broker fault (the API sends it again when the preview is asked for)."""
+    current_settings()
+    try:
+        app.send_task(PREVIEW_TASK, args=[upload_id], ignore_result=True, retry=True,
+                      retry_policy={"max_retries": 1, "interval_start": 0.1,
+                                    "interval_step": 0.2, "interval_max": 0.5})
+    except Exception as exc:  # noqa: BLE001 - any broker fault: sent again on the next ask
+        log.warning("could not send the preview of upload %s to the broker (%s)", upload_id,
+                    exc)
+        return False
+    return True
