@@ -155,6 +155,21 @@ def running(pid: int) -> bool:
     return state not in ("Z", "X")
 
 
+def processes_with_env(name: str, value: str) -> set[int]:
+    """Pids of this user's processes started with ``name=value`` in their environment."""
+    needle = f"{name}={value}".encode()
+    found = set()
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                environ = Path("/proc", entry, "environ").read_bytes()
+            except OSError:
+                continue
+            if needle in environ.split(b"\0"):
+                found.add(int(entry))
+    return found
+
+
 def kill9_alone(proc: subprocess.Popen, family: set[int], *, what: str,
                 timeout: float = 30.0) -> float:
     """SIGKILL ``proc`` alone (not its group: what it started must die on its own), then wait

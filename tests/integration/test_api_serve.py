@@ -11,24 +11,14 @@ from pathlib import Path
 
 import httpx
 import pytest
-from fixtures_services import free_port, spawn, stop_process, wait_for
+from fixtures_services import free_port, processes_with_env, spawn, stop_process, wait_for
 
 pytestmark = pytest.mark.integration
 
 
 def _processes_with(data_dir: Path) -> set[int]:
-    """Pids of processes started with PIRQA_DATA_DIR=data_dir (the server and its workers)."""
-    needle = f"PIRQA_DATA_DIR={data_dir}".encode()
-    found = set()
-    for entry in os.listdir("/proc"):
-        if entry.isdigit():
-            try:
-                environ = Path("/proc", entry, "environ").read_bytes()
-            except OSError:
-                continue
-            if needle in environ.split(b"\0"):
-                found.add(int(entry))
-    return found
+    """The server and its workers: the processes started with PIRQA_DATA_DIR=data_dir."""
+    return processes_with_env("PIRQA_DATA_DIR", str(data_dir))
 
 
 def _wait_healthy(proc: subprocess.Popen, base: str, *, what: str) -> None:

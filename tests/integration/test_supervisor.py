@@ -17,9 +17,11 @@ from pathlib import Path
 
 import pytest
 from fixtures_services import (
+    children,
     descendants,
     free_port,
     kill9_alone,
+    processes_with_env,
     running,
     spawn,
     stop_process,
@@ -47,44 +49,68 @@ def _settings(root: Path) -> Settings:
 
 
 def test_kill9_of_pirqa_serve_leaves_no_worker_or_beat_behind(tmp_path: Path) -> None:
+    import httpx
+
     settings = _settings(tmp_path)
     stale = settings.data_dir / "work" / "job-deadbeef-x"
     stale.mkdir(parents=True)
     (stale / "cloud.laz").write_bytes(b"left by a crashed attempt")
-    port = free_port()
     env = {k: v for k, v in os.environ.items() if not k.startswith("PIRQA_")}
     env.update({"PIRQA_DATA_DIR": str(settings.data_dir), "PIRQA_SECRET_KEY": "embedded",
                 "PYTHONPATH": os.pathsep.join([str(REPO / "shared"), str(REPO)])})
-    log = open(tmp_path / "serve.log", "wb")  # noqa: SIM115
-    serve = spawn([sys.executable, "-m", "pirqa.cli", "serve", "--port", str(port),
-                   "--workers", "yes"], env=env, stdout=log, stderr=subprocess.STDOUT, cwd=REPO)
-    try:
+    ours: set[int] = set()  # every process this test saw under its pirqa serve
+
+    def serve() -> tuple[subprocess.Popen, set[int]]:
+        port = free_port()
+        with open(tmp_path / "serve.log", "ab") as log:
+            proc = spawn([sys.executable, "-m", "pirqa.cli", "serve", "--port", str(port),
+                          "--workers", "yes"], env=env, stdout=log, stderr=subprocess.STDOUT,
+                         cwd=REPO)
+        ours.add(proc.pid)
         # four worker main processes, their pool children and beat
-        wait_for(lambda: len(descendants(serve.pid)) >= 9, timeout=120, interval=0.5,
+        wait_for(lambda: len(descendants(proc.pid)) >= 9, timeout=120, interval=0.5,
                  what="the embedded workers, their pool children and beat")
+        wait_for(lambda: httpx.get(f"http://127.0.0.1:{port}/healthz").status_code == 200,
+                 timeout=60, interval=0.3, what="pirqa serve to answer")
         time.sleep(2)
-        family = descendants(serve.pid)
+        family = descendants(proc.pid)
+        ours.update(family)
+        return proc, family
+
+    procs: list[subprocess.Popen] = []
+    try:
+        first, family = serve()
+        procs.append(first)
         assert not stale.exists()  # swept before the workers started
-        took = kill9_alone(serve, family,
+        took = kill9_alone(first, family,
                            what="every worker, pool child and beat to die with pirqa serve")
         print(f"kill -9 of pirqa serve: {len(family)} descendants, all gone in {took:.1f} s")
+        # started again on the same data folder: the lock died with the first one, and the
+        # only processes of this folder are the new serve's (one beat, not two)
+        second, family = serve()
+        procs.append(second)
+        assert processes_with_env("PIRQA_DATA_DIR", str(settings.data_dir)) == \
+            {second.pid} | family
+        second.send_signal(signal.SIGTERM)
+        assert second.wait(timeout=60) == 0
+        wait_for(lambda: not any(running(p) for p in family), timeout=30, interval=0.2,
+                 what="the workers to stop with pirqa serve")
     finally:
-        for p in descendants(serve.pid) | {serve.pid}:
-            try:
-                os.kill(p, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
-        stop_process(serve, timeout=5)
-        log.close()
+        for pid in ours:  # only what this test started, by the pids it recorded
+            if running(pid):
+                os.kill(pid, signal.SIGKILL)
+        for proc in procs:
+            stop_process(proc, timeout=5, group=False)
 
 
-def _seed(settings: Settings, tmp_path: Path) -> tuple[str, str, str]:
-    cloud = tmp_path / "wall.xyz"
-    footprint = write_wall(cloud, length=3.0, height=1.2)
+def _seed(settings: Settings, tmp_path: Path, name: str = "supervised",
+          **wall: float) -> tuple[str, str, str]:
+    cloud = tmp_path / f"{name}.xyz"
+    footprint = write_wall(cloud, **({"length": 3.0, "height": 1.2} | wall))
     store = store_from_settings(settings)
     engine = make_engine(settings.database_url)
     with Session(engine) as session:
-        team = Team(name="supervised")
+        team = Team(name=name)
         session.add(team)
         session.flush()
         site = Site(team_id=team.id, name="s", crs="EPSG:32718", crs_wkt="")
@@ -123,26 +149,69 @@ def test_a_killed_worker_main_process_is_restarted_and_the_job_runs_once(
                  timeout=30, interval=0.2, what="the projection worker to be started again")
         assert not running(old.pid)  # reaped: no zombie
         assert workers.procs[index].pid != old.pid
-        with Session(engine) as session:
-            job = create_job(session, team_id=team_id, kind="project",
-                             structure_id=structure_id, upload_id=upload_id)
-            job_id = job.id
-            mark_enqueued(session, job_id, task_id=q.enqueue_job(job_id, "project"))
-
-        def finished():
-            with Session(engine) as session:
-                row = get_job(session, job_id)
-                return row.state in ("succeeded", "failed") and (row.state, row.attempts,
-                                                                  row.error)
-
-        state, attempts, error = wait_for(finished, timeout=150, interval=0.5,
-                                          what="the job on the restarted worker")
+        job_id = _submit(engine, team_id, structure_id, upload_id)
+        state, attempts, error = wait_for(lambda: _finished(engine, job_id), timeout=150,
+                                          interval=0.5, what="the job on the restarted worker")
         assert (state, attempts) == ("succeeded", 1), error
+        _assert_artifacts_once(engine, settings, team_id, job_id)
+
+        # a crash mid-job: the main process dies and its pool child with it (a child left
+        # running would finish the job beside the resent one); the supervisor starts the
+        # worker again and the reconciler resends the lost job: it succeeds once
+        ids = _seed(settings, tmp_path, "supervised-long", length=30.0, height=2.0, step=0.015)
+        long_job = _submit(engine, *ids)
+        wait_for(lambda: _state(engine, long_job) == "running", timeout=90, interval=0.05,
+                 what="the long job to start")
+        main = workers.procs[index]
+        pool = children(main.pid)
+        assert pool, "the projection worker has no pool child"
+        os.kill(main.pid, signal.SIGKILL)
+        assert _state(engine, long_job) == "running"  # killed mid-job
+        wait_for(lambda: not any(running(p) for p in pool), timeout=10, interval=0.1,
+                 what="the pool child to die with its main process")
+        state, attempts, error = wait_for(lambda: _finished(engine, long_job), timeout=240,
+                                          interval=0.5, what="the job killed mid-way")
+        assert (state, attempts) == ("succeeded", 2), error
+        assert workers.restarts[index] == 2
+        _assert_artifacts_once(engine, settings, ids[0], long_job)
         assert workers.alive()
     finally:
         workers.stop(timeout=10)
         engine.dispose()
     assert not workers.alive()
+
+
+def _submit(engine, team_id: str, structure_id: str, upload_id: str) -> str:
+    with Session(engine) as session:
+        job = create_job(session, team_id=team_id, kind="project",
+                         structure_id=structure_id, upload_id=upload_id)
+        mark_enqueued(session, job.id, task_id=q.enqueue_job(job.id, "project"))
+        return job.id
+
+
+def _state(engine, job_id: str) -> str:
+    with Session(engine) as session:
+        return get_job(session, job_id).state
+
+
+def _finished(engine, job_id: str):
+    with Session(engine) as session:
+        row = get_job(session, job_id)
+        return row.state in ("succeeded", "failed") and (row.state, row.attempts, row.error)
+
+
+def _assert_artifacts_once(engine, settings: Settings, team_id: str, job_id: str) -> None:
+    """Each artifact once, and no object under the job's prefix that no row names."""
+    from sqlalchemy import select
+
+    from pirqa.db import Artifact
+
+    with Session(engine) as session:
+        rows = session.scalars(select(Artifact).where(Artifact.job_id == job_id)).all()
+        keys = sorted(a.object_key for a in rows)
+        assert rows and len({a.name for a in rows}) == len(rows)
+    stored = store_from_settings(settings).list(f"teams/{team_id}/jobs/{job_id}/")
+    assert sorted(o.key for o in stored) == keys
 
 
 # ------------------------------- 9. X-Forwarded-For was trusted from loopback (uvicorn's default)
