@@ -8,9 +8,15 @@
 #   docker compose exec api pirqa admin create-key --team NAME --role member
 #
 # Published ports: the API (8000), MinIO's S3 API (9000, for presigned URLs) and, on loopback
-# only, Grafana (3000, over HTTP: reach it through an SSH tunnel or a TLS proxy) and
-# Prometheus (9090). Secrets and the public S3 address come from the environment (or an
-# .env file): compose refuses to start while one is unset.
+# only, Grafana (3000, over HTTP: reach it through an SSH tunnel or a TLS proxy), Prometheus
+# (9090) and Alertmanager (9093). Secrets, the public S3 address and the alert webhook come
+# from the environment (or an .env file): compose refuses to start while one is unset.
+#
+# Every service has CPU and memory limits (deploy.resources.limits, honoured by
+# `docker compose up`): one job cannot starve the database or the broker. A worker over its
+# memory limit is killed by the kernel and restarted (restart: unless-stopped); the
+# reconciler resends its job, which fails with the reason after PIRQA_JOB_MAX_ATTEMPTS.
+# The workers' limits are set by PIRQA_*_CPUS / PIRQA_*_MEMORY (defaults below).
 
 name: pirqa
 
@@ -73,6 +79,11 @@ x-after-migrations: &after-migrations
   migrate:
     condition: service_completed_successfully
 
+# limits of the small services (the big ones set theirs)
+x-small: &small-limits
+  resources:
+    limits: {cpus: "1", memory: 1g}
+
 x-worker-health: &worker-health
   test: ["CMD", "python", "-c",
          "import urllib.request; urllib.request.urlopen('http://127.0.0.1:9101/metrics', timeout=3)"]
@@ -95,13 +106,20 @@ services:
       interval: 5s
       timeout: 3s
       retries: 20
+    deploy:
+      resources:
+        limits: {cpus: "2", memory: 2g}
     restart: unless-stopped
 
   redis:
     image: redis:7.4.1-bookworm
     # the broker only carries job ids; Postgres holds job state and the reconciler resends
     # what a restart loses, but keeping the queue on disk saves that wait
-    command: ["redis-server", "--appendonly", "yes", "--save", ""]
+    # below its memory limit (the kernel would kill it at the limit), and never evicting: an
+    # evicted message is a job the reconciler must find and resend; a full Redis refuses
+    # writes instead (the job rows stay in PostgreSQL and the reconciler sends them later)
+    command: ["redis-server", "--appendonly", "yes", "--save", "", "--maxmemory", "768mb",
+              "--maxmemory-policy", "noeviction"]
     volumes:
       - redis-data:/data
     healthcheck:
@@ -109,6 +127,7 @@ services:
       interval: 5s
       timeout: 3s
       retries: 20
+    deploy: *small-limits
     restart: unless-stopped
 
   minio:
@@ -126,6 +145,9 @@ services:
       interval: 5s
       timeout: 5s
       retries: 20
+    deploy:
+      resources:
+        limits: {cpus: "2", memory: 2g}
     restart: unless-stopped
 
   minio-init:
@@ -142,6 +164,9 @@ services:
         mc alias set pirqa http://minio:9000 "$$MINIO_ROOT_USER" "$$MINIO_ROOT_PASSWORD" &&
         mc mb --ignore-existing pirqa/pirqa &&
         mc anonymous set none pirqa/pirqa
+    deploy:
+      resources:
+        limits: {cpus: "0.5", memory: 256m}
     restart: "no"
 
   migrate:
@@ -150,6 +175,9 @@ services:
     depends_on:
       postgres:
         condition: service_healthy
+    deploy:
+      resources:
+        limits: {cpus: "1", memory: 512m}
     restart: "no"
 
   api:
@@ -171,6 +199,11 @@ services:
       timeout: 5s
       retries: 5
       start_period: 20s
+    deploy:
+      resources:
+        limits:  # two API processes
+          cpus: ${PIRQA_API_CPUS:-2}
+          memory: ${PIRQA_API_MEMORY:-2g}
 
   projector:
     <<: *app
@@ -178,6 +211,14 @@ services:
               "--metrics-port", "9101"]
     depends_on: *after-migrations
     healthcheck: *worker-health
+    deploy:
+      resources:
+        # two jobs at once; a job reads at most PIRQA_MAX_JOB_POINTS (40 M) points, and a
+        # decoded point cost a projection worker about 92 bytes (20 M points took one from
+        # 345 MB to 2.19 GB): 2 x 3.7 GB for the points, and the worker itself
+        limits:
+          cpus: ${PIRQA_PROJECTOR_CPUS:-2}
+          memory: ${PIRQA_PROJECTOR_MEMORY:-9g}
 
   inferencer:
     <<: *app
@@ -194,6 +235,9 @@ services:
       CUDA_VISIBLE_DEVICES: "0"
     deploy:
       resources:
+        limits:
+          cpus: ${PIRQA_INFERENCER_CPUS:-4}
+          memory: ${PIRQA_INFERENCER_MEMORY:-8g}
         reservations:
           devices:
             - driver: nvidia
@@ -212,6 +256,13 @@ services:
               "--metrics-port", "9101"]
     depends_on: *after-migrations
     healthcheck: *worker-health
+    deploy:
+      resources:
+        # the base network on a 384 x 9353 image peaked at 1.1 GB (BENCHMARKS.md), the
+        # mesh and the clouds of one structure come on top
+        limits:
+          cpus: ${PIRQA_INFERENCER_CPUS:-4}
+          memory: ${PIRQA_INFERENCER_MEMORY:-8g}
 
   trainer:
     <<: *app
@@ -226,6 +277,11 @@ services:
       PIRQA_TRAIN_DEVICE: cpu
     depends_on: *after-migrations
     healthcheck: *worker-health
+    deploy:
+      resources:
+        limits:
+          cpus: ${PIRQA_TRAINER_CPUS:-4}
+          memory: ${PIRQA_TRAINER_MEMORY:-8g}
 
   # the GPU trainer: `docker compose --profile gpu up -d --scale trainer=0`. One service per
   # GPU: copy this one as trainer-gpu-1 with CUDA_VISIBLE_DEVICES "1", and so on; each
@@ -245,6 +301,9 @@ services:
       PIRQA_TRAIN_DEVICE: cuda
     deploy:
       resources:
+        limits:
+          cpus: ${PIRQA_TRAINER_CPUS:-4}
+          memory: ${PIRQA_TRAINER_MEMORY:-8g}
         reservations:
           devices:
             - driver: nvidia
@@ -262,6 +321,7 @@ services:
       <<: [*pirqa-env, *pirqa-train-env]
     depends_on: *after-migrations
     healthcheck: *worker-health
+    deploy: *small-limits
 
   prometheus:
     image: prom/prometheus:v2.55.1
@@ -277,11 +337,48 @@ services:
     depends_on:
       api:
         condition: service_healthy
+      alertmanager:
+        condition: service_healthy
     healthcheck:
       test: ["CMD", "wget", "-q", "-O", "/dev/null", "http://127.0.0.1:9090/-/healthy"]
       interval: 10s
       timeout: 5s
       retries: 5
+    deploy:
+      resources:
+        limits: {cpus: "1", memory: 2g}
+    restart: unless-stopped
+
+  # routes the alerts of deploy/alerts.yml (deploy/alertmanager.yml): grouped, repeated, to
+  # the webhook PIRQA_ALERT_WEBHOOK_URL (a chat or paging service's incoming webhook, or any
+  # HTTP receiver of Alertmanager's JSON); silences at http://127.0.0.1:9093
+  alertmanager:
+    image: prom/alertmanager:v0.27.0
+    user: "65534:65534"
+    # the webhook URL (it carries the receiver's token) goes to a file on the tmpfs, which
+    # the configuration reads (url_file): it is never written into a config on disk
+    entrypoint: ["/bin/sh", "-c"]
+    command:
+      - >-
+        umask 077 && printf '%s' "$$PIRQA_ALERT_WEBHOOK_URL" > /tmp/webhook-url &&
+        exec /bin/alertmanager --config.file=/etc/alertmanager/alertmanager.yml
+        --storage.path=/alertmanager --web.listen-address=:9093
+    environment:
+      PIRQA_ALERT_WEBHOOK_URL: ${PIRQA_ALERT_WEBHOOK_URL:?set PIRQA_ALERT_WEBHOOK_URL, where Alertmanager sends the alerts}
+    read_only: true
+    tmpfs:
+      - /tmp
+    volumes:
+      - ./deploy/alertmanager.yml:/etc/alertmanager/alertmanager.yml:ro
+      - alertmanager-data:/alertmanager
+    ports:
+      - "127.0.0.1:9093:9093"
+    healthcheck:
+      test: ["CMD", "wget", "-q", "-O", "/dev/null", "http://127.0.0.1:9093/-/healthy"]
+      interval: 10s
+      timeout: 5s
+      retries: 5
+    deploy: *small-limits
     restart: unless-stopped
 
   grafana:
@@ -304,6 +401,7 @@ services:
       interval: 10s
       timeout: 5s
       retries: 5
+    deploy: *small-limits
     restart: unless-stopped
 
 volumes:
@@ -312,4 +410,5 @@ volumes:
   minio-data:
   pirqa-work:
   prometheus-data:
+  alertmanager-data:
   grafana-data:

@@ -1,6 +1,6 @@
-# Alert rules for the compose stack (loaded by deploy/prometheus.yml). Routing them to people
-# needs an Alertmanager, which the compose file does not run: add one and point Prometheus at
-# it (alerting.alertmanagers), or read them at http://127.0.0.1:9090/alerts.
+# Alert rules for the compose stack (loaded by deploy/prometheus.yml). Prometheus sends them to
+# the compose file's Alertmanager, which routes them by severity (deploy/alertmanager.yml);
+# they also show at http://127.0.0.1:9090/alerts.
 groups:
   - name: pirqa
     rules:

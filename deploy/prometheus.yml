@@ -8,6 +8,12 @@ global:
 rule_files:
   - /etc/prometheus/alerts.yml
 
+# the alerts of alerts.yml go to Alertmanager (deploy/alertmanager.yml), which routes them
+alerting:
+  alertmanagers:
+    - static_configs:
+        - targets: ["alertmanager:9093"]
+
 scrape_configs:
   - job_name: api
     metrics_path: /metrics
@@ -29,6 +35,10 @@ scrape_configs:
   - job_name: beat
     static_configs:
       - targets: ["beat:9101"]
+
+  - job_name: alertmanager
+    static_configs:
+      - targets: ["alertmanager:9093"]
 
   - job_name: prometheus
     static_configs:

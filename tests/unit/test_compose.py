@@ -1,5 +1,6 @@
-"""The deployment files, checked without Docker: docker-compose.yml, the Dockerfile,
-deploy/prometheus.yml and the Grafana dashboard."""
+"""The deployment files, checked without Docker (no `docker compose` on the development
+machines): docker-compose.yml, the Dockerfile, deploy/prometheus.yml, deploy/alerts.yml,
+deploy/alertmanager.yml and the Grafana dashboard."""
 
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ import yaml
 from pirqa import metrics
 
 ROOT = Path(__file__).resolve().parents[2]
-INFRA = {"postgres", "redis", "minio", "minio-init", "prometheus", "grafana"}
+INFRA = {"postgres", "redis", "minio", "minio-init", "prometheus", "alertmanager", "grafana"}
 APP = {"migrate", "api", "projector", "inferencer", "inferencer-cpu", "trainer", "trainer-gpu",
        "beat"}
 WORKERS = {"projector", "inferencer", "inferencer-cpu", "trainer", "trainer-gpu", "beat"}
@@ -80,7 +81,7 @@ def test_gpu_inferencer_reserves_a_gpu_under_its_profile(services: dict) -> None
     assert "--concurrency" in gpu["command"]
     assert gpu["command"][gpu["command"].index("--concurrency") + 1] == "1"
     cpu = services["inferencer-cpu"]
-    assert "profiles" not in cpu and "deploy" not in cpu
+    assert "profiles" not in cpu and "reservations" not in cpu["deploy"]["resources"]
     assert cpu["command"][cpu["command"].index("--queues") + 1] == "inference"
 
 
@@ -95,7 +96,7 @@ def test_gpu_trainer_reserves_a_gpu_and_trainer_settings_reach_trainer_and_beat(
     assert gpu["environment"]["CUDA_VISIBLE_DEVICES"] == "0"
     assert gpu["command"][gpu["command"].index("--concurrency") + 1] == "1"
     cpu = services["trainer"]
-    assert "profiles" not in cpu and "deploy" not in cpu
+    assert "profiles" not in cpu and "reservations" not in cpu["deploy"]["resources"]
     # every PIRQA_TRAIN_* setting, with its compose default, parses as the trainer reads it
     train_vars = {"PIRQA_TRAIN_MIN_NEW_STRUCTURES", "PIRQA_TRAIN_SHARED_TEAMS",
                   "PIRQA_TRAIN_STEPS", "PIRQA_TRAIN_BATCH_SIZE", "PIRQA_TRAIN_CROP_WIDTH",
@@ -132,14 +133,15 @@ def test_app_services_run_as_non_root(services: dict) -> None:
             assert re.search(r"^USER pirqa$", stage, re.M), name
     for name in APP:
         assert services[name]["user"] == "10001:10001", name
-    for name in ("prometheus", "grafana"):
+    for name in ("prometheus", "alertmanager", "grafana"):
         assert not str(services[name]["user"]).startswith("0")
 
 
 def test_only_the_needed_ports_are_published(services: dict) -> None:
     published = {name: svc["ports"] for name, svc in services.items() if "ports" in svc}
     assert published == {"api": ["8000:8000"], "grafana": ["127.0.0.1:3000:3000"],
-                         "minio": ["9000:9000"], "prometheus": ["127.0.0.1:9090:9090"]}
+                         "minio": ["9000:9000"], "prometheus": ["127.0.0.1:9090:9090"],
+                         "alertmanager": ["127.0.0.1:9093:9093"]}
 
 
 def test_environment_points_at_the_compose_services(services: dict) -> None:
@@ -160,7 +162,7 @@ def test_prometheus_scrapes_the_api_and_every_worker(services: dict) -> None:
     targets = {t for job in config["scrape_configs"] for sc in job["static_configs"]
                for t in sc["targets"]}
     hosts = {t.split(":")[0] for t in targets} - {"127.0.0.1"}
-    assert hosts == {"api"} | WORKERS
+    assert hosts == {"api", "alertmanager"} | WORKERS
     for name in WORKERS:
         cmd = services[name]["command"]
         port = cmd[cmd.index("--metrics-port") + 1]
@@ -211,7 +213,7 @@ def test_secrets_and_the_public_s3_endpoint_must_be_set() -> None:
     text = (ROOT / "docker-compose.yml").read_text()
     assert "change-me" not in text
     for var in ("POSTGRES_PASSWORD", "MINIO_ROOT_PASSWORD", "PIRQA_SECRET_KEY",
-                "GRAFANA_ADMIN_PASSWORD", "PIRQA_S3_PUBLIC_ENDPOINT"):
+                "GRAFANA_ADMIN_PASSWORD", "PIRQA_S3_PUBLIC_ENDPOINT", "PIRQA_ALERT_WEBHOOK_URL"):
         assert re.search(r"\$\{" + var + r":\?[^}]+\}", text), var
         assert not re.search(r"\$\{" + var + r":-", text), var
     env = yaml.safe_load(text)["services"]["api"]["environment"]
@@ -239,3 +241,91 @@ def test_prometheus_loads_alert_rules_on_metrics_pirqa_defines(services: dict) -
     assert used and used <= metrics.metric_names(), used - metrics.metric_names()
     for rule in alerts.values():
         assert rule["for"] and rule["labels"]["severity"] in ("warning", "critical")
+
+
+# ------------------------------------------- issue 15, round two: limits and Alertmanager
+
+
+def _size(text: str) -> int:
+    """Bytes of a compose memory size (``512m``, ``2g``)."""
+    number, unit = re.fullmatch(r"(\d+(?:\.\d+)?)([kmg]?)b?", str(text).lower()).groups()
+    return int(float(number) * 1024 ** " kmg".index(unit or " "))
+
+
+def _default(value: object) -> str:
+    """A compose value with its ``${VAR:-default}`` resolved to the default."""
+    return re.sub(r"^\$\{[A-Z_]+:-(.*)\}$", r"\1", str(value))
+
+
+def test_every_service_has_cpu_and_memory_limits(services: dict) -> None:
+    limits = {}
+    for name, svc in services.items():
+        lim = svc.get("deploy", {}).get("resources", {}).get("limits")
+        assert lim and {"cpus", "memory"} <= set(lim), f"{name} has no CPU and memory limits"
+        cpus, memory = float(_default(lim["cpus"])), _size(_default(lim["memory"]))
+        assert 0 < cpus <= 16 and 128 * 1024**2 <= memory <= 64 * 1024**3, (name, lim)
+        limits[name] = cpus, memory
+    # a worker gets a core per task it runs at once, the API one per API process
+    for name, svc in services.items():
+        cmd = svc.get("command", [])
+        for flag in ("--concurrency", "--api-workers"):
+            if flag in cmd:
+                assert limits[name][0] >= int(cmd[cmd.index(flag) + 1]), name
+    # the projector holds two jobs of the largest cloud a job may read
+    from pirqa.config import Settings
+
+    per_point = (2.19e9 - 345e6) / 20e6  # finding 2: 20 M decoded points, 345 MB -> 2.19 GB
+    assert limits["projector"][1] >= 2 * Settings().max_job_points * per_point
+    # the GPU services keep their device reservations beside the limits
+    for name in ("inferencer", "trainer-gpu"):
+        assert services[name]["deploy"]["resources"]["reservations"]["devices"]
+
+
+def test_redis_stays_under_its_limit_and_never_evicts_a_message(services: dict) -> None:
+    cmd = services["redis"]["command"]
+    maxmemory = _size(cmd[cmd.index("--maxmemory") + 1])
+    limit = _size(services["redis"]["deploy"]["resources"]["limits"]["memory"])
+    assert maxmemory <= 0.8 * limit
+    assert cmd[cmd.index("--maxmemory-policy") + 1] == "noeviction"
+
+
+def test_prometheus_sends_its_alerts_to_the_alertmanager_service(services: dict) -> None:
+    config = yaml.safe_load((ROOT / "deploy" / "prometheus.yml").read_text())
+    targets = [t for am in config["alerting"]["alertmanagers"]
+               for sc in am["static_configs"] for t in sc["targets"]]
+    assert targets == ["alertmanager:9093"]
+    am = services["alertmanager"]
+    assert services["prometheus"]["depends_on"]["alertmanager"] == {
+        "condition": "service_healthy"}
+    command = " ".join(am["command"])
+    assert "--config.file=/etc/alertmanager/alertmanager.yml" in command
+    assert "--web.listen-address=:9093" in command and "9093" in str(am["healthcheck"]["test"])
+    assert "./deploy/alertmanager.yml:/etc/alertmanager/alertmanager.yml:ro" in am["volumes"]
+    assert any(v.endswith(":/alertmanager") for v in am["volumes"])  # silences survive
+    assert "--storage.path=/alertmanager" in command
+    assert am["read_only"] is True and "/tmp" in am["tmpfs"]
+
+
+def test_alertmanager_routes_every_alert_to_a_defined_receiver(services: dict) -> None:
+    config = yaml.safe_load((ROOT / "deploy" / "alertmanager.yml").read_text())
+    receivers = {r["name"]: r for r in config["receivers"]}
+    route = config["route"]
+    used = {route["receiver"]} | {r["receiver"] for r in route.get("routes", [])}
+    assert used <= set(receivers), used - set(receivers)
+    assert {"alertname", "job"} <= set(route["group_by"])
+    # every severity of the alert rules has its route (and nothing is routed to nowhere)
+    rules = yaml.safe_load((ROOT / "deploy" / "alerts.yml").read_text())
+    severities = {r["labels"]["severity"] for g in rules["groups"] for r in g["rules"]}
+    routed = {m.split("=", 1)[1].strip('"') for r in route["routes"] for m in r["matchers"]
+              if m.startswith("severity=")}
+    assert severities == routed == {"warning", "critical"}
+    for receiver in receivers.values():
+        hooks = receiver.get("webhook_configs", [])
+        assert hooks, f"receiver {receiver['name']} sends nowhere"
+        for hook in hooks:
+            # the URL carries the receiver's token: read from the file the entrypoint
+            # writes from PIRQA_ALERT_WEBHOOK_URL, never written in the config
+            assert "url" not in hook and hook["url_file"] == "/tmp/webhook-url"
+            assert "> /tmp/webhook-url" in " ".join(services["alertmanager"]["command"])
+    env = services["alertmanager"]["environment"]
+    assert re.fullmatch(r"\$\{PIRQA_ALERT_WEBHOOK_URL:\?[^}]+\}", env["PIRQA_ALERT_WEBHOOK_URL"])
