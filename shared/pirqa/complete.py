@@ -181,6 +181,7 @@ def complete_structure(cloud: PointCloud, footprint: Footprint, generator=None, 
                  pixels=int(image_in.mask.size), pixels_observed=int(image_in.mask.sum()),
                  timings_s=timings, seconds=round(time.perf_counter() - t0, 3),
                  guide_max_m=float(image_in.guide.max()), guide_min_m=float(image_in.guide.min()))
+    stats["texture"] = texture_stats(image_in, image_out)
     if adaptation is not None:
         stats["adaptation"] = adaptation
     if result_mesh is not None:
@@ -237,6 +238,44 @@ def face_pixels(image: McopImage) -> np.ndarray:
     turn = np.where((rot > 0).any(axis=0), np.argmax(rot > 0, axis=0), image.height)
     rows = np.arange(image.height)[:, None] < turn[None, :]
     return rows & within_footprint(image)[None, :]
+
+
+def texture_stats(image_in: McopImage, image_out: McopImage) -> dict:
+    """How the restored texture compares with the evidence (no truth needed).
+
+    On the structure's faces (:func:`face_pixels`): the mean colour (0..255) of the restored
+    and of the observed pixels, and their local spread: the colour standard deviation in
+    5 x 5 neighbourhoods (x 255), each computed over pixels of its own kind only (restored
+    pixels among restored ones, observed among observed), with the ratio restored over
+    observed. A flat fill has a ratio near 0; a restoration as textured as the site's own
+    stone near 1.
+    """
+    faces = face_pixels(image_in)
+    restored, observed = faces & ~image_in.mask, faces & image_in.mask
+    out: dict = {"restored_pixels": int(restored.sum()), "observed_pixels": int(observed.sum())}
+    if not restored.any() or not observed.any():
+        return out
+    rgb = np.clip(np.nan_to_num(image_out.channels[:3]), 0.0, 1.0)
+    s_r = float(_masked_spread(rgb, restored)[restored].mean())
+    s_o = float(_masked_spread(rgb, observed)[observed].mean())
+    out.update(color_mean_restored=[round(float(v) * 255, 2) for v in rgb[:, restored].mean(1)],
+               color_mean_observed=[round(float(v) * 255, 2) for v in rgb[:, observed].mean(1)],
+               spread_restored=round(s_r * 255, 3), spread_observed=round(s_o * 255, 3),
+               spread_ratio_to_observed=round(s_r / max(s_o, 1e-9), 4))
+    return out
+
+
+def _masked_spread(rgb: np.ndarray, where: np.ndarray, size: int = 5) -> np.ndarray:
+    """(H, W) mean over channels of the colour standard deviation of the ``where`` pixels
+    in each ``size`` x ``size`` neighbourhood."""
+    from scipy.ndimage import uniform_filter
+
+    w = where.astype(np.float64)
+    n = np.maximum(uniform_filter(w, size, mode="constant"), 1e-12)
+    x = rgb.astype(np.float64) * w
+    mean = uniform_filter(x, (1, size, size), mode="constant") / n
+    sq = uniform_filter(x * rgb, (1, size, size), mode="constant") / n
+    return np.sqrt(np.clip(sq - mean * mean, 0.0, None)).mean(axis=0)
 
 
 def observed_share(image: McopImage, *, cell_m: float = 0.1) -> float:

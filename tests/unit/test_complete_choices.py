@@ -87,6 +87,25 @@ def test_patchmatch_copies_texture_where_telea_smooths(wall):
     assert patch > 2 * telea and patch > 0.3 * truth
 
 
+def test_report_tells_a_flat_fill_from_a_textured_one(wall, tmp_path):
+    """report.json's texture block: the restored pixels' local spread against the observed
+    ones (no truth needed), and their mean colours."""
+    cloud, fp, _ = wall
+    texture = {}
+    for method in ("telea", "patchmatch"):
+        result = complete_structure(cloud, fp, None, method=method, mesh=False, guide=2.0)
+        paths = write_artifacts(result, tmp_path / method)
+        texture[method] = json.loads(paths["report.json"].read_text())["texture"]
+    flat, copied = texture["telea"], texture["patchmatch"]
+    assert flat["restored_pixels"] > 1000 and flat["observed_pixels"] > 1000
+    assert flat["spread_observed"] == pytest.approx(copied["spread_observed"], rel=1e-6)
+    assert flat["spread_ratio_to_observed"] < 0.5 * copied["spread_ratio_to_observed"]
+    assert copied["spread_ratio_to_observed"] > 0.4
+    for t in (flat, copied):  # both fills keep the site's colours
+        assert max(abs(a - b) for a, b in zip(t["color_mean_restored"],
+                                              t["color_mean_observed"], strict=True)) < 40
+
+
 def test_unknown_method_and_negative_budget_are_refused(wall, generator):
     cloud, fp, _ = wall
     with pytest.raises(PirqaInputError, match="unknown method 'magic'"):
