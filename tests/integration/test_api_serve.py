@@ -9,6 +9,7 @@ import sys
 import time
 from pathlib import Path
 
+import fixtures_services as fx
 import httpx
 import pytest
 from fixtures_services import free_port, processes_with_env, spawn, stop_process, wait_for
@@ -106,6 +107,35 @@ def test_serve_runs_several_api_processes_on_postgres(tmp_path: Path, pg_url: st
             assert not Path(f"/proc/{pid}").exists() or \
                 "zombie" in Path(f"/proc/{pid}/status").read_text()
     finally:
+        if proc.poll() is None:
+            stop_process(proc, timeout=10)
+
+
+def test_kill9_of_serve_with_several_api_processes_leaves_none_answering(
+        tmp_path: Path, pg_url: str) -> None:
+    """uvicorn's worker processes outlived a ``kill -9`` of ``pirqa serve --api-workers 2``
+    and went on answering on its port; now each dies with it."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PIRQA_")}
+    env.update({"PIRQA_DATA_DIR": str(tmp_path / "var"), "PIRQA_DATABASE_URL": pg_url})
+    port = free_port()
+    proc = spawn([sys.executable, "-m", "pirqa.cli", "serve", "--host", "127.0.0.1",
+                  "--port", str(port), "--workers", "no", "--api-workers", "2"],
+                 env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    base = f"http://127.0.0.1:{port}"
+    family: set[int] = set()
+    try:
+        _wait_healthy(proc, base, what="pirqa serve --api-workers 2")
+        wait_for(lambda: len(fx.children(proc.pid)) >= 2, timeout=30, what="two API processes")
+        family = fx.descendants(proc.pid)
+        took = fx.kill9_alone(proc, family, what="the API processes to die with pirqa serve")
+        with pytest.raises(httpx.ConnectError):
+            httpx.get(f"{base}/healthz", timeout=3)
+        print(f"kill -9 of pirqa serve --api-workers 2: {len(family)} descendants, all gone "
+              f"in {took:.1f} s")
+    finally:
+        for pid in family:  # only what this test started
+            if fx.running(pid):
+                os.kill(pid, signal.SIGKILL)
         if proc.poll() is None:
             stop_process(proc, timeout=10)
 

@@ -95,9 +95,12 @@ def run(args: argparse.Namespace) -> int:
         else:
             # each process builds its own app from the environment (engines, pools and
             # Redis clients cannot cross a fork); /metrics adds all of them up through
-            # the shared PROMETHEUS_MULTIPROC_DIR
-            uvicorn.run("services.api.main:create_app", factory=True, host=host, port=port,
-                        workers=api_workers, timeout_keep_alive=KEEP_ALIVE_S,
+            # the shared PROMETHEUS_MULTIPROC_DIR; each dies with this process
+            from pirqa.queue.embedded import PARENT_PID_ENV
+
+            os.environ[PARENT_PID_ENV] = str(os.getpid())
+            uvicorn.run("pirqa.commands.serve:api_process_app", factory=True, host=host,
+                        port=port, workers=api_workers, timeout_keep_alive=KEEP_ALIVE_S,
                         log_level=settings.log_level.lower(), **proxy_options(settings))
     except _Terminated:
         log.info("stopping on SIGTERM")
@@ -108,6 +111,21 @@ def run(args: argparse.Namespace) -> int:
         if metrics_dir is not None:
             shutil.rmtree(metrics_dir, ignore_errors=True)
     return 0
+
+
+def api_process_app():
+    """The app of one of several API processes (uvicorn's factory, run in each of them).
+
+    The process first asks to die with ``pirqa serve`` (``PR_SET_PDEATHSIG``): uvicorn's
+    worker processes outlived a ``kill -9`` of it and went on answering on its port.
+    """
+    from pirqa.queue.embedded import PARENT_PID_ENV, die_with_parent
+    from services.api.main import create_app
+
+    parent = os.environ.get(PARENT_PID_ENV, "")
+    if parent.isdigit():
+        die_with_parent(int(parent))
+    return create_app()
 
 
 def proxy_options(settings) -> dict[str, object]:
