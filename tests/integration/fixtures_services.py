@@ -21,7 +21,7 @@ import sys
 import threading
 import time
 import uuid
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -289,17 +289,53 @@ def redis_up() -> bool:
         return False
 
 
-def lock_redis_db(token: str) -> int:
-    """Lock a Redis database number (1..15) for this test run; others keep theirs."""
+LOCK_KEY = "pirqa:test-lock"
+# replace the lock's value only if it is still the one read (a compare-and-set)
+_TAKE_OVER = ("if redis.call('get', KEYS[1]) == ARGV[1] then "
+              "redis.call('set', KEYS[1], ARGV[2], 'EX', ARGV[3]) return 1 end return 0")
+
+
+def _lock_value(token: str) -> str:
+    """The lock's value: the run's token and its owner (this host, pytest's pid)."""
+    return f"{token}@{socket.gethostname()}:{os.getpid()}"
+
+
+def _owner_gone(value: bytes | None) -> bool:
+    """True if the lock names a process of this host that no longer runs (a test run killed
+    with -9 ran no teardown: its lock would hold the database for the hour of its expiry).
+    Values without an owner (older runs) are never taken over."""
+    if not value:
+        return False
+    _token, _, owner = value.decode(errors="replace").partition("@")
+    host, _, pid = owner.rpartition(":")
+    return host == socket.gethostname() and pid.isdigit() and not running(int(pid))
+
+
+def lock_redis_db(token: str, numbers: Iterable[int] = range(1, 16)) -> int:
+    """Lock a Redis database number (1..15) for this test run; others keep theirs. A lock
+    whose owner died on this host is taken over (its processes died with it: :func:`spawn`)."""
     import redis
 
-    for n in range(1, 16):
+    value = _lock_value(token)
+    for n in numbers:
         client = redis.Redis(REDIS_HOST, REDIS_PORT, db=n)
-        if client.set("pirqa:test-lock", token, nx=True, ex=3600):
+        taken = client.set(LOCK_KEY, value, nx=True, ex=3600)
+        if not taken:
+            held = client.get(LOCK_KEY)
+            taken = _owner_gone(held) and client.eval(_TAKE_OVER, 1, LOCK_KEY, held, value, 3600)
+        if taken:
             client.flushdb()
-            client.set("pirqa:test-lock", token, ex=3600)
+            client.set(LOCK_KEY, value, ex=3600)
             return n
     raise RuntimeError("every Redis database 1..15 is locked by another test run")
+
+
+def lock_token(n: int) -> str | None:
+    """The token of the run that holds database ``n``, if any."""
+    import redis
+
+    value = redis.Redis(REDIS_HOST, REDIS_PORT, db=n).get(LOCK_KEY)
+    return value.decode(errors="replace").partition("@")[0] if value else None
 
 
 def unlock_redis_db(n: int, token: str) -> None:
@@ -307,7 +343,7 @@ def unlock_redis_db(n: int, token: str) -> None:
 
     with contextlib.suppress(redis.RedisError):
         client = redis.Redis(REDIS_HOST, REDIS_PORT, db=n)
-        if client.get("pirqa:test-lock") == token.encode():
+        if lock_token(n) == token:
             client.flushdb()
 
 

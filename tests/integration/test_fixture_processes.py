@@ -16,6 +16,7 @@ import subprocess
 import sys
 import textwrap
 import time
+import uuid
 from pathlib import Path
 
 import pytest
@@ -24,6 +25,8 @@ from fixtures_services import (
     descendants,
     drop_database,
     kill9_alone,
+    lock_redis_db,
+    lock_token,
     running,
     spawn,
     stop_process,
@@ -45,9 +48,9 @@ from fixtures_services import live_api, redis_db, seaweed, stack  # noqa: F401
 
 
 def test_hold_the_stack(stack, live_api, redis_db):
-    import redis
+    from fixtures_services import lock_token
 
-    token = redis.Redis("127.0.0.1", 6379, db=redis_db).get("pirqa:test-lock").decode()
+    token = lock_token(redis_db)
     facts = {{"pid": os.getpid(), "database_url": stack.database_url, "redis_db": redis_db,
              "token": token, "weed": stack.s3.proc.pid,
              "procs": {{name: p.proc.pid for name, p in stack.procs.items()}}}}
@@ -91,6 +94,11 @@ def test_kill9_of_pytest_leaves_none_of_its_fixture_processes(tmp_path: Path) ->
         assert len(family) >= 11, family  # weed, api, 4 workers, 4 pool children, beat
         took = kill9_alone(child, family, what="every process of the killed pytest to die")
         print(f"kill -9 of pytest: {len(family)} processes under it, all gone in {took:.1f} s")
+        # its Redis database is free at once (not after the lock's hour), for the next run
+        n, mine = facts["redis_db"], uuid.uuid4().hex
+        assert lock_token(n) == facts["token"]
+        assert lock_redis_db(mine, numbers=[n]) == n
+        facts["token"] = mine  # unlocked below
     finally:
         for pid in family:  # only processes this test's child started
             if running(pid):
