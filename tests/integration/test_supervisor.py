@@ -17,6 +17,7 @@ from pathlib import Path
 
 import pytest
 from fixtures_services import (
+    FAST_JOBS_ENV,
     children,
     descendants,
     free_port,
@@ -57,8 +58,14 @@ def test_kill9_of_pirqa_serve_leaves_no_worker_or_beat_behind(tmp_path: Path) ->
     (stale / "cloud.laz").write_bytes(b"left by a crashed attempt")
     env = {k: v for k, v in os.environ.items() if not k.startswith("PIRQA_")}
     env.update({"PIRQA_DATA_DIR": str(settings.data_dir), "PIRQA_SECRET_KEY": "embedded",
-                "PYTHONPATH": os.pathsep.join([str(REPO / "shared"), str(REPO)])})
+                "PYTHONPATH": os.pathsep.join([str(REPO / "shared"), str(REPO)]),
+                **FAST_JOBS_ENV})
     ours: set[int] = set()  # every process this test saw under its pirqa serve
+    # a job that is running when pirqa serve is killed: the next serve finishes it
+    init_db(settings.database_url)
+    q.configure(settings)
+    ids = _seed(settings, tmp_path, "killed-serve", length=30.0, height=2.0, step=0.015)
+    engine = make_engine(settings.database_url)
 
     def serve() -> tuple[subprocess.Popen, set[int]]:
         port = free_port()
@@ -82,6 +89,9 @@ def test_kill9_of_pirqa_serve_leaves_no_worker_or_beat_behind(tmp_path: Path) ->
         first, family = serve()
         procs.append(first)
         assert not stale.exists()  # swept before the workers started
+        job_id = _submit(engine, *ids)
+        wait_for(lambda: _state(engine, job_id) == "running", timeout=90, interval=0.05,
+                 what="the job to start")
         took = kill9_alone(first, family,
                            what="every worker, pool child and beat to die with pirqa serve")
         print(f"kill -9 of pirqa serve: {len(family)} descendants, all gone in {took:.1f} s")
@@ -91,6 +101,11 @@ def test_kill9_of_pirqa_serve_leaves_no_worker_or_beat_behind(tmp_path: Path) ->
         procs.append(second)
         assert processes_with_env("PIRQA_DATA_DIR", str(settings.data_dir)) == \
             {second.pid} | family
+        # the job the kill interrupted is resent (its heartbeat stopped) and runs once more
+        state, attempts, error = wait_for(lambda: _finished(engine, job_id), timeout=240,
+                                          interval=0.5, what="the interrupted job")
+        assert (state, attempts) == ("succeeded", 2), error
+        _assert_artifacts_once(engine, settings, ids[0], job_id)
         second.send_signal(signal.SIGTERM)
         assert second.wait(timeout=60) == 0
         wait_for(lambda: not any(running(p) for p in family), timeout=30, interval=0.2,
@@ -101,6 +116,7 @@ def test_kill9_of_pirqa_serve_leaves_no_worker_or_beat_behind(tmp_path: Path) ->
                 os.kill(pid, signal.SIGKILL)
         for proc in procs:
             stop_process(proc, timeout=5, group=False)
+        engine.dispose()
 
 
 def _seed(settings: Settings, tmp_path: Path, name: str = "supervised",
