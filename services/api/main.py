@@ -34,6 +34,7 @@ from services.api.uploads.routes import router as uploads_router
 from services.api.web import routes as web
 from services.api.webhooks import dispatcher as webhook_dispatcher
 from services.api.webhooks.routes import router as webhooks_router
+from services.api.webhooks.targets import AllowList, system_resolver
 
 log = logging.getLogger("pirqa.api")
 
@@ -223,6 +224,10 @@ def create_app(settings: Settings | None = None, *, store: ObjectStore | None = 
     app.state.sessionmaker = make_sessionmaker(app.state.engine)
     app.state.read_sessionmaker = make_sessionmaker(_reading(app.state.engine))
     app.state.store = store or store_from_settings(settings)
+    # where webhooks may post (services/api/webhooks/targets.py); the resolver is the
+    # system's, replaceable (a test stands in for DNS answers that change)
+    app.state.webhook_allow = AllowList.parse(settings.webhook_allow_hosts)
+    app.state.resolve_host = system_resolver
     app.state.auth_limiter = ratelimit.from_settings(settings)
     redact.install()
     install_handlers(app)

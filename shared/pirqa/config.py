@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import ipaddress
 import os
 import re
 from collections.abc import Mapping
@@ -93,6 +94,9 @@ class Settings:
     webhook_backoff_s: float = 5.0
     webhook_timeout_s: float = 10.0
     webhook_interval_s: float = 1.0
+    # webhooks post only to public addresses; these hosts, addresses or CIDR networks
+    # (comma-separated) may be private ("hooks.lan,10.20.0.0/16,127.0.0.1")
+    webhook_allow_hosts: tuple[str, ...] = ()
     # API
     host: str = "127.0.0.1"
     port: int = 8000
@@ -148,6 +152,15 @@ class Settings:
             raise PirqaInputError(f"presigned URLs must expire within {MAX_PRESIGN_TTL_S} s, "
                                   f"got {self.presign_ttl_s}", source=ENV_PREFIX + "PRESIGN_TTL_S")
         object.__setattr__(self, "train_shared_teams", tuple(self.train_shared_teams))
+        object.__setattr__(self, "webhook_allow_hosts", tuple(self.webhook_allow_hosts))
+        for entry in self.webhook_allow_hosts:
+            try:
+                if "/" in entry:
+                    ipaddress.ip_network(entry.strip("[] "), strict=False)
+            except ValueError:
+                raise PirqaInputError(f"{entry!r} is not a network in CIDR form (e.g. "
+                                      "10.0.0.0/8)", source=ENV_PREFIX + "WEBHOOK_ALLOW_HOSTS"
+                                      ) from None
         if self.train_device and not re.fullmatch(r"cpu|cuda(:\d+)?", self.train_device):
             raise PirqaInputError(f"expected cpu, cuda or cuda:N, got {self.train_device!r}",
                                   source=ENV_PREFIX + "TRAIN_DEVICE")

@@ -51,7 +51,8 @@ def api_settings(tmp_path_factory: pytest.TempPathFactory, pg_url: str) -> Setti
     """Settings of the API under test: Postgres, a local store, the embedded broker folders."""
     root = tmp_path_factory.mktemp("api")
     return Settings.from_env({}, data_dir=root, database_url=pg_url, part_size=TEST_PART_SIZE,
-                             max_upload_bytes=TEST_MAX_UPLOAD, secret_key="test-" + root.name)
+                             max_upload_bytes=TEST_MAX_UPLOAD, secret_key="test-" + root.name,
+                             webhook_allow_hosts=("127.0.0.1",))  # the tests' receivers
 
 
 @pytest.fixture(scope="session")

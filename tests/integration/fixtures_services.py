@@ -38,6 +38,7 @@ FAST_JOBS_ENV = {
     "PIRQA_JOB_LOST_AFTER_S": "4",
     "PIRQA_RECONCILE_INTERVAL_S": "1",
     "PIRQA_JOB_MAX_ATTEMPTS": "3",
+    "PIRQA_WEBHOOK_ALLOW_HOSTS": "127.0.0.1",  # the tests' webhook receivers
 }
 
 

@@ -143,6 +143,9 @@ def test_viewer_cannot_write(client, world) -> None:
     for method, path in _operations(client):
         if method == "get" and not path.startswith(INSTITUTION):
             r = _call(client, method, path, ids, a.auth("viewer"), {})
+            if r.status_code == 409:  # the world's upload is open: it has no preview yet
+                assert r.json()["error"]["code"] == "upload_not_committed", (path, r.text)
+                continue
             assert r.status_code in (200, 307), (path, r.text)
 
 

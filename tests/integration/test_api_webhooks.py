@@ -28,7 +28,8 @@ from services.api.webhooks.service import SIGNATURE_HEADER, verify
 pytestmark = pytest.mark.integration
 
 FAST_WEBHOOKS_ENV = {"PIRQA_WEBHOOK_INTERVAL_S": "0.2", "PIRQA_WEBHOOK_BACKOFF_S": "0.3",
-                     "PIRQA_WEBHOOK_TIMEOUT_S": "2", "PIRQA_WEBHOOK_MAX_ATTEMPTS": "6"}
+                     "PIRQA_WEBHOOK_TIMEOUT_S": "2", "PIRQA_WEBHOOK_MAX_ATTEMPTS": "6",
+                     "PIRQA_WEBHOOK_ALLOW_HOSTS": "127.0.0.1"}  # the receiver, allowed
 
 
 @dataclass

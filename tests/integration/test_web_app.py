@@ -25,6 +25,7 @@ import httpx
 import numpy as np
 import pytest
 from fixtures_services import REPO, Stack, member_key
+from receivers import start_receiver
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 
@@ -206,7 +207,8 @@ def test_a_team_restores_a_wall_in_the_browser(browser, stack: Stack, live_api: 
     shot(page, "2-uploaded")
 
     # a webhook for the team's job ends, added in the app; a real receiver on loopback
-    hook_url, received, stop_receiver = receiver()
+    base, posts, stop_receiver = start_receiver()
+    hook_url = base + "/pirqa"
     page.click("nav >> text=Webhooks")
     page.fill("#webhook-url", hook_url)
     page.click("text=Add webhook")
@@ -281,11 +283,14 @@ def test_a_team_restores_a_wall_in_the_browser(browser, stack: Stack, live_api: 
     from services.api.webhooks.service import SIGNATURE_HEADER, verify
 
     deadline = time.monotonic() + 60
-    while not any(b["job"]["id"] == job_id for _h, b, _raw in received) and \
+    def received():
+        return [(h, json.loads(raw), raw) for _path, h, raw in posts]
+
+    while not any(b["job"]["id"] == job_id for _h, b, _raw in received()) and \
             time.monotonic() < deadline:
         time.sleep(0.2)
     stop_receiver()
-    (headers, body, raw), = [r for r in received if r[1]["job"]["id"] == job_id]
+    (headers, body, raw), = [r for r in received() if r[1]["job"]["id"] == job_id]
     assert body["event"] == "job.succeeded"
     assert verify(secret, headers[SIGNATURE_HEADER], raw, now=int(time.time()))
     other.click("nav >> text=Webhooks")
@@ -362,34 +367,6 @@ def test_a_footprint_is_drawn_on_a_laz_surveys_preview(browser, stack: Stack, li
     got = np.array(structure["footprint"]["features"][0]["geometry"]["coordinates"])
     assert np.abs(got - truth).max() < 2 * cell  # within two pixels of the view
     assert not errors, errors
-
-
-def receiver():
-    """An HTTP receiver on 127.0.0.1 that takes every POST: (url, [(headers, json, raw)],
-    stop)."""
-    import threading
-    from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
-
-    got: list[tuple[dict, dict, bytes]] = []
-
-    class Handler(BaseHTTPRequestHandler):
-        def do_POST(self) -> None:  # noqa: N802 - http.server's name
-            raw = self.rfile.read(int(self.headers.get("content-length", 0)))
-            got.append((dict(self.headers), json.loads(raw), raw))
-            self.send_response(204)
-            self.end_headers()
-
-        def log_message(self, *args: object) -> None:
-            pass
-
-    server = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
-    threading.Thread(target=server.serve_forever, daemon=True).start()
-
-    def stop() -> None:
-        server.shutdown()
-        server.server_close()
-
-    return f"http://127.0.0.1:{server.server_address[1]}/pirqa", got, stop
 
 
 def big_wall(n: int, seed: int = 0):

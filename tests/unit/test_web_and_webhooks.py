@@ -9,28 +9,19 @@ import hmac
 from datetime import timedelta
 
 import pytest
-from fastapi.testclient import TestClient
 
-from pirqa import jobs
-from pirqa.commands.admin import create_key, create_team
-from pirqa.config import Settings
-from pirqa.db import WebhookDelivery, init_db, make_sessionmaker, utcnow
+from pirqa.db import WebhookDelivery, make_sessionmaker, utcnow
 from services.api.web.routes import STATIC
 from services.api.webhooks import service as hooks
 
 
 @pytest.fixture
 def embedded(tmp_path):
-    from services.api.main import create_app
+    from conftest import embedded_api
 
-    settings = Settings.from_env({}, data_dir=tmp_path, webhook_interval_s=3600.0)
-    init_db(settings.database_url)
-    app = create_app(settings)
-    _team_id, name = create_team(settings.database_url, "web")
-    key = create_key(settings.database_url, team=name, role="member")[1]
-    with TestClient(app) as client:
-        yield app, client, {"Authorization": f"Bearer {key}"}
-    app.state.engine.dispose()
+    for app, client, auth, _team in embedded_api(tmp_path, webhook_interval_s=3600.0,
+                                                 webhook_allow_hosts=("127.0.0.1",)):
+        yield app, client, auth
 
 
 # ------------------------------------------------------------------------------ the app
@@ -117,11 +108,9 @@ def test_backoff_doubles_up_to_an_hour() -> None:
 
 
 def _finished_job(app, team_id: str) -> str:
-    with make_sessionmaker(app.state.engine)() as s:
-        job = jobs.create_job(s, team_id=team_id, kind="train", params={})
-        jobs.start_attempt(s, job.id, task_id=None)
-        jobs.succeed(s, job.id)
-        return job.id
+    from conftest import finished_job
+
+    return finished_job(app, team_id)
 
 
 def test_outbox_makes_one_delivery_per_job_end_and_retries_it(embedded) -> None:

@@ -251,7 +251,7 @@ def preview_due(session: Session, *, upload: Upload, resend_after_s: float) -> b
     (its message was lost). Records the send; the caller sends after the answer."""
     if upload.state != "committed":
         raise Conflict(f"upload {upload.id} is {upload.state}, not committed; its top-down "
-                       "preview is rendered once it is committed")
+                       "preview is rendered once it is committed", code="upload_not_committed")
     now = utcnow()
     stale = upload.preview_state == PREVIEW_PENDING and (
         upload.preview_sent_at is None
@@ -265,6 +265,9 @@ def preview_due(session: Session, *, upload: Upload, resend_after_s: float) -> b
 
 def preview_image(*, upload: Upload, store: ObjectStore) -> bytes:
     """The PNG of a ready preview; 409 while pending or failed."""
+    if upload.state != "committed":
+        raise Conflict(f"upload {upload.id} is {upload.state}, not committed; its top-down "
+                       "preview is rendered once it is committed", code="upload_not_committed")
     if upload.preview_state != PREVIEW_READY or not upload.preview:
         why = f": {upload.preview_error}" if upload.preview_error else ""
         raise Conflict(f"the preview of upload {upload.id} is "

@@ -24,6 +24,7 @@ import pirqa
 from pirqa.config import Settings
 from services.api.webhooks import service
 from services.api.webhooks.service import SIGNATURE_HEADER, DueDelivery
+from services.api.webhooks.targets import AllowList, Resolver, TargetRefused, check, system_resolver
 
 log = logging.getLogger("pirqa.api.webhooks")
 
@@ -35,15 +36,26 @@ def _error_of(response: httpx.Response) -> str | None:
     return f"the receiver answered {response.status_code}" + (f": {text}" if text else "")
 
 
-async def post(client: httpx.AsyncClient, due: DueDelivery) -> tuple[int | None, str | None]:
-    """POST one delivery; return (HTTP status or None, error or None)."""
+async def post(client: httpx.AsyncClient, due: DueDelivery, *, allow: AllowList,
+               resolve: Resolver = system_resolver) -> tuple[int | None, str | None]:
+    """POST one delivery; return (HTTP status or None, error or None).
+
+    The host is resolved and checked again now (the DNS answer may have changed since the
+    registration) and the request goes to the checked address, the Host header and the TLS
+    server name staying the URL's host."""
+    try:
+        target = await run_in_threadpool(check, due.url, allow, resolve=resolve)
+    except TargetRefused as exc:
+        return None, f"not sent: {exc}"[:500]
     body = json.dumps(due.payload, separators=(",", ":"), sort_keys=True).encode()
     headers = {"Content-Type": "application/json", "User-Agent": f"pirqa/{pirqa.__version__}",
                "X-Pirqa-Event": due.event, "X-Pirqa-Delivery": due.id,
-               "X-Pirqa-Attempt": str(due.attempt),
+               "X-Pirqa-Attempt": str(due.attempt), "Host": target.host_header,
                SIGNATURE_HEADER: service.sign(due.secret, int(time.time()), body)}
+    extensions = {"sni_hostname": target.sni_hostname} if target.sni_hostname else None
     try:
-        response = await client.post(due.url, content=body, headers=headers)
+        response = await client.post(target.url, content=body, headers=headers,
+                                     extensions=extensions)
     except httpx.HTTPError as exc:
         return None, f"could not reach the receiver: {type(exc).__name__}: {exc}"[:500]
     return response.status_code, _error_of(response)
@@ -61,7 +73,8 @@ async def dispatch_once(app: FastAPI, client: httpx.AsyncClient) -> int:
             return service.claim_due(session, lease_s=lease_s)
 
     due = await run_in_threadpool(claim)
-    results = await asyncio.gather(*(post(client, d) for d in due))
+    results = await asyncio.gather(*(post(client, d, allow=app.state.webhook_allow,
+                                          resolve=app.state.resolve_host) for d in due))
 
     def record() -> None:
         with sessionmaker() as session:

@@ -2,7 +2,7 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Query, Response
+from fastapi import APIRouter, Query, Request, Response
 
 from pirqa.db import Webhook
 from services.api.audit import service as audit
@@ -28,14 +28,21 @@ def _get(session, key, webhook_id: str) -> Webhook:
 
 @router.post("/v1/webhooks", response_model=WebhookCreated, status_code=201,
              responses=error_responses(422))
-def create_webhook(body: WebhookCreate, key: WriterKey, session: SessionDep) -> WebhookCreated:
+def create_webhook(body: WebhookCreate, key: WriterKey, session: SessionDep,
+                   request: Request) -> WebhookCreated:
     """Register a URL for the team's job ends; the answer shows the signing secret once.
 
     Each job that ends afterwards (succeeded, failed or cancelled) is POSTed to it as JSON,
     signed in the ``X-Pirqa-Signature`` header: ``t=<unix time>,v1=<hex HMAC-SHA256 of
     "<t>." + body>``; a delivery is tried until the receiver answers 2xx, with back-off.
+
+    The URL's host must resolve to public addresses only (checked again at each delivery):
+    a private, loopback or link-local target is a 422 ``webhook_target_refused`` unless the
+    operator's ``PIRQA_WEBHOOK_ALLOW_HOSTS`` names it.
     """
-    hook = service.create(session, team_id=key.team_id, body=body)
+    state = request.app.state
+    hook = service.create(session, team_id=key.team_id, body=body, allow=state.webhook_allow,
+                          resolve=state.resolve_host)
     audit.record(session, key=key, action="webhook.create", target_type="webhook",
                  target_id=hook.id, details={"url": hook.url})
     return WebhookCreated(**WebhookPublic.model_validate(hook).model_dump(), secret=hook.secret)

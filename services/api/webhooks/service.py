@@ -21,8 +21,10 @@ from sqlalchemy import func, select, update
 from sqlalchemy.orm import Session
 
 from pirqa.db import JOB_FINISHED, Job, Webhook, WebhookDelivery, new_id, utcnow
+from services.api.errors import Invalid
 from services.api.jobs.schemas import JobPublic
 from services.api.webhooks.schemas import WebhookCreate
+from services.api.webhooks.targets import AllowList, Resolver, TargetRefused, check
 
 # a job's finished_at comes from a worker's clock and commits a moment after: look back this
 # far behind the watermark (the unique constraint drops what was already made)
@@ -41,8 +43,14 @@ def list_webhooks(session: Session, *, team_id: str) -> list[Webhook]:
                                 .order_by(Webhook.created_at, Webhook.id)))
 
 
-def create(session: Session, *, team_id: str, body: WebhookCreate) -> Webhook:
-    """Register a URL; jobs that end from now on are posted to it."""
+def create(session: Session, *, team_id: str, body: WebhookCreate, allow: AllowList,
+           resolve: Resolver) -> Webhook:
+    """Register a URL; jobs that end from now on are posted to it. A URL whose host is on a
+    private network (and not on the operator's allow-list) is a 422."""
+    try:
+        check(body.url, allow, resolve=resolve)
+    except TargetRefused as exc:
+        raise Invalid(f"url: {exc}", code="webhook_target_refused") from None
     now = utcnow()
     hook = Webhook(team_id=team_id, url=body.url, description=body.description,
                    secret=body.secret or "whsec_" + secrets.token_urlsafe(32),
