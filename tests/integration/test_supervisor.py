@@ -197,17 +197,23 @@ def test_a_killed_worker_main_process_is_restarted_and_the_job_runs_once(
     assert not workers.alive()
 
 
-def _submit(engine, team_id: str, structure_id: str, upload_id: str) -> str:
+def _submit(engine, team_id: str, structure_id: str, upload_id: str, kind: str = "project",
+            params: dict | None = None) -> str:
     with Session(engine) as session:
-        job = create_job(session, team_id=team_id, kind="project",
+        job = create_job(session, team_id=team_id, kind=kind, params=params or {},
                          structure_id=structure_id, upload_id=upload_id)
-        mark_enqueued(session, job.id, task_id=q.enqueue_job(job.id, "project"))
+        mark_enqueued(session, job.id, task_id=q.enqueue_job(job.id, kind))
         return job.id
 
 
 def _state(engine, job_id: str) -> str:
     with Session(engine) as session:
         return get_job(session, job_id).state
+
+
+def _progress(engine, job_id: str) -> float:
+    with Session(engine) as session:
+        return get_job(session, job_id).progress
 
 
 def _finished(engine, job_id: str):
@@ -228,6 +234,41 @@ def _assert_artifacts_once(engine, settings: Settings, team_id: str, job_id: str
         assert rows and len({a.name for a in rows}) == len(rows)
     stored = store_from_settings(settings).list(f"teams/{team_id}/jobs/{job_id}/")
     assert sorted(o.key for o in stored) == keys
+
+
+def test_an_inference_child_killed_mid_job_is_replaced_and_the_job_runs_once(
+        tmp_path: Path) -> None:
+    """The pool child of the inference worker killed with -9 in the middle of a ``complete``
+    job: the worker starts another child, the reconciler resends the job, and the new child
+    finishes it. The last session saw, in 1 of 5 such kills, the new child die with SIGSEGV
+    and the job use all its attempts; 6 of 6 runs of this on the embedded default
+    (2026-12-20, load 8-14) ended at attempt 2 with no SIGSEGV."""
+    settings = _settings(tmp_path).replace(job_lost_after_s=4)
+    init_db(settings.database_url)
+    q.configure(settings)
+    ids = _seed(settings, tmp_path, "inferred", length=4.0, height=1.0, step=0.04)
+    workers = q.start_embedded_workers(settings, apps=WORKER_APPS)
+    engine = make_engine(settings.database_url)
+    try:
+        index = next(i for i, p in enumerate(workers.procs) if "inference" in " ".join(p.args))
+        job_id = _submit(engine, *ids, kind="complete",
+                         params={"guide_height": 1.0, "mesh": False, "tile": 256})
+        wait_for(lambda: _state(engine, job_id) == "running" and _progress(engine, job_id) > 0.05,
+                 timeout=300, interval=0.1, what="the complete job to be under way")
+        time.sleep(2)
+        child = children(workers.procs[index].pid)
+        assert len(child) == 1, child
+        os.kill(child.pop(), signal.SIGKILL)
+        state, attempts, error = wait_for(lambda: _finished(engine, job_id), timeout=400,
+                                          interval=0.5, what="the job after its child died")
+        assert (state, attempts) == ("succeeded", 2), error
+        _assert_artifacts_once(engine, settings, ids[0], job_id)
+        assert workers.restarts[index] == 0  # the main process never died
+        log = (settings.data_dir / "logs" / "worker-inference.log").read_text(errors="replace")
+        assert "SIGSEGV" not in log and "signal 11" not in log
+    finally:
+        workers.stop(timeout=10)
+        engine.dispose()
 
 
 # ------------------------------- 9. X-Forwarded-For was trusted from loopback (uvicorn's default)
