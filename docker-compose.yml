@@ -4,6 +4,8 @@
 #   docker compose --profile gpu up -d --scale inferencer-cpu=0 --scale trainer=0
 #                                              ... with the GPU inferencer and trainer instead
 #                                              of the CPU ones
+#   docker compose --profile gpu --profile multigpu up -d --scale inferencer-cpu=0 \
+#       --scale trainer=0 --scale trainer-gpu=0   ... one training run on all the GPUs
 #   docker compose exec api pirqa admin create-team NAME
 #   docker compose exec api pirqa admin create-key --team NAME --role member
 #
@@ -308,6 +310,35 @@ services:
           devices:
             - driver: nvidia
               count: 1
+              capabilities: [gpu]
+    depends_on: *after-migrations
+    healthcheck: *worker-health
+
+  # one training run on all of this host's GPUs: `docker compose --profile multigpu up -d
+  # --scale trainer=0`. The job runs `torchrun --nproc_per_node $PIRQA_TRAIN_GPUS -m
+  # pirqa.train_dist`: one DDP rank per GPU (NCCL, cuda:LOCAL_RANK), rank 0 writes the
+  # checkpoints; batch_size is per rank. A job fails with a clear message if the container
+  # sees fewer GPUs than PIRQA_TRAIN_GPUS.
+  trainer-multigpu:
+    <<: *app
+    profiles: ["multigpu"]
+    build:
+      <<: *app-build
+      target: gpu
+    image: pirqa/gpu:0.1.0
+    command: ["pirqa", "worker", "--queues", "training", "--concurrency", "1",
+              "--metrics-port", "9101"]
+    environment:
+      <<: [*pirqa-env, *pirqa-train-env]
+      PIRQA_TRAIN_DEVICE: cuda
+      PIRQA_TRAIN_PROCESSES: ${PIRQA_TRAIN_GPUS:-2}
+    shm_size: "8gb"  # NCCL between the ranks goes through shared memory
+    deploy:
+      resources:
+        reservations:
+          devices:
+            - driver: nvidia
+              count: all
               capabilities: [gpu]
     depends_on: *after-migrations
     healthcheck: *worker-health

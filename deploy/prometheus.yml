@@ -30,7 +30,7 @@ scrape_configs:
 
   - job_name: trainer
     static_configs:
-      - targets: ["trainer:9101", "trainer-gpu:9101"]
+      - targets: ["trainer:9101", "trainer-gpu:9101", "trainer-multigpu:9101"]
 
   - job_name: beat
     static_configs:

@@ -9,10 +9,12 @@ Its stages:
    so every attempt trains on the same images; the parent is the scope's active version.
 2. ``patchbank``: the scope's patch bank is read from the object store, grown with the images it
    does not hold yet and written back.
-3. ``train``: checkpoints go to ``teams/<team>/models/<version>/`` (``shared/models/<version>/``
-   for the institution's model) through :class:`StoreCheckpoints`; a job whose worker was killed
-   is delivered again (``acks_late`` on worker loss, or the reconciler once its heartbeat stops)
-   and resumes from ``last.pt`` at the step it reached. Progress is step / steps.
+3. ``train``: in this process, or on ``PIRQA_TRAIN_PROCESSES`` ranks through torchrun
+   (:mod:`services.trainer.distributed`). Checkpoints go to ``teams/<team>/models/<version>/``
+   (``shared/models/<version>/`` for the institution's model) through
+   :class:`StoreCheckpoints`; a job whose worker was killed is delivered again (``acks_late``
+   on worker loss, or the reconciler once its heartbeat stops) and resumes from ``last.pt`` at
+   the step it reached. Progress is step / steps.
 4. ``evaluate``: candidate and parent complete the same held-out windows with the same synthetic
    masks (:func:`pirqa.train.evaluate` on the held-out columns).
 5. ``record``: metrics, decision and both scores go into the version; it becomes ``active``
@@ -321,8 +323,17 @@ def train_job(ctx: JobContext) -> None:
         def report(record: dict[str, Any]) -> None:
             stage.progress(record["step"] / params.steps)
 
-        result = train(config, train_items, checkpoint_io=checkpoints, resume=True,
-                       log=report, bank=bank, init_from=parent_bytes)
+        processes = current_settings().train_processes
+        if processes > 1:  # DDP through torchrun, one rank per GPU (or gloo on the CPU)
+            from services.trainer.distributed import train_with_torchrun
+
+            result = train_with_torchrun(config, train_items, nproc=processes,
+                                         checkpoints=checkpoints, workdir=ctx.workdir,
+                                         bank=bank, init_from=parent_bytes, log=report,
+                                         map_location=torch_device())
+        else:
+            result = train(config, train_items, checkpoint_io=checkpoints, resume=True,
+                           log=report, bank=bank, init_from=parent_bytes)
         if result.resumed_from:
             log.info("job %s: resumed training from step %d of %d", ctx.job.id,
                      result.resumed_from, params.steps)
@@ -341,7 +352,7 @@ def train_job(ctx: JobContext) -> None:
                "training": {"steps": result.step, "resumed_from": result.resumed_from,
                             "attempt": ctx.job.attempts, "steps_this_attempt":
                             len(result.history), "seconds_this_attempt":
-                            round(time.monotonic() - t0, 3),
+                            round(time.monotonic() - t0, 3), "processes": processes,
                             "config": {"method": params.method, "generator": generator_name,
                                        "crop_width": crop_width, "window": window,
                                        "batch_size": params.batch_size, "seed": params.seed,

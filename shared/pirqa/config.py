@@ -128,6 +128,9 @@ class Settings:
     # where the trainer trains and evaluates: cpu, cuda, cuda:N; empty: the first visible
     # GPU, else the CPU
     train_device: str = ""
+    # ranks of one training run: more than 1 runs it through torchrun (one rank per GPU the
+    # trainer sees, cuda:LOCAL_RANK; gloo ranks on the CPU with PIRQA_TRAIN_DEVICE=cpu)
+    train_processes: int = 1
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "data_dir", Path(self.data_dir).expanduser().resolve())
@@ -139,7 +142,7 @@ class Settings:
                      "upload_retention_s", "retention_interval_s", "auth_fail_burst",
                      "auth_fail_per_minute", "quota_retry_after_s", "api_workers", "db_pool_size",
                      "train_min_new_structures", "train_schedule_interval_s", "train_steps",
-                     "train_batch_size", "train_crop_width", "events_max_s",
+                     "train_batch_size", "train_crop_width", "train_processes", "events_max_s",
                      "webhook_max_attempts", "webhook_backoff_s", "webhook_timeout_s",
                      "webhook_interval_s", "preview_max_px", "preview_resend_after_s"):
             if getattr(self, name) <= 0:
@@ -163,6 +166,11 @@ class Settings:
                                       ) from None
         if self.train_device and not re.fullmatch(r"cpu|cuda(:\d+)?", self.train_device):
             raise PirqaInputError(f"expected cpu, cuda or cuda:N, got {self.train_device!r}",
+                                  source=ENV_PREFIX + "TRAIN_DEVICE")
+        if self.train_processes > 1 and re.fullmatch(r"cuda:\d+", self.train_device):
+            raise PirqaInputError("a run on several processes gives each rank its own GPU "
+                                  "(cuda:LOCAL_RANK of CUDA_VISIBLE_DEVICES); set cuda or cpu, "
+                                  f"not {self.train_device!r}",
                                   source=ENV_PREFIX + "TRAIN_DEVICE")
         if self.task_soft_time_limit_s > self.task_time_limit_s:
             raise PirqaInputError("the soft time limit must not exceed the hard one",

@@ -36,12 +36,12 @@ def _send(session: Session, **kw) -> str:
     return job.id
 
 
-def test_embedded_training_worker_killed_resumes_and_its_version_ends(tmp_path: Path) -> None:
-    from pirqa.train import read_checkpoint
-
+def _embedded_team(tmp_path: Path, **overrides) -> tuple[Settings, object, object, str,
+                                                        list[str]]:
+    """Embedded settings, store and engine; a team whose two walls' projections are sent."""
     settings = Settings.from_env({}, data_dir=tmp_path / "var", secret_key="embedded",
                                  heartbeat_interval_s=1, job_lost_after_s=5,
-                                 reconcile_interval_s=1)
+                                 reconcile_interval_s=1, **overrides)
     init_db(settings.database_url)
     q.configure(settings)
     store = store_from_settings(settings)
@@ -71,16 +71,28 @@ def test_embedded_training_worker_killed_resumes_and_its_version_ends(tmp_path: 
                                      structure_id=structure.id, upload_id=uid,
                                      params=PROJECTION))
         team_id = team.id
+    return settings, store, engine, team_id, projections
 
+
+def _projected(engine, projections: list[str]):
+    """Wait for the projections to succeed; return the job-state lookup."""
+    def state(job_id: str) -> str:
+        with Session(engine) as session:
+            return get_job(session, job_id).state
+
+    wait_for(lambda: all(state(j) in ("succeeded", "failed") for j in projections),
+             timeout=180, interval=0.3, what="the embedded projections")
+    assert [state(j) for j in projections] == ["succeeded", "succeeded"]
+    return state
+
+
+def test_embedded_training_worker_killed_resumes_and_its_version_ends(tmp_path: Path) -> None:
+    from pirqa.train import read_checkpoint
+
+    settings, store, engine, team_id, projections = _embedded_team(tmp_path)
     workers = q.start_embedded_workers(settings, apps=WORKER_APPS)
     try:
-        def state(job_id: str) -> str:
-            with Session(engine) as session:
-                return get_job(session, job_id).state
-
-        wait_for(lambda: all(state(j) in ("succeeded", "failed") for j in projections),
-                 timeout=180, interval=0.3, what="the embedded projections")
-        assert [state(j) for j in projections] == ["succeeded", "succeeded"]
+        state = _projected(engine, projections)
         with Session(engine) as session:
             job_id = _send(session, team_id=team_id, kind="train", params=TRAIN)
 
@@ -115,3 +127,33 @@ def test_embedded_training_worker_killed_resumes_and_its_version_ends(tmp_path: 
     assert training_metrics["resumed_from"] >= step and training_metrics["steps"] == 12
     assert version.state in versions.FINAL
     assert version.state == ("active" if version.metrics["gate"]["promote"] else "rejected")
+
+
+def test_embedded_trainer_runs_a_job_on_two_gloo_ranks_through_torchrun(tmp_path: Path) -> None:
+    """``PIRQA_TRAIN_PROCESSES=2`` on a CPU trainer: the ``train`` job runs torchrun with two
+    gloo ranks (DDP), rank 0's checkpoints reach the store, the gate judges the result."""
+    from pirqa.train import read_checkpoint
+
+    settings, store, engine, team_id, projections = _embedded_team(
+        tmp_path, train_processes=2, train_device="cpu")
+    workers = q.start_embedded_workers(settings, apps=WORKER_APPS)
+    try:
+        state = _projected(engine, projections)
+        with Session(engine) as session:
+            job_id = _send(session, team_id=team_id, kind="train",
+                           params={**TRAIN, "steps": 4, "checkpoint_every": 2})
+        wait_for(lambda: state(job_id) in ("succeeded", "failed", "cancelled"), timeout=480,
+                 interval=0.5, what="the distributed training")
+    finally:
+        workers.stop(timeout=10)
+    with Session(engine) as session:
+        job = get_job(session, job_id)
+        assert job.state == "succeeded", job.error
+        version = versions.for_job(session, job_id)
+    engine.dispose()
+    assert version.metrics["training"]["processes"] == 2
+    assert version.metrics["training"]["steps"] == 4
+    last = read_checkpoint(store.get_bytes(f"teams/{team_id}/models/{version.id}/last.pt"))
+    assert last["world_size"] == 2 and last["step"] == 4  # two ranks trained it, rank 0 wrote
+    assert version.checkpoint_key == f"teams/{team_id}/models/{version.id}/generator.pt"
+    assert version.state in versions.FINAL and version.metrics["gate"]["n_windows"] >= 16

@@ -16,8 +16,10 @@ from pirqa import metrics
 ROOT = Path(__file__).resolve().parents[2]
 INFRA = {"postgres", "redis", "minio", "minio-init", "prometheus", "alertmanager", "grafana"}
 APP = {"migrate", "api", "projector", "inferencer", "inferencer-cpu", "trainer", "trainer-gpu",
+       "trainer-multigpu",
        "beat"}
-WORKERS = {"projector", "inferencer", "inferencer-cpu", "trainer", "trainer-gpu", "beat"}
+WORKERS = {"projector", "inferencer", "inferencer-cpu", "trainer", "trainer-gpu",
+           "trainer-multigpu", "beat"}
 ONE_SHOT = {"minio-init", "migrate"}
 
 
@@ -101,7 +103,7 @@ def test_gpu_trainer_reserves_a_gpu_and_trainer_settings_reach_trainer_and_beat(
     train_vars = {"PIRQA_TRAIN_MIN_NEW_STRUCTURES", "PIRQA_TRAIN_SHARED_TEAMS",
                   "PIRQA_TRAIN_STEPS", "PIRQA_TRAIN_BATCH_SIZE", "PIRQA_TRAIN_CROP_WIDTH",
                   "PIRQA_TRAIN_GENERATOR", "PIRQA_TRAIN_METHOD"}
-    for name in ("trainer", "trainer-gpu", "beat"):
+    for name in ("trainer", "trainer-gpu", "trainer-multigpu", "beat"):
         env = services[name]["environment"]
         assert train_vars <= set(env), name
         assert "@postgres:5432/" in env["PIRQA_DATABASE_URL"], name  # the common env too
@@ -113,12 +115,28 @@ def test_gpu_trainer_reserves_a_gpu_and_trainer_settings_reach_trainer_and_beat(
     assert services["trainer"]["environment"]["PIRQA_TRAIN_DEVICE"] == "cpu"
 
 
+def test_multigpu_trainer_runs_one_rank_per_gpu_of_the_host(services: dict) -> None:
+    from pirqa.config import Settings
+
+    multi = services["trainer-multigpu"]
+    assert multi["profiles"] == ["multigpu"] and multi["build"]["target"] == "gpu"
+    devices = multi["deploy"]["resources"]["reservations"]["devices"]
+    assert devices == [{"driver": "nvidia", "count": "all", "capabilities": ["gpu"]}]
+    env = multi["environment"]
+    assert "CUDA_VISIBLE_DEVICES" not in env and multi.get("shm_size")
+    processes = re.sub(r"^\$\{PIRQA_TRAIN_GPUS:-(\d+)\}$", r"\1", env["PIRQA_TRAIN_PROCESSES"])
+    settings = Settings.from_env({"PIRQA_TRAIN_PROCESSES": processes,
+                                  "PIRQA_TRAIN_DEVICE": env["PIRQA_TRAIN_DEVICE"]})
+    assert settings.train_processes == 2 and settings.train_device == "cuda"
+    assert multi["command"][multi["command"].index("--concurrency") + 1] == "1"
+
+
 def test_workers_consume_their_queues(services: dict) -> None:
     queues = {name: svc["command"][svc["command"].index("--queues") + 1]
               for name, svc in services.items() if "--queues" in svc.get("command", [])}
     assert queues == {"projector": "projection", "inferencer": "inference",
                       "inferencer-cpu": "inference", "trainer": "training",
-                      "trainer-gpu": "training"}
+                      "trainer-gpu": "training", "trainer-multigpu": "training"}
     assert services["beat"]["command"][:2] == ["pirqa", "beat"]
     assert services["migrate"]["command"] == ["pirqa", "admin", "migrate"]
 
