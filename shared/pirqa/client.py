@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import hashlib
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -54,6 +54,36 @@ class PirqaClient:
                 message = response.text[:500]
             raise ApiError(response.status_code, message)
         return response.json() if response.content else None
+
+    def pages(self, path: str, **params: Any) -> Iterator[dict]:
+        """Every item of a list endpoint (``/v1/jobs``, ``/v1/sites``, ...), page after page:
+        each answer is ``{"items": [...], "total": N, "next": path or null}`` and the next
+        request is its ``next`` link, until there is none. ``params`` are the list's filters
+        (and ``limit``, the page size); ``None`` values are left out."""
+        query = {k: v for k, v in params.items() if v is not None}
+        url: str | None = str(httpx.URL(path).copy_merge_params(query))  # keeps path's query
+        while url is not None:
+            page = self._json(self.http.get(url), 200)
+            yield from page["items"]
+            url = page["next"]  # the link carries the filters, the limit and the offset
+
+    def sites(self) -> list[dict]:
+        return list(self.pages("/v1/sites"))
+
+    def structures(self, site_id: str) -> list[dict]:
+        return list(self.pages(f"/v1/sites/{site_id}/structures"))
+
+    def uploads(self) -> list[dict]:
+        return list(self.pages("/v1/uploads"))
+
+    def jobs(self, *, state: str | None = None, kind: str | None = None,
+             structure_id: str | None = None) -> list[dict]:
+        """The team's jobs, newest first, optionally filtered."""
+        return list(self.pages("/v1/jobs", state=state, kind=kind, structure_id=structure_id))
+
+    def models(self, *, state: str | None = None) -> list[dict]:
+        """The model versions the team can use, newest first."""
+        return list(self.pages("/v1/models", state=state))
 
     def create_site(self, name: str, crs: str, **extra) -> dict:
         return self._json(self.http.post("/v1/sites", json={"name": name, "crs": crs, **extra}),
@@ -117,7 +147,7 @@ class PirqaClient:
             time.sleep(poll)
 
     def artifacts(self, job_id: str) -> list[dict]:
-        return self._json(self.http.get(f"/v1/jobs/{job_id}/artifacts"), 200)
+        return list(self.pages(f"/v1/jobs/{job_id}/artifacts"))
 
     def download(self, artifact: dict, target: str | Path) -> Path:
         """Download one artifact through its short-lived URL."""

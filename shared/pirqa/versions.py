@@ -38,7 +38,7 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any
 
-from sqlalchemy import or_, select, update
+from sqlalchemy import Select, or_, select, update
 from sqlalchemy.orm import Session
 
 from pirqa.db.models import AuditEvent, Job, ModelVersion, utcnow
@@ -138,15 +138,14 @@ def visible(session: Session, *, team_id: str, model_id: str) -> ModelVersion | 
     return row
 
 
-def list_versions(session: Session, *, team_id: str, state: str | None = None,
-                  limit: int = 100, offset: int = 0) -> list[ModelVersion]:
-    """The versions a team can see, newest first."""
+def versions_query(*, team_id: str, state: str | None = None) -> Select:
+    """The versions a team can see (its own and the institution's), newest first."""
     stmt = select(ModelVersion).where(or_(ModelVersion.team_id == team_id,
                                           ModelVersion.team_id.is_(None)))
     if state:
         stmt = stmt.where(ModelVersion.state == state)
-    return list(session.scalars(stmt.order_by(ModelVersion.created_at.desc(), ModelVersion.id)
-                                .limit(limit).offset(offset)))
+    return stmt.order_by(ModelVersion.created_at.desc(), ModelVersion.id)
+
 
 
 # ---------------------------------------------------------------------------------------------
@@ -457,7 +456,6 @@ def retire(session: Session, version_id: str, *, actor: Actor) -> ModelVersion:
 
 __all__ = ["ACTIVE", "CANDIDATE", "FAILED", "REJECTED", "RETIRED", "STATES", "TRAINING",
            "Actor", "VersionForbidden", "VersionStateError", "active", "checkpoint_problem",
-           "fail_training", "for_job", "last_trained", "list_versions", "model_file_ref",
-           "model_ref",
+           "fail_training", "for_job", "last_trained", "model_file_ref", "model_ref",
            "promote", "record_evaluation", "resume_training", "retire", "settle",
-           "settle_lost", "shipped_ref", "start_training", "visible"]
+           "settle_lost", "shipped_ref", "start_training", "versions_query", "visible"]

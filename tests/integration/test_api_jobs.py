@@ -48,10 +48,10 @@ def test_submit_is_idempotent(client, inputs) -> None:
     assert clash.status_code == 409 and job["id"] in clash.json()["error"]["message"]
     without = [_submit(client, team, st, up).json()["id"] for _ in range(2)]
     assert len(set(without)) == 2
-    listed = client.get("/v1/jobs", headers=team.auth()).json()
+    listed = client.get("/v1/jobs", headers=team.auth()).json()["items"]
     assert len(listed) == 4 and listed[0]["id"] == without[1]  # newest first
     assert [j["id"] for j in client.get("/v1/jobs?state=queued&limit=1",
-                                        headers=team.auth()).json()] == [without[1]]
+                                        headers=team.auth()).json()["items"]] == [without[1]]
 
 
 def test_submit_checks_its_inputs(client, inputs, make_team) -> None:
@@ -127,7 +127,7 @@ def test_cancel(client, inputs, pg_engine) -> None:
 def test_artifacts_list_and_download(client, inputs, pg_engine, local_store) -> None:
     team, st, up = inputs
     job_id = _submit(client, team, st, up).json()["id"]
-    assert client.get(f"/v1/jobs/{job_id}/artifacts", headers=team.auth()).json() == []
+    assert client.get(f"/v1/jobs/{job_id}/artifacts", headers=team.auth()).json()["items"] == []
     mcop, png = b"MCOP" * 100, b"\x89PNG fake"
     with make_sessionmaker(pg_engine)() as s:
         jobs.start_attempt(s, job_id, task_id="w")
@@ -141,7 +141,7 @@ def test_artifacts_list_and_download(client, inputs, pg_engine, local_store) -> 
         jobs.succeed(s, job_id)
     listed = client.get(f"/v1/jobs/{job_id}/artifacts", headers=team.auth(role="viewer"))
     assert listed.status_code == 200
-    arts = listed.json()
+    arts = listed.json()["items"]
     assert [(a["name"], a["content_type"], a["size_bytes"]) for a in arts] == [
         ("preview_rgb.png", "image/png", len(png)),
         ("structure.mcop.npz", "application/x-npz", len(mcop))]
@@ -168,7 +168,7 @@ def test_concurrent_submits_with_one_key_make_one_job(client, inputs) -> None:
         answers = list(pool.map(lambda _: _submit(client, team, st, up, key="race"), range(12)))
     assert {r.status_code for r in answers} <= {200, 202}
     assert len({r.json()["id"] for r in answers}) == 1
-    assert len(client.get("/v1/jobs", headers=team.auth()).json()) == 1
+    assert client.get("/v1/jobs", headers=team.auth()).json()["total"] == 1
 
 
 # every kind refuses each bad params case at the door, naming the field; nothing is queued
@@ -200,7 +200,7 @@ def test_bad_params_are_refused_at_submission(client, inputs, kind, params, fiel
     r = client.post("/v1/jobs", headers=team.auth(), json=body)
     assert r.status_code == 422, r.text
     assert field in r.json()["error"]["message"]
-    assert client.get("/v1/jobs", headers=team.auth()).json() == []
+    assert client.get("/v1/jobs", headers=team.auth()).json()["items"] == []
 
 
 @pytest.mark.parametrize(("kind", "missing"), [("project", "upload_id"),
@@ -214,7 +214,7 @@ def test_a_job_without_its_inputs_is_refused_at_submission(client, inputs, kind,
     r = client.post("/v1/jobs", headers=team.auth(), json=body)
     assert r.status_code == 422
     assert f"{kind}.{missing}" in r.json()["error"]["message"]
-    assert client.get("/v1/jobs", headers=team.auth()).json() == []
+    assert client.get("/v1/jobs", headers=team.auth()).json()["items"] == []
 
 
 def test_good_params_of_each_kind_are_stored_as_given(client, inputs) -> None:
@@ -259,9 +259,9 @@ def test_jobs_filter_by_structure_and_unknown_query_parameters_are_refused(clien
     mine = _submit(client, team, st, up).json()["id"]
     theirs = _submit(client, team, other, up).json()["id"]
     got = client.get(f"/v1/jobs?structure_id={st}", headers=h)
-    assert got.status_code == 200 and [j["id"] for j in got.json()] == [mine]
+    assert got.status_code == 200 and [j["id"] for j in got.json()["items"]] == [mine]
     assert [j["id"] for j in client.get(f"/v1/jobs?structure_id={other}",
-                                        headers=h).json()] == [theirs]
+                                        headers=h).json()["items"]] == [theirs]
     # a misspelt filter is a 422 naming it, not every job
     r = client.get(f"/v1/jobs?structure={st}", headers=h)
     assert r.status_code == 422 and "structure" in r.json()["error"]["message"]

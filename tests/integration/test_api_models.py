@@ -53,12 +53,14 @@ def test_models_list_promote_retire_rollback(client, make_team, pg_engine, local
                              manifest={"config": "tiny"})
     v1 = _evaluated(pg_engine, local_store, team.id, team.id, promote=True, seed=1)
     v2 = _evaluated(pg_engine, local_store, team.id, team.id, promote=False, seed=2)
-    listed = {m["id"] for m in client.get("/v1/models", headers=team.auth("viewer")).json()}
+    listed = {m["id"] for m in client.get("/v1/models",
+                                          headers=team.auth("viewer")).json()["items"]}
     assert {bare.id, v1, v2} <= listed
     got = client.get(f"/v1/models/{v2}", headers=team.auth("viewer")).json()
     assert got["state"] == "rejected" and got["metrics"]["gate"]["promote"] is False
     assert [m["id"] for m in client.get("/v1/models?state=active",
-                                        headers=team.auth()).json() if m["team_id"]] == [v1]
+                                        headers=team.auth()).json()["items"]
+            if m["team_id"]] == [v1]
     # members cannot promote; nobody promotes a version without evaluation or checkpoint
     assert client.post(f"/v1/models/{v1}/promote", headers=team.auth("member")
                        ).status_code == 403
@@ -72,7 +74,8 @@ def test_models_list_promote_retire_rollback(client, make_team, pg_engine, local
     r = client.post(f"/v1/models/{v1}/promote", headers=team.auth("operator"))
     assert r.status_code == 200 and r.json()["state"] == "active"
     assert client.get(f"/v1/models/{v3}", headers=team.auth()).json()["state"] == "retired"
-    events = client.get(f"/v1/audit?target_id={v1}", headers=team.auth("operator")).json()
+    events = client.get(f"/v1/audit?target_id={v1}",
+                        headers=team.auth("operator")).json()["items"]
     assert [e["action"] for e in events][:1] == ["model.rollback"]
     assert events[0]["details"]["replaced"] == v3
     # a retired version whose checkpoint was replaced behind its back is refused
@@ -82,7 +85,7 @@ def test_models_list_promote_retire_rollback(client, make_team, pg_engine, local
     assert client.post(f"/v1/models/{v1}/retire", headers=team.auth("operator")
                        ).json()["state"] == "retired"
     assert all(m["team_id"] is None for m in client.get(
-        "/v1/models?state=active", headers=team.auth()).json())
+        "/v1/models?state=active", headers=team.auth()).json()["items"])
 
 
 def test_only_institution_operators_manage_the_shared_model(make_team, pg_engine, local_store,

@@ -65,7 +65,7 @@ def test_keys_are_checked(client, make_team) -> None:
         assert r.status_code == 401
         assert r.headers["www-authenticate"] == "Bearer"
         assert r.json()["error"]["code"] == "unauthorized"
-    keys = client.get("/v1/keys", headers=team.auth()).json()
+    keys = client.get("/v1/keys", headers=team.auth()).json()["items"]
     assert [k["prefix"] for k in keys] == [team.keys["member"][:11]]
     assert "key" not in keys[0] and "key_hash" not in keys[0]
 
@@ -95,8 +95,8 @@ def test_operator_manages_teams(client, make_team) -> None:
     assert k.status_code == 201 and k.json()["key"].startswith("pq_")
     viewer = {"Authorization": f"Bearer {k.json()['key']}"}
     assert client.get("/v1/me", headers=viewer).json()["team"]["id"] == new["id"]
-    assert name in [t["name"] for t in client.get("/v1/teams",
-                                                  headers=ops.auth("operator")).json()]
+    assert name in [t["name"] for t in client.get("/v1/teams?limit=1000",
+                                                  headers=ops.auth("operator")).json()["items"]]
     r = client.post("/v1/teams", json={"name": "nope"}, headers=ops.auth("member"))
     assert r.status_code == 403 and "operator" in r.json()["error"]["message"]
     assert client.get(f"/v1/teams/{new['id']}", headers=ops.auth("member")).status_code == 403
@@ -117,7 +117,7 @@ def test_sites_crud(client, make_team) -> None:
     r = client.patch(f"/v1/sites/{site['id']}", headers=h, json={"description": "restored"})
     assert r.status_code == 200 and r.json()["description"] == "restored"
     assert r.json()["name"] == "Huaca del Sol"
-    listed = client.get("/v1/sites", headers=h).json()
+    listed = client.get("/v1/sites", headers=h).json()["items"]
     assert [s["id"] for s in listed] == [site["id"], wkt.json()["id"]]
     assert client.delete(f"/v1/sites/{site['id']}", headers=h).status_code == 204
     r = client.get(f"/v1/sites/{site['id']}", headers=h)
@@ -131,7 +131,7 @@ def test_unknown_crs_is_422(client, make_team, crs) -> None:
     assert r.status_code == 422
     err = r.json()["error"]
     assert "unknown coordinate reference system" in err["message"] and "EPSG" in err["message"]
-    assert client.get("/v1/sites", headers=team.auth()).json() == []
+    assert client.get("/v1/sites", headers=team.auth()).json()["items"] == []
 
 
 def _site(client, h) -> str:
@@ -158,7 +158,8 @@ def test_structures_crud(client, make_team) -> None:
                      json={"name": "south wall", "footprint": fp})
     assert r2.status_code == 201 and r2.json()["expected_height_m"] == 3.0
     assert [s["name"] for s in client.get(f"/v1/sites/{site_id}/structures",
-                                          headers=h).json()] == ["north wall", "south wall"]
+                                          headers=h).json()["items"]] == ["north wall",
+                                                                          "south wall"]
     square = {"type": "FeatureCollection", "features": [{"type": "Feature", "properties": {},
               "geometry": {"type": "Polygon",
                            "coordinates": [[[0, 0], [5, 0], [5, 5], [0, 5], [0, 0]]]}}]}
@@ -198,7 +199,8 @@ def test_malformed_footprint_is_422(client, make_team, footprint, words) -> None
                     json={"name": "w", "footprint": footprint})
     assert r.status_code == 422, r.text
     assert words in r.json()["error"]["message"]
-    assert client.get(f"/v1/sites/{site_id}/structures", headers=team.auth()).json() == []
+    assert client.get(f"/v1/sites/{site_id}/structures",
+                      headers=team.auth()).json()["items"] == []
 
 
 def test_footprint_that_is_not_an_object_is_422(client, make_team) -> None:
@@ -290,4 +292,4 @@ def test_oversized_json_bodies_are_413(client, make_team) -> None:
         assert r.status_code == 413
         assert r.json()["error"]["code"] == "too_large"
         assert "POST /v1/uploads" in r.json()["error"]["message"]
-    assert client.get("/v1/sites", headers=team.auth()).json() == []
+    assert client.get("/v1/sites", headers=team.auth()).json()["items"] == []

@@ -32,14 +32,14 @@ def test_listing_shows_prefixes_never_secrets(client, make_team) -> None:
     team = make_team()
     r = client.get("/v1/keys", headers=team.auth("viewer"))
     assert r.status_code == 200
-    listed = r.json()
+    listed = r.json()["items"]
     assert sorted(k["prefix"] for k in listed) == sorted(t[:11] for t in team.keys.values())
     for token in team.keys.values():
         assert token not in r.text and token[11:] not in r.text
     assert all("key" not in k and "key_hash" not in k for k in listed)
     # the operators' view of the team says the same
     r = client.get(f"/v1/teams/{team.id}/keys", headers=team.auth("operator"))
-    assert r.status_code == 200 and len(r.json()) == 3
+    assert r.status_code == 200 and r.json()["total"] == len(r.json()["items"]) == 3
     assert all(t not in r.text for t in team.keys.values())
 
 
@@ -59,7 +59,7 @@ def test_revoked_key_fails_at_once(client, make_team) -> None:
     r = client.get("/v1/sites", headers=team.auth("viewer"))  # the very next request
     assert r.status_code == 401 and "revoked" in r.json()["error"]["message"]
     # revoking again changes nothing; other keys still work
-    first = client.get("/v1/keys", headers=team.auth("member")).json()
+    first = client.get("/v1/keys", headers=team.auth("member")).json()["items"]
     again = client.post(f"/v1/keys/{viewer_id}/revoke", headers=team.auth("member"))
     assert again.status_code == 200
     assert again.json()["revoked_at"] == next(k["revoked_at"] for k in first
@@ -308,7 +308,8 @@ def test_audit_log_records_who_did_what(client, make_team, pg_engine) -> None:
     assert client.get("/v1/audit", headers=h).status_code == 403
     r = client.get("/v1/audit", headers=op, params={"team_id": team.id, "limit": 100})
     assert r.status_code == 200
-    events = r.json()[::-1]  # oldest first
+    assert r.json()["next"] is None
+    events = r.json()["items"][::-1]  # oldest first
     # the team and its keys were made with the admin CLI's functions: audited as the CLI
     made = [e for e in events if e["actor"].startswith("cli:")]
     assert [e["action"] for e in made] == ["team.create", "key.create", "key.create"]
@@ -324,7 +325,7 @@ def test_audit_log_records_who_did_what(client, make_team, pg_engine) -> None:
     assert by_action["key.revoke"]["target_id"] == viewer_id
     assert by_action["site.delete"]["target_id"] == site["id"]
     only = client.get("/v1/audit", headers=op, params={"team_id": team.id,
-                                                       "action": "job.cancel"}).json()
+                                                       "action": "job.cancel"}).json()["items"]
     assert [e["target_id"] for e in only] == [job["id"]]
     # operators' own changes are recorded too, under the team they changed
     client.patch(f"/v1/teams/{team.id}", headers=op, json={"quota_queued_jobs": 5})

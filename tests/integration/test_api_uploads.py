@@ -124,7 +124,8 @@ def test_oversize_upload_is_413(client, make_team) -> None:
     assert r.status_code == 413
     assert r.json()["error"]["code"] == "too_large"
     assert str(TEST_MAX_UPLOAD) in r.json()["error"]["message"]
-    assert client.get("/v1/uploads", headers=team.auth()).json() == []
+    assert client.get("/v1/uploads", headers=team.auth()).json() == {"items": [], "total": 0,
+                                                                      "next": None}
 
 
 @pytest.mark.parametrize(("n", "size", "words"), [

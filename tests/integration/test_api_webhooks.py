@@ -22,6 +22,7 @@ import pytest
 from fixtures_services import Proc, create_database, drop_database, start_api, wait_for
 
 from pirqa import jobs
+from pirqa.client import PirqaClient
 from pirqa.db import init_db, make_engine, make_sessionmaker
 from services.api.webhooks.service import SIGNATURE_HEADER, verify
 
@@ -152,10 +153,8 @@ def end_job(db_url: str, team_id: str, *, state: str = "succeeded") -> str:
 
 
 def deliveries(api: Api, key: str, hook_id: str) -> list[dict]:
-    with api.client(key) as c:
-        r = c.get(f"/v1/webhooks/{hook_id}/deliveries")
-        assert r.status_code == 200, r.text
-        return r.json()
+    with PirqaClient(api.url, key) as c:  # every page, following the next links
+        return list(c.pages(f"/v1/webhooks/{hook_id}/deliveries", limit=2))
 
 
 def test_one_signed_delivery_per_job_across_an_api_restart(api, receiver: Receiver) -> None:

@@ -102,7 +102,7 @@ def test_project_a_wall_over_http(stack: Stack, live_api: str, tmp_path: Path) -
 
     r = client.get(f"/v1/jobs/{job_id}/artifacts")
     assert r.status_code == 200, r.text
-    arts = {a["name"]: a for a in r.json()}
+    arts = {a["name"]: a for a in r.json()["items"]}
     assert set(arts) == {"mcop.npz", "preview-color.png", "preview-depth.png",
                          "preview-mask.png", "preview-rotation.png"}
     raw = httpx.get(arts["mcop.npz"]["url"], timeout=30)
@@ -160,6 +160,6 @@ def test_corrupt_cloud_over_http_fails_the_job_only(stack: Stack, live_api: str,
     failed, _ = poll(client, ids["scan.ply"])
     assert failed["state"] == "failed" and failed["attempts"] == 1
     assert failed["error"].startswith("scan.ply: ") and "/tmp" not in failed["error"]
-    assert client.get(f"/v1/jobs/{ids['scan.ply']}/artifacts").json() == []
+    assert client.get(f"/v1/jobs/{ids['scan.ply']}/artifacts").json()["items"] == []
     ok, _ = poll(client, ids["good.ply"])
     assert ok["state"] == "succeeded"

@@ -109,7 +109,7 @@ def _bearer(token: str) -> dict[str, str]:
 
 
 def _own_id(client, token: str) -> str:
-    listed = client.get("/v1/keys", headers=_bearer(token)).json()
+    listed = client.get("/v1/keys", headers=_bearer(token)).json()["items"]
     return next(k["id"] for k in listed if token.startswith(k["prefix"]))
 
 
@@ -139,7 +139,7 @@ def test_revoking_a_leaked_key_revokes_every_key_rotated_from_it(client, make_te
     assert live == []
     assert client.get("/v1/sites", headers=team.auth("operator")).status_code == 200
     events = client.get(f"/v1/audit?action=key.revoke&target_id={leaked_id}",
-                        headers=team.auth("operator")).json()
+                        headers=team.auth("operator")).json()["items"]
     assert len(events[0]["details"]["successors_revoked"]) == 5
 
 
@@ -292,7 +292,8 @@ def _crash_at(monkeypatch, store, step: str) -> None:
 def _commit_events(client, team, upload_id: str) -> int:
     events = client.get(f"/v1/audit?action=upload.commit&target_id={upload_id}",
                         headers=team.auth("operator")).json()
-    return len(events)
+    assert events["total"] == len(events["items"])
+    return events["total"]
 
 
 @pytest.mark.parametrize("backend", ["local", "s3"])
@@ -420,11 +421,11 @@ def test_keys_and_teams_made_with_the_cli_are_audited(pg_url, client, make_team)
     team_id, name = create_team(pg_url, f"cli-audited-{institution.id[:8]}")
     key_id, _token = create_key(pg_url, team=name, role="member")
     h = institution.auth("operator")
-    made = client.get(f"/v1/audit?action=key.create&target_id={key_id}", headers=h).json()
+    made = client.get(f"/v1/audit?action=key.create&target_id={key_id}", headers=h).json()["items"]
     assert len(made) == 1 and made[0]["actor"].startswith("cli:")
     assert made[0]["details"]["role"] == "member" and made[0]["team_id"] == team_id
-    assert len(client.get(f"/v1/audit?action=team.create&target_id={team_id}",
-                          headers=h).json()) == 1
+    assert client.get(f"/v1/audit?action=team.create&target_id={team_id}",
+                      headers=h).json()["total"] == 1
 
 
 # ----------------------------------------------------------------- 11. input hygiene

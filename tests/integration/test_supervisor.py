@@ -295,7 +295,7 @@ def test_x_forwarded_for_is_ignored_unless_a_proxy_is_configured(tmp_path: Path)
             r = c.post(f"{url}/v1/teams", headers={**op, "X-Forwarded-For": "6.6.6.6"},
                        json={"name": "made-behind-a-forged-header"})
             assert r.status_code == 201, r.text
-            events = c.get(f"{url}/v1/audit?action=team.create", headers=op).json()
+            events = c.get(f"{url}/v1/audit?action=team.create", headers=op).json()["items"]
         assert [e["client_addr"] for e in events if e["actor"].startswith("key:")] == [
             "127.0.0.1"]
         # the attack: a new forged address with every guess dodged the limiter

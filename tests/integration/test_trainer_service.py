@@ -321,7 +321,7 @@ def test_over_http_a_from_scratch_candidate_is_rejected_and_cannot_be_promoted(
                                 .json())["state"] in ("succeeded", "failed") and j,
                        timeout=300, interval=0.5, what="the training over HTTP")
         assert job["state"] == "succeeded", job["error"]
-        models = http.get("/v1/models", headers=auth("member")).json()
+        models = http.get("/v1/models?limit=1000", headers=auth("member")).json()["items"]
         mine = [m for m in models if m["job_id"] == job_id]
         assert len(mine) == 1 and mine[0]["state"] == "rejected"
         gate = mine[0]["metrics"]["gate"]

@@ -101,7 +101,7 @@ def test_a_laz_survey_gets_a_georeferenced_top_down_view(stack: Stack, live_api:
         grass = (np.abs(image[..., :3].astype(int) - GRASS).max(axis=-1) <= 2) & filled
         assert filled.mean() > 0.8 and grass.sum() > 0.5 * filled.sum(), (filled.mean(),
                                                                           grass.sum())
-        listed = {u["id"]: u for u in api.http.get("/v1/uploads").json()}
+        listed = {u["id"]: u for u in api.uploads()}
         assert listed[upload["id"]]["preview_state"] == "ready"
 
 
@@ -135,7 +135,7 @@ def test_a_footprint_off_the_cloud_is_refused_at_the_structure_and_the_job(
                                             "upload_id": upload["id"]})
         assert r.status_code == 422, r.text
         assert r.json()["error"]["code"] == "footprint_outside_cloud"
-        assert api.http.get("/v1/jobs").json() == []
+        assert api.jobs() == []
         r = api.http.post(f"/v1/sites/{site['id']}/structures",
                           json={"name": "x", "footprint": inside, "upload_id": "nope"})
         assert r.status_code == 404, r.text

@@ -174,7 +174,7 @@ def test_a_team_restores_a_wall_in_the_browser(browser, stack: Stack, live_api: 
     page.wait_for_selector("#structures td:text('wall A')")
     with httpx.Client(base_url=live_api, headers={"Authorization": f"Bearer {key}"},
                       timeout=30) as api:
-        (structure,) = api.get(f"/v1/sites/{site_id}/structures").json()
+        (structure,) = api.get(f"/v1/sites/{site_id}/structures").json()["items"]
         drawn = np.array(structure["footprint"]["features"][0]["geometry"]["coordinates"])
         truth = np.array(sample.footprint["features"][0]["geometry"]["coordinates"])
         span = max(hi[0] - lo[0], hi[1] - lo[1])
@@ -363,7 +363,7 @@ def test_a_footprint_is_drawn_on_a_laz_surveys_preview(browser, stack: Stack, li
     assert json.loads(request.value.post_data)["upload_id"] == upload["id"]
     page.wait_for_selector("#structures td:text('wall A')")
     with PirqaClient(live_api, key) as api:
-        (structure,) = api.http.get(f"/v1/sites/{site['id']}/structures").json()
+        (structure,) = api.structures(site["id"])
     got = np.array(structure["footprint"]["features"][0]["geometry"]["coordinates"])
     assert np.abs(got - truth).max() < 2 * cell  # within two pixels of the view
     assert not errors, errors

@@ -77,7 +77,7 @@ def test_whole_flow_on_sqlite(embedded) -> None:
     engine.dispose()
     got = client.get(f"/v1/jobs/{job_id}", headers=h).json()
     assert (got["state"], got["progress"]) == ("succeeded", 1.0)
-    arts = client.get(f"/v1/jobs/{job_id}/artifacts", headers=h).json()
+    arts = client.get(f"/v1/jobs/{job_id}/artifacts", headers=h).json()["items"]
     assert [(a["name"], a["size_bytes"]) for a in arts] == [("structure.mcop.npz", 9)]
     assert client.get(arts[0]["url"]).content == b"npz bytes"
     # the embedded broker got the job's message (a file under data_dir/broker)

@@ -148,7 +148,7 @@ def test_outbox_makes_one_delivery_per_job_end_and_retries_it(embedded) -> None:
                             base_backoff_s=10)
         s.expire_all()
         assert s.get(WebhookDelivery, d.id).state == "failed"
-    listed = client.get(f"/v1/webhooks/{hook_id}/deliveries", headers=auth).json()
+    listed = client.get(f"/v1/webhooks/{hook_id}/deliveries", headers=auth).json()["items"]
     assert [(x["state"], x["attempts"], x["last_error"]) for x in listed] == [
         ("failed", 2, "could not reach the receiver")]
     assert client.delete(f"/v1/webhooks/{hook_id}", headers=auth).status_code == 204

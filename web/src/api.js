@@ -51,6 +51,18 @@ export const get = (path, opts) => api("GET", path, opts);
 export const post = (path, json, opts = {}) => api("POST", path, { ...opts, json });
 export const del = (path) => api("DELETE", path);
 
+// Every item of a list endpoint. Each answer is one page, {items, total, next}; `next` is the
+// path of the following page (null on the last), so follow it to the end.
+export async function all(path) {
+  const items = [];
+  for (let url = path; url; ) {
+    const page = await get(url);
+    items.push(...page.items);
+    url = page.next;
+  }
+  return items;
+}
+
 // Server-sent events over fetch (EventSource cannot send an Authorization header).
 // Calls onEvent(name, data) for each event; reconnects after `retry` ms until stopped.
 export function events(path, onEvent, { onError } = {}) {

@@ -1,6 +1,6 @@
 // Jobs: submit, a live list (one server-sent-event stream for all of them), cancel, retry,
 // the error in full; /jobs/{id} is a shareable page with the result when there is one.
-import { events, get, post } from "./api.js";
+import { all, events, get, post } from "./api.js";
 import { flash, guarded, h, when } from "./dom.js";
 import { navigate } from "./main.js";
 import { resultView } from "./result.js";
@@ -32,8 +32,8 @@ function progressCell(job) {
 }
 
 async function submitForm(onSubmitted) {
-  const [sites, uploads] = await Promise.all([get("/v1/sites"), get("/v1/uploads")]);
-  const structures = (await Promise.all(sites.map((s) => get(`/v1/sites/${s.id}/structures`)
+  const [sites, uploads] = await Promise.all([all("/v1/sites"), all("/v1/uploads")]);
+  const structures = (await Promise.all(sites.map((s) => all(`/v1/sites/${s.id}/structures`)
     .then((list) => list.map((st) => ({ ...st, site: s.name })))))).flat();
   const kind = h("select", { id: "job-kind" }, h("option", { value: "complete" }, "complete (restore)"),
     h("option", { value: "project" }, "project (MCOP only)"));
@@ -62,7 +62,8 @@ async function submitForm(onSubmitted) {
 }
 
 export async function jobsPage(view) {
-  const jobs = new Map((await get("/v1/jobs?limit=200")).map((j) => [j.id, j]));
+  const newest = await get("/v1/jobs?limit=200"); // one page: the newest 200
+  const jobs = new Map(newest.items.map((j) => [j.id, j]));
   const table = h("table", { id: "jobs" });
   const draw = () => {
     const list = [...jobs.values()].sort((a, b) => b.created_at.localeCompare(a.created_at));
@@ -77,7 +78,9 @@ export async function jobsPage(view) {
   draw();
   const form = await submitForm((job) => navigate(`/jobs/${job.id}`));
   view.append(h("h1", {}, "Jobs"), h("div", { class: "card" }, h("h2", {}, "Submit a job"), form),
-    h("p", { class: "muted", id: "live" }, "Live: updates arrive as the workers report."), table);
+    h("p", { class: "muted", id: "live" }, "Live: updates arrive as the workers report."),
+    newest.next ? h("p", { class: "muted", id: "jobs-shown" },
+      `The newest ${newest.items.length} of ${newest.total} jobs.`) : "", table);
   return events("/v1/jobs/events", (name, job) => {
     if (name === "job") { jobs.set(job.id, job); draw(); }
   }, { onError: (err) => flash(`Live updates paused: ${err.message}`) });

@@ -1,6 +1,6 @@
 // The result of a job: the 3D view with its provenance legend and mesh toggle, the input and
 // output MCOP images side by side with a slider, the report's numbers and the downloads.
-import { get } from "./api.js";
+import { all } from "./api.js";
 import { parsePly } from "./cloud.js";
 import { bytes, h } from "./dom.js";
 import { CloudViewer } from "./viewer.js";
@@ -40,7 +40,7 @@ function numbers(report) {
 }
 
 export async function resultView(root, job) {
-  const arts = Object.fromEntries((await get(`/v1/jobs/${job.id}/artifacts`)).map((a) => [a.name, a]));
+  const arts = Object.fromEntries((await all(`/v1/jobs/${job.id}/artifacts`)).map((a) => [a.name, a]));
   const downloads = h("ul", { id: "downloads" }, Object.values(arts).map((a) =>
     h("li", {}, h("a", { href: a.url, download: a.name }, a.name), ` (${bytes(a.size_bytes)})`)));
   root.replaceChildren(h("h2", {}, "Result"));

@@ -1,7 +1,7 @@
 // Sites and their structures; a structure's footprint is drawn on a top-down view of the
 // cloud (the preview the projector renders when an upload is committed, or one made in the
 // browser from a PLY/XYZ file) or dropped in as a GeoJSON file.
-import { api, del, get, post } from "./api.js";
+import { all, api, del, get, post } from "./api.js";
 import { CloudError, readCloudFile, topDown } from "./cloud.js";
 import { flash, guarded, h, when } from "./dom.js";
 import { navigate } from "./main.js";
@@ -10,7 +10,7 @@ import { navigate } from "./main.js";
 export const local = { cloud: null, name: null };
 
 export async function sitesPage(view) {
-  const sites = await get("/v1/sites");
+  const sites = await all("/v1/sites");
   const name = h("input", { name: "name", required: true, placeholder: "Pikillaqta" });
   const crs = h("input", { name: "crs", required: true, value: "EPSG:32719", size: 14 });
   const form = h("form", { class: "inline", onsubmit: (e) => {
@@ -195,8 +195,8 @@ export async function waitPreview(upload, { still = () => true, timeoutMs = 300_
 
 export async function sitePage(view, siteId) {
   const site = await get(`/v1/sites/${siteId}`);
-  const structures = await get(`/v1/sites/${siteId}/structures`);
-  const uploads = (await get("/v1/uploads")).filter((u) => u.state === "committed");
+  const structures = await all(`/v1/sites/${siteId}/structures`);
+  const uploads = (await all("/v1/uploads")).filter((u) => u.state === "committed");
   const status = h("p", { class: "muted", id: "draw-status" });
   const editor = new FootprintEditor(() => { status.textContent = editor.problem() || "Footprint ready."; });
   editor.others = structures.map((s) => footprintPoints(s.footprint)).filter(Boolean);

@@ -1,7 +1,7 @@
 // Uploads: sha256 in a web worker, parts sent in parallel with a progress bar, resumable
 // after a reload (the upload's id is kept per file in localStorage; the API says which parts
 // it already has), then committed.
-import { ApiError, del, get, post, session } from "./api.js";
+import { all, ApiError, del, get, post, session } from "./api.js";
 import { CloudError, readCloudFile, sniff } from "./cloud.js";
 import { bytes, flash, guarded, h, when } from "./dom.js";
 import { local, waitPreview } from "./sites.js";
@@ -92,7 +92,7 @@ export async function uploadFile(file, ui) {
 }
 
 export async function uploadsPage(view) {
-  const uploads = await get("/v1/uploads");
+  const uploads = await all("/v1/uploads");
   const bar = h("progress", { id: "upload-progress", max: 1, value: 0 });
   const stage = h("p", { id: "upload-stage", class: "muted" });
   const ui = { progress: (p) => { bar.value = p; }, stage: (s) => { stage.textContent = s; } };
@@ -123,7 +123,7 @@ export async function uploadsPage(view) {
   }) }, "Upload");
   const table = h("table", { id: "uploads" });
   async function refresh() {
-    const list = await get("/v1/uploads");
+    const list = await all("/v1/uploads");
     table.replaceChildren(h("tr", {}, h("th", {}, "File"), h("th", {}, "Size"), h("th", {}, "State"),
       h("th", {}, "Top-down view"), h("th", {}, "Id"), h("th", {}, "Created"), h("th", {})),
       ...list.map((u) => h("tr", { dataset: { upload: u.id } }, h("td", {}, u.filename), h("td", {}, bytes(u.size_bytes)),

@@ -1,10 +1,10 @@
 // Webhooks: the team's URLs, their signing secret (shown once) and their deliveries.
-import { del, get, post } from "./api.js";
+import { all, del, get, post } from "./api.js";
 import { flash, guarded, h, when } from "./dom.js";
 import { navigate } from "./main.js";
 
 export async function webhooksPage(view) {
-  const hooks = await get("/v1/webhooks");
+  const hooks = await all("/v1/webhooks");
   const url = h("input", { id: "webhook-url", type: "url", required: true, size: 40,
                            placeholder: "https://example.org/pirqa-hook" });
   const form = h("form", { class: "inline", onsubmit: (e) => {
@@ -20,7 +20,7 @@ export async function webhooksPage(view) {
       h("code", {}, "X-Pirqa-Signature: t=<time>,v1=<HMAC-SHA256>"), ", and retried with back-off until the receiver answers 2xx."),
     form);
   for (const hook of hooks) {
-    const deliveries = await get(`/v1/webhooks/${hook.id}/deliveries?limit=50`);
+    const deliveries = (await get(`/v1/webhooks/${hook.id}/deliveries?limit=50`)).items;
     view.append(h("div", { class: "card", dataset: { webhook: hook.id } },
       h("div", { class: "toolbar" }, h("b", {}, hook.url), h("span", { class: "muted" }, `since ${when(hook.created_at)}`),
         h("button", { class: "danger", onclick: () => guarded(async () => {

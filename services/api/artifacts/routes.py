@@ -9,6 +9,7 @@ from services.api.artifacts.schemas import ArtifactPublic
 from services.api.deps import CurrentKey, SessionDep, SettingsDep, StoreDep
 from services.api.errors import COMMON_ERRORS, error_responses, not_found
 from services.api.jobs import service as jobs
+from services.api.pagination import LINK_HEADER, Page, PagingDep
 from services.api.uploads.routes import absolute
 
 router = APIRouter(tags=["artifacts"], responses=error_responses(*COMMON_ERRORS, 404))
@@ -22,15 +23,16 @@ def _public(request: Request, art: Artifact, store, ttl_s: int) -> ArtifactPubli
                           created_at=art.created_at)
 
 
-@router.get("/v1/jobs/{job_id}/artifacts", response_model=list[ArtifactPublic])
+@router.get("/v1/jobs/{job_id}/artifacts", response_model=Page[ArtifactPublic],
+            responses=LINK_HEADER)
 def list_artifacts(job_id: str, request: Request, key: CurrentKey, session: SessionDep,
-                   store: StoreDep, settings: SettingsDep) -> list[ArtifactPublic]:
-    """List a job's artifacts with short-lived download URLs."""
+                   store: StoreDep, settings: SettingsDep, paging: PagingDep) -> dict:
+    """List a job's artifacts by name, with short-lived download URLs."""
     job = jobs.get(session, team_id=key.team_id, job_id=job_id)
     if job is None:
         raise not_found("job", job_id)
-    return [_public(request, a, store, settings.presign_ttl_s)
-            for a in service.list_artifacts(session, job=job)]
+    return paging.rows(session, service.artifacts_query(job=job),
+                       lambda a: _public(request, a, store, settings.presign_ttl_s))
 
 
 @router.get("/v1/jobs/{job_id}/artifacts/{name}", status_code=307,

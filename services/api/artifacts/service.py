@@ -2,16 +2,16 @@ from __future__ import annotations
 
 from datetime import datetime, timedelta
 
-from sqlalchemy import select
+from sqlalchemy import Select, select
 from sqlalchemy.orm import Session
 
 from pirqa.db import Artifact, Job, utcnow
 from pirqa.storage import ObjectStore
 
 
-def list_artifacts(session: Session, *, job: Job) -> list[Artifact]:
-    return list(session.scalars(select(Artifact).where(Artifact.job_id == job.id)
-                                .order_by(Artifact.name)))
+def artifacts_query(*, job: Job) -> Select:
+    """A job's artifacts by name (unique within a job)."""
+    return select(Artifact).where(Artifact.job_id == job.id).order_by(Artifact.name)
 
 
 def get(session: Session, *, job: Job, name: str) -> Artifact | None:

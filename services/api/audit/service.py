@@ -6,7 +6,7 @@ from __future__ import annotations
 from datetime import UTC, datetime
 from typing import Any
 
-from sqlalchemy import select
+from sqlalchemy import Select, select
 from sqlalchemy.orm import Session
 
 from pirqa.db import AuditEvent, utcnow
@@ -33,9 +33,9 @@ def record(session: Session, *, key: Principal | None, action: str,
     return event
 
 
-def list_events(session: Session, *, team_id: str | None, action: str | None,
-                target_id: str | None, since: datetime | None, limit: int,
-                offset: int) -> list[AuditEvent]:
+def events_query(*, team_id: str | None, action: str | None, target_id: str | None,
+                 since: datetime | None) -> Select:
+    """Audit events, newest first."""
     stmt = select(AuditEvent)
     if team_id:
         stmt = stmt.where(AuditEvent.team_id == team_id)
@@ -46,5 +46,4 @@ def list_events(session: Session, *, team_id: str | None, action: str | None,
     if since is not None:
         since = since if since.tzinfo is not None else since.replace(tzinfo=UTC)
         stmt = stmt.where(AuditEvent.created_at >= since)
-    return list(session.scalars(stmt.order_by(AuditEvent.created_at.desc(), AuditEvent.id)
-                                .limit(limit).offset(offset)))
+    return stmt.order_by(AuditEvent.created_at.desc(), AuditEvent.id)

@@ -22,7 +22,7 @@ import secrets
 from dataclasses import dataclass
 from datetime import datetime, timedelta
 
-from sqlalchemy import select
+from sqlalchemy import Select, select
 from sqlalchemy.orm import Session
 
 from pirqa.db import ROLES, ApiKey, Team, new_id, utcnow
@@ -180,6 +180,11 @@ def authenticate(session: Session, *, token: str) -> Principal | None:
                      team_name=team_name)
 
 
+def keys_query(*, team_id: str) -> Select:
+    """A team's keys, oldest first."""
+    return (select(ApiKey).where(ApiKey.team_id == team_id)
+            .order_by(ApiKey.created_at, ApiKey.id))
+
+
 def list_keys(session: Session, *, team_id: str) -> list[ApiKey]:
-    return list(session.scalars(select(ApiKey).where(ApiKey.team_id == team_id)
-                                .order_by(ApiKey.created_at)))
+    return list(session.scalars(keys_query(team_id=team_id)))

@@ -8,9 +8,10 @@ from pirqa.db import Job
 from pirqa.params import JobKind
 from services.api.audit import service as audit
 from services.api.deps import CurrentKey, SessionDep, SettingsDep, WriterKey, require_writer
-from services.api.errors import COMMON_ERRORS, MAX_OFFSET, error_responses, not_found
+from services.api.errors import COMMON_ERRORS, error_responses, not_found
 from services.api.jobs import service
 from services.api.jobs.schemas import JobCreate, JobPublic
+from services.api.pagination import LINK_HEADER, Page, PagingDep
 
 router = APIRouter(tags=["jobs"], responses=error_responses(*COMMON_ERRORS, 403, 404))
 
@@ -50,17 +51,15 @@ def submit_job(body: JobCreate, key: WriterKey, session: SessionDep, settings: S
     return job
 
 
-@router.get("/v1/jobs", response_model=list[JobPublic])
-def list_jobs(key: CurrentKey, session: SessionDep,
+@router.get("/v1/jobs", response_model=Page[JobPublic], responses=LINK_HEADER)
+def list_jobs(key: CurrentKey, session: SessionDep, paging: PagingDep,
               state: Literal["queued", "running", "succeeded", "failed", "cancelled"]
               | None = None,
               kind: JobKind | None = None,
-              structure_id: Annotated[str | None, Query(max_length=36)] = None,
-              limit: Annotated[int, Query(ge=1, le=1000)] = 100,
-              offset: Annotated[int, Query(ge=0, le=MAX_OFFSET)] = 0) -> list[Job]:
+              structure_id: Annotated[str | None, Query(max_length=36)] = None) -> dict:
     """List the team's jobs, newest first (of one structure with ``structure_id``)."""
-    return service.list_jobs(session, team_id=key.team_id, state=state, kind=kind,
-                             structure_id=structure_id, limit=limit, offset=offset)
+    return paging.rows(session, service.jobs_query(team_id=key.team_id, state=state, kind=kind,
+                                                   structure_id=structure_id))
 
 
 @router.get("/v1/jobs/{job_id}", response_model=JobPublic)

@@ -4,7 +4,7 @@ import logging
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from sqlalchemy import literal, select
+from sqlalchemy import Select, literal, select
 from sqlalchemy.orm import Session
 
 from pirqa import jobs, versions
@@ -43,8 +43,9 @@ def get(session: Session, *, team_id: str, job_id: str) -> Job | None:
     return jobs.get_job(session, job_id, team_id=team_id)
 
 
-def list_jobs(session: Session, *, team_id: str, state: str | None, kind: str | None,
-              limit: int, offset: int, structure_id: str | None = None) -> list[Job]:
+def jobs_query(*, team_id: str, state: str | None, kind: str | None,
+               structure_id: str | None = None) -> Select:
+    """The team's jobs, newest first."""
     stmt = select(Job).where(Job.team_id == team_id)
     if structure_id:
         stmt = stmt.where(Job.structure_id == structure_id)
@@ -52,8 +53,7 @@ def list_jobs(session: Session, *, team_id: str, state: str | None, kind: str | 
         stmt = stmt.where(Job.state == state)
     if kind:
         stmt = stmt.where(Job.kind == kind)
-    return list(session.scalars(stmt.order_by(Job.created_at.desc(), Job.id)
-                                .limit(limit).offset(offset)))
+    return stmt.order_by(Job.created_at.desc(), Job.id)
 
 
 @dataclass(frozen=True)

@@ -3,16 +3,15 @@ retire and roll back (promote a retired version); the institution's shared model
 by the institution's operators only (``PIRQA_INSTITUTION_TEAM``)."""
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import Literal
 
-from fastapi import APIRouter, Query
+from fastapi import APIRouter
 
 from pirqa import versions
 from pirqa.db import ModelVersion
 from services.api.deps import CurrentKey, Principal, SessionDep, SettingsDep, StoreDep
 from services.api.errors import (
     COMMON_ERRORS,
-    MAX_OFFSET,
     Conflict,
     Forbidden,
     error_responses,
@@ -20,6 +19,7 @@ from services.api.errors import (
 )
 from services.api.models import service
 from services.api.models.schemas import ModelVersionPublic
+from services.api.pagination import LINK_HEADER, Page, PagingDep
 
 router = APIRouter(tags=["models"], responses=error_responses(*COMMON_ERRORS, 403, 404))
 
@@ -40,13 +40,12 @@ def _actor(key: Principal, institution_team: str) -> versions.Actor:
                           api_key_id=key.key_id, client_addr=key.client_addr)
 
 
-@router.get("/v1/models", response_model=list[ModelVersionPublic])
-def list_models(key: CurrentKey, session: SessionDep, state: ModelState | None = None,
-                limit: Annotated[int, Query(ge=1, le=1000)] = 100,
-                offset: Annotated[int, Query(ge=0, le=MAX_OFFSET)] = 0) -> list[ModelVersion]:
-    """List the model versions the team can use (its own and the institution's)."""
-    return service.list_models(session, team_id=key.team_id, state=state, limit=limit,
-                               offset=offset)
+@router.get("/v1/models", response_model=Page[ModelVersionPublic], responses=LINK_HEADER)
+def list_models(key: CurrentKey, session: SessionDep, paging: PagingDep,
+                state: ModelState | None = None) -> dict:
+    """List the model versions the team can use (its own and the institution's), newest
+    first."""
+    return paging.rows(session, service.models_query(team_id=key.team_id, state=state))
 
 
 @router.get("/v1/models/{model_id}", response_model=ModelVersionPublic)

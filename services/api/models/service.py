@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from typing import Any
 
+from sqlalchemy import Select
 from sqlalchemy.orm import Session
 
 from pirqa import versions
@@ -20,10 +21,9 @@ def get(session: Session, *, team_id: str, model_id: str) -> ModelVersion | None
     return versions.visible(session, team_id=team_id, model_id=model_id)
 
 
-def list_models(session: Session, *, team_id: str, state: str | None, limit: int,
-                offset: int) -> list[ModelVersion]:
-    return versions.list_versions(session, team_id=team_id, state=state, limit=limit,
-                                  offset=offset)
+def models_query(*, team_id: str, state: str | None) -> Select:
+    """The versions the team can see, newest first."""
+    return versions.versions_query(team_id=team_id, state=state)
 
 
 def create(session: Session, *, team_id: str | None, name: str, parent_id: str | None = None,

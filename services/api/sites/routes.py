@@ -1,20 +1,15 @@
 from __future__ import annotations
 
-from typing import Annotated
-
-from fastapi import APIRouter, Query, Response
+from fastapi import APIRouter, Response
 
 from services.api.audit import service as audit
 from services.api.deps import CurrentKey, SessionDep, StoreDep, WriterKey, require_writer
-from services.api.errors import COMMON_ERRORS, MAX_OFFSET, error_responses, not_found
+from services.api.errors import COMMON_ERRORS, error_responses, not_found
+from services.api.pagination import LINK_HEADER, Page, PagingDep
 from services.api.sites import service
 from services.api.sites.schemas import SiteCreate, SitePublic, SiteUpdate
 
 router = APIRouter(tags=["sites"], responses=error_responses(*COMMON_ERRORS, 403, 404))
-
-Limit = Annotated[int, Query(ge=1, le=1000)]
-Offset = Annotated[int, Query(ge=0, le=MAX_OFFSET)]
-
 
 def present(site) -> SitePublic:
     return SitePublic.model_validate(site)
@@ -30,12 +25,10 @@ def create_site(body: SiteCreate, key: WriterKey, session: SessionDep) -> SitePu
     return present(site)
 
 
-@router.get("/v1/sites", response_model=list[SitePublic])
-def list_sites(key: CurrentKey, session: SessionDep, limit: Limit = 100,
-               offset: Offset = 0) -> list[SitePublic]:
+@router.get("/v1/sites", response_model=Page[SitePublic], responses=LINK_HEADER)
+def list_sites(key: CurrentKey, session: SessionDep, paging: PagingDep) -> dict:
     """List the team's sites, oldest first."""
-    return [present(s) for s in service.list_sites(session, team_id=key.team_id, limit=limit,
-                                                   offset=offset)]
+    return paging.rows(session, service.sites_query(team_id=key.team_id), present)
 
 
 @router.get("/v1/sites/{site_id}", response_model=SitePublic)

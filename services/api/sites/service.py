@@ -1,6 +1,6 @@
 from __future__ import annotations
 
-from sqlalchemy import select
+from sqlalchemy import Select, select
 from sqlalchemy.orm import Session
 
 from pirqa.db import Site, Structure, utcnow
@@ -33,9 +33,9 @@ def get(session: Session, *, team_id: str, site_id: str) -> Site | None:
     return site if site is not None and site.team_id == team_id else None
 
 
-def list_sites(session: Session, *, team_id: str, limit: int, offset: int) -> list[Site]:
-    return list(session.scalars(select(Site).where(Site.team_id == team_id)
-                                .order_by(Site.created_at, Site.id).limit(limit).offset(offset)))
+def sites_query(*, team_id: str) -> Select:
+    """The team's sites, oldest first."""
+    return select(Site).where(Site.team_id == team_id).order_by(Site.created_at, Site.id)
 
 
 def create(session: Session, *, team_id: str, body: SiteCreate) -> Site:

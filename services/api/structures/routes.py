@@ -1,13 +1,12 @@
 from __future__ import annotations
 
-from typing import Annotated
-
-from fastapi import APIRouter, Query, Response
+from fastapi import APIRouter, Response
 
 from pirqa.db import Structure
 from services.api.audit import service as audit
 from services.api.deps import CurrentKey, SessionDep, StoreDep, require_writer
-from services.api.errors import COMMON_ERRORS, MAX_OFFSET, error_responses, not_found
+from services.api.errors import COMMON_ERRORS, error_responses, not_found
+from services.api.pagination import LINK_HEADER, Page, PagingDep
 from services.api.sites import service as sites
 from services.api.structures import service
 from services.api.structures.schemas import StructureCreate, StructurePublic, StructureUpdate
@@ -45,15 +44,15 @@ def create_structure(site_id: str, body: StructureCreate, key: CurrentKey,
     return row
 
 
-@router.get("/v1/sites/{site_id}/structures", response_model=list[StructurePublic])
+@router.get("/v1/sites/{site_id}/structures", response_model=Page[StructurePublic],
+            responses=LINK_HEADER)
 def list_structures(site_id: str, key: CurrentKey, session: SessionDep,
-                    limit: Annotated[int, Query(ge=1, le=1000)] = 100,
-                    offset: Annotated[int, Query(ge=0, le=MAX_OFFSET)] = 0) -> list[Structure]:
-    """List a site's structures."""
+                    paging: PagingDep) -> dict:
+    """List a site's structures, oldest first."""
     site = sites.get(session, team_id=key.team_id, site_id=site_id)
     if site is None:
         raise not_found("site", site_id)
-    return service.list_structures(session, site=site, limit=limit, offset=offset)
+    return paging.rows(session, service.structures_query(site=site))
 
 
 @router.get("/v1/structures/{structure_id}", response_model=StructurePublic)

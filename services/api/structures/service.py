@@ -3,7 +3,7 @@ from __future__ import annotations
 from typing import Any
 
 import sqlalchemy as sa
-from sqlalchemy import select
+from sqlalchemy import Select, select
 from sqlalchemy.orm import Session
 
 from pirqa.db import Job, Site, Structure, Upload, utcnow
@@ -33,10 +33,10 @@ def get(session: Session, *, team_id: str, structure_id: str) -> Structure | Non
     return row if row is not None and row.team_id == team_id else None
 
 
-def list_structures(session: Session, *, site: Site, limit: int, offset: int) -> list[Structure]:
-    return list(session.scalars(select(Structure).where(Structure.site_id == site.id)
-                                .order_by(Structure.created_at, Structure.id)
-                                .limit(limit).offset(offset)))
+def structures_query(*, site: Site) -> Select:
+    """A site's structures, oldest first."""
+    return (select(Structure).where(Structure.site_id == site.id)
+            .order_by(Structure.created_at, Structure.id))
 
 
 def create(session: Session, *, site: Site, body: StructureCreate,

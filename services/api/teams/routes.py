@@ -10,6 +10,7 @@ from services.api.audit import service as audit
 from services.api.auth import service as keys
 from services.api.deps import CurrentKey, OperatorKey, Principal, SessionDep, require_writer
 from services.api.errors import COMMON_ERRORS, Conflict, Forbidden, error_responses, not_found
+from services.api.pagination import LINK_HEADER, Page, PagingDep
 from services.api.quotas import usage
 from services.api.teams import service
 from services.api.teams.schemas import (
@@ -73,10 +74,10 @@ def read_usage(key: CurrentKey, session: SessionDep) -> UsagePublic:
     return _usage(session, _team(session, key.team_id))
 
 
-@router.get("/v1/keys", response_model=list[KeyPublic])
-def list_my_keys(key: CurrentKey, session: SessionDep) -> list[ApiKey]:
-    """List the keys of the caller's team (prefixes only, never the keys)."""
-    return keys.list_keys(session, team_id=key.team_id)
+@router.get("/v1/keys", response_model=Page[KeyPublic], responses=LINK_HEADER)
+def list_my_keys(key: CurrentKey, session: SessionDep, paging: PagingDep) -> dict:
+    """List the keys of the caller's team, oldest first (prefixes only, never the keys)."""
+    return paging.rows(session, keys.keys_query(team_id=key.team_id))
 
 
 @router.post("/v1/keys/{key_id}/revoke", response_model=KeyPublic,
@@ -125,10 +126,10 @@ def rotate_key(key_id: str, key: CurrentKey, session: SessionDep,
 # ------------------------------------------------------------------------- the institution
 
 
-@router.get("/v1/teams", response_model=list[TeamPublic])
-def list_teams(_key: OperatorKey, session: SessionDep) -> list[Team]:
-    """List every team (operators only)."""
-    return service.list_teams(session)
+@router.get("/v1/teams", response_model=Page[TeamPublic], responses=LINK_HEADER)
+def list_teams(_key: OperatorKey, session: SessionDep, paging: PagingDep) -> dict:
+    """List every team by name (operators only)."""
+    return paging.rows(session, service.teams_query())
 
 
 @router.post("/v1/teams", response_model=TeamPublic, status_code=201,
@@ -171,11 +172,12 @@ def read_team_usage(team_id: str, _key: OperatorKey, session: SessionDep) -> Usa
     return _usage(session, _team(session, team_id))
 
 
-@router.get("/v1/teams/{team_id}/keys", response_model=list[KeyPublic],
-            responses=error_responses(404))
-def list_team_keys(team_id: str, _key: OperatorKey, session: SessionDep) -> list[ApiKey]:
-    """List a team's keys (operators only; prefixes only)."""
-    return keys.list_keys(session, team_id=_team(session, team_id).id)
+@router.get("/v1/teams/{team_id}/keys", response_model=Page[KeyPublic],
+            responses={**error_responses(404), **LINK_HEADER})
+def list_team_keys(team_id: str, _key: OperatorKey, session: SessionDep,
+                   paging: PagingDep) -> dict:
+    """List a team's keys, oldest first (operators only; prefixes only)."""
+    return paging.rows(session, keys.keys_query(team_id=_team(session, team_id).id))
 
 
 @router.post("/v1/teams/{team_id}/keys", response_model=KeyCreated, status_code=201,

@@ -2,7 +2,7 @@ from __future__ import annotations
 
 import re
 
-from sqlalchemy import select
+from sqlalchemy import Select, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -24,8 +24,9 @@ def get(session: Session, *, team_id: str) -> Team | None:
     return session.get(Team, team_id)
 
 
-def list_teams(session: Session) -> list[Team]:
-    return list(session.scalars(select(Team).order_by(Team.name)))
+def teams_query() -> Select:
+    """Every team by name (unique)."""
+    return select(Team).order_by(Team.name)
 
 
 def create(session: Session, *, name: str) -> Team:

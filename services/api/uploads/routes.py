@@ -4,7 +4,7 @@ import hashlib
 import tempfile
 from typing import IO, Annotated
 
-from fastapi import APIRouter, BackgroundTasks, Path, Query, Request, Response
+from fastapi import APIRouter, BackgroundTasks, Path, Request, Response
 from starlette.concurrency import run_in_threadpool
 
 from pirqa.db import Upload
@@ -12,7 +12,8 @@ from pirqa.queue import send
 from services.api.audit import service as audit
 from services.api.deps import CurrentKey, SessionDep, SettingsDep, StoreDep, WriterKey
 from services.api.deps import require_writer as _require_writer
-from services.api.errors import COMMON_ERRORS, MAX_OFFSET, Invalid, error_responses, not_found
+from services.api.errors import COMMON_ERRORS, Invalid, error_responses, not_found
+from services.api.pagination import LINK_HEADER, Page, PagingDep
 from services.api.uploads import service
 from services.api.uploads.schemas import (
     PartPublic,
@@ -85,12 +86,10 @@ def create_upload(body: UploadCreate, key: WriterKey, session: SessionDep, store
     return row
 
 
-@router.get("/v1/uploads", response_model=list[UploadPublic])
-def list_uploads(key: CurrentKey, session: SessionDep,
-                 limit: Annotated[int, Query(ge=1, le=1000)] = 100,
-                 offset: Annotated[int, Query(ge=0, le=MAX_OFFSET)] = 0) -> list[Upload]:
+@router.get("/v1/uploads", response_model=Page[UploadPublic], responses=LINK_HEADER)
+def list_uploads(key: CurrentKey, session: SessionDep, paging: PagingDep) -> dict:
     """List the team's uploads, oldest first."""
-    return service.list_uploads(session, team_id=key.team_id, limit=limit, offset=offset)
+    return paging.rows(session, service.uploads_query(team_id=key.team_id))
 
 
 @router.get("/v1/uploads/{upload_id}", response_model=UploadPublic)

@@ -5,7 +5,7 @@ import mimetypes
 from datetime import timedelta
 from typing import IO
 
-from sqlalchemy import select
+from sqlalchemy import Select, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -57,10 +57,9 @@ def get(session: Session, *, team_id: str, upload_id: str, lock: bool = False) -
     return row if row is not None and row.team_id == team_id else None
 
 
-def list_uploads(session: Session, *, team_id: str, limit: int, offset: int) -> list[Upload]:
-    return list(session.scalars(select(Upload).where(Upload.team_id == team_id)
-                                .order_by(Upload.created_at, Upload.id)
-                                .limit(limit).offset(offset)))
+def uploads_query(*, team_id: str) -> Select:
+    """The team's uploads, oldest first."""
+    return select(Upload).where(Upload.team_id == team_id).order_by(Upload.created_at, Upload.id)
 
 
 def create(session: Session, *, team_id: str, body: UploadCreate, store: ObjectStore,

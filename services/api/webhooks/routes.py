@@ -1,13 +1,12 @@
 from __future__ import annotations
 
-from typing import Annotated
-
-from fastapi import APIRouter, Query, Request, Response
+from fastapi import APIRouter, Request, Response
 
 from pirqa.db import Webhook
 from services.api.audit import service as audit
 from services.api.deps import CurrentKey, SessionDep, WriterKey, require_writer
-from services.api.errors import COMMON_ERRORS, MAX_OFFSET, error_responses, not_found
+from services.api.errors import COMMON_ERRORS, error_responses, not_found
+from services.api.pagination import LINK_HEADER, Page, PagingDep
 from services.api.webhooks import service
 from services.api.webhooks.schemas import (
     DeliveryPublic,
@@ -48,10 +47,10 @@ def create_webhook(body: WebhookCreate, key: WriterKey, session: SessionDep,
     return WebhookCreated(**WebhookPublic.model_validate(hook).model_dump(), secret=hook.secret)
 
 
-@router.get("/v1/webhooks", response_model=list[WebhookPublic])
-def list_webhooks(key: CurrentKey, session: SessionDep) -> list[Webhook]:
+@router.get("/v1/webhooks", response_model=Page[WebhookPublic], responses=LINK_HEADER)
+def list_webhooks(key: CurrentKey, session: SessionDep, paging: PagingDep) -> dict:
     """List the team's webhooks, oldest first."""
-    return service.list_webhooks(session, team_id=key.team_id)
+    return paging.rows(session, service.webhooks_query(team_id=key.team_id))
 
 
 @router.get("/v1/webhooks/{webhook_id}", response_model=WebhookPublic)
@@ -72,12 +71,11 @@ def delete_webhook(webhook_id: str, key: CurrentKey, session: SessionDep) -> Res
     return Response(status_code=204)
 
 
-@router.get("/v1/webhooks/{webhook_id}/deliveries", response_model=list[DeliveryPublic])
+@router.get("/v1/webhooks/{webhook_id}/deliveries", response_model=Page[DeliveryPublic],
+            responses=LINK_HEADER)
 def list_deliveries(webhook_id: str, key: CurrentKey, session: SessionDep,
-                    limit: Annotated[int, Query(ge=1, le=1000)] = 100,
-                    offset: Annotated[int, Query(ge=0, le=MAX_OFFSET)] = 0,
-                    ) -> list[DeliveryPublic]:
+                    paging: PagingDep) -> dict:
     """List a webhook's deliveries, newest first: state, tries, the receiver's last answer."""
     hook = _get(session, key, webhook_id)
-    return [DeliveryPublic.model_validate(d)
-            for d in service.list_deliveries(session, hook=hook, limit=limit, offset=offset)]
+    return paging.rows(session, service.deliveries_query(hook=hook),
+                       DeliveryPublic.model_validate)

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from datetime import datetime, timedelta
 from typing import Any
 
-from sqlalchemy import func, select, update
+from sqlalchemy import Select, func, select, update
 from sqlalchemy.orm import Session
 
 from pirqa.db import JOB_FINISHED, Job, Webhook, WebhookDelivery, new_id, utcnow
@@ -38,9 +38,10 @@ def get(session: Session, *, team_id: str, webhook_id: str) -> Webhook | None:
     return hook if hook is not None and hook.team_id == team_id else None
 
 
-def list_webhooks(session: Session, *, team_id: str) -> list[Webhook]:
-    return list(session.scalars(select(Webhook).where(Webhook.team_id == team_id)
-                                .order_by(Webhook.created_at, Webhook.id)))
+def webhooks_query(*, team_id: str) -> Select:
+    """The team's webhooks, oldest first."""
+    return (select(Webhook).where(Webhook.team_id == team_id)
+            .order_by(Webhook.created_at, Webhook.id))
 
 
 def create(session: Session, *, team_id: str, body: WebhookCreate, allow: AllowList,
@@ -66,13 +67,10 @@ def delete(session: Session, *, hook: Webhook) -> None:
     session.commit()
 
 
-def list_deliveries(session: Session, *, hook: Webhook, limit: int,
-                    offset: int) -> list[WebhookDelivery]:
+def deliveries_query(*, hook: Webhook) -> Select:
     """A hook's deliveries, newest first."""
-    return list(session.scalars(
-        select(WebhookDelivery).where(WebhookDelivery.webhook_id == hook.id)
-        .order_by(WebhookDelivery.created_at.desc(), WebhookDelivery.id)
-        .limit(limit).offset(offset)))
+    return (select(WebhookDelivery).where(WebhookDelivery.webhook_id == hook.id)
+            .order_by(WebhookDelivery.created_at.desc(), WebhookDelivery.id))
 
 
 # ------------------------------------------------------------------------------ signing
