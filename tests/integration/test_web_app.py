@@ -366,7 +366,36 @@ def test_a_footprint_is_drawn_on_a_laz_surveys_preview(browser, stack: Stack, li
         (structure,) = api.structures(site["id"])
     got = np.array(structure["footprint"]["features"][0]["geometry"]["coordinates"])
     assert np.abs(got - truth).max() < 2 * cell  # within two pixels of the view
-    assert not errors, errors
+
+    # a footprint far off the view, dropped in: refused on the page with the cloud's extent
+    far = [[x + 5000.0, y] for x, y in truth.tolist()]
+    text = json.dumps({"type": "FeatureCollection", "features": [{
+        "type": "Feature", "properties": {}, "geometry": {"type": "LineString",
+                                                          "coordinates": far}}]})
+    data = page.evaluate_handle("""(text) => { const dt = new DataTransfer();
+        dt.items.add(new File([text], 'elsewhere.geojson', {type: 'application/geo+json'}));
+        return dt; }""", text)
+    page.dispatch_event("#geojson-drop", "drop", {"dataTransfer": data})
+    page.fill("#structure-name", "far wall")
+    page.click("text=Create structure")
+    expect(page.locator("#flash")).to_contain_text("The footprint lies outside the cloud")
+    # made elsewhere (over the API, without naming the upload), the same structure's job is
+    # refused by the API at submission, and the page says why
+    with PirqaClient(live_api, key) as api:
+        loose = api.create_structure(site["id"], "far wall", json.loads(text))
+    page.click("nav >> text=Jobs")
+    page.wait_for_selector("#job-submit")
+    page.select_option("#job-kind", "project")
+    page.select_option("#job-structure", loose["id"])
+    page.select_option("#job-upload", upload["id"])
+    page.click("#job-submit")
+    expect(page.locator("#flash")).to_contain_text(
+        f"the footprint lies outside the cloud of survey.laz: {len(truth)} of its {len(truth)} "
+        "vertices are beyond its extent")
+    shot(page, "7-job-off-the-cloud")
+    # the browser logs the refused request itself; nothing else went wrong
+    refused = [e for e in errors if "status of 422" in e]
+    assert len(refused) == 1 and len(errors) == 1, errors
 
 
 def big_wall(n: int, seed: int = 0):

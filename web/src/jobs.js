@@ -51,8 +51,9 @@ async function submitForm(onSubmitted) {
       }
       if (!structure.value) throw new Error("Create a structure first (Sites), then submit its job.");
       if (!upload.value) throw new Error("Upload the site's cloud first (Uploads), then submit a job on it.");
-      const job = await post("/v1/jobs", { kind: kind.value, structure_id: structure.value,
-                                           upload_id: upload.value, params: p },
+      const body = { kind: kind.value, structure_id: structure.value, upload_id: upload.value };
+      if (p !== null) body.params = p; // no params: the kind's defaults (null is refused)
+      const job = await post("/v1/jobs", body,
                              { headers: { "Idempotency-Key": crypto.randomUUID() } });
       onSubmitted(job);
     });
