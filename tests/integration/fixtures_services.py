@@ -13,6 +13,7 @@ import contextlib
 import ctypes
 import json
 import os
+import re
 import shutil
 import signal
 import socket
@@ -260,14 +261,37 @@ def start_seaweedfs(root: Path) -> S3Server:
 # -------------------------------------------------------------------------------- Postgres
 
 
+# a test database's name records the pid of the process that made it (pytest, a bench)
+_DB_NAME = re.compile(r"^pirqa_[a-z]+(?:_[a-z]+)*_p([0-9]+)_[0-9a-f]{10}$")
+
+
 def create_database(prefix: str = "pirqa_it") -> str:
-    """Create an empty PostgreSQL database and return its URL."""
+    """Create an empty PostgreSQL database and return its URL.
+
+    First the databases of test runs that died on this machine without their teardown (a
+    ``kill -9`` of pytest) are dropped: their owner's pid no longer runs, and what used
+    them died with it (:func:`spawn`)."""
     import psycopg
 
-    name = f"{prefix}_{uuid.uuid4().hex[:10]}"
+    name = f"{prefix}_p{os.getpid()}_{uuid.uuid4().hex[:10]}"
+    assert _DB_NAME.match(name), name
     with psycopg.connect(PG_ADMIN_URL, autocommit=True) as conn:
+        for old in _dead_runs_databases(conn):
+            with contextlib.suppress(psycopg.Error):
+                conn.execute(f'DROP DATABASE IF EXISTS "{old}" WITH (FORCE)')
         conn.execute(f'CREATE DATABASE "{name}"')
     return PG_ADMIN_URL.rsplit("/", 1)[0] + f"/{name}"
+
+
+def _dead_runs_databases(conn) -> list[str]:
+    """Test databases whose owner (by the pid in the name) no longer runs; none unless the
+    server is on this machine (a pid means nothing elsewhere)."""
+    from urllib.parse import urlsplit
+
+    if urlsplit(PG_ADMIN_URL).hostname not in ("127.0.0.1", "localhost", "::1"):
+        return []
+    names = [row[0] for row in conn.execute("SELECT datname FROM pg_database")]
+    return [n for n in names if (m := _DB_NAME.match(n)) and not running(int(m.group(1)))]
 
 
 def drop_database(url: str) -> None:

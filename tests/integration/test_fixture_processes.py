@@ -21,7 +21,9 @@ from pathlib import Path
 
 import pytest
 from fixtures_services import (
+    PG_ADMIN_URL,
     children,
+    create_database,
     descendants,
     drop_database,
     kill9_alone,
@@ -59,6 +61,14 @@ def test_hold_the_stack(stack, live_api, redis_db):
     tmp.rename({out!r})
     time.sleep(900)  # killed long before
 """
+
+
+def _database_exists(url: str) -> bool:
+    import psycopg
+
+    with psycopg.connect(PG_ADMIN_URL) as conn:
+        return conn.execute("SELECT 1 FROM pg_database WHERE datname = %s",
+                            (url.rsplit("/", 1)[1],)).fetchone() is not None
 
 
 def test_kill9_of_pytest_leaves_none_of_its_fixture_processes(tmp_path: Path) -> None:
@@ -99,6 +109,10 @@ def test_kill9_of_pytest_leaves_none_of_its_fixture_processes(tmp_path: Path) ->
         assert lock_token(n) == facts["token"]
         assert lock_redis_db(mine, numbers=[n]) == n
         facts["token"] = mine  # unlocked below
+        # and the next database made drops the killed run's
+        assert _database_exists(facts["database_url"])
+        drop_database(create_database("pirqa_probe"))
+        assert not _database_exists(facts["database_url"])
     finally:
         for pid in family:  # only processes this test's child started
             if running(pid):
