@@ -216,13 +216,17 @@ def test_cancel_while_running_stops_the_job(stack: Stack, engine, tmp_path: Path
     assert job.state == "cancelled" and job.progress < 1.0 and job.attempts == 1
 
 
+@pytest.mark.outage  # it restarts the machine's Redis, which every test run shares
 def test_redis_restart_with_queued_jobs_loses_none(stack: Stack, engine,
                                                    wall_input: Seeded) -> None:
+    from outage_helpers import outage_lock
+
     # hold the queue: no projection worker while the jobs wait and Redis restarts
     stack.procs["projection"].stop()
     job_ids = [submit(engine, wall_input) for _ in range(3)]
     assert q.queue_depths(stack.settings())["projection"] >= 3
-    restart_redis(down_s=0.5)  # Redis keeps nothing on disk: the queue is gone
+    with outage_lock():  # never while another run's outage test breaks a service
+        restart_redis(down_s=0.5)  # Redis keeps nothing on disk: the queue is gone
     assert q.queue_depths(stack.settings())["projection"] == 0
     stack.worker("projection")
     finished = [wait_finished(engine, job_id, timeout=120) for job_id in job_ids]
