@@ -4,9 +4,11 @@
 MCOP images from the object store, one call of :func:`pirqa.train.train`, the version recorded.
 Its stages:
 
-1. ``data``: the model version of this job is found (a re-delivered job) or created as a
-   ``candidate`` with its data manifest frozen in it (the images, their checksums, the split),
-   so every attempt trains on the same images; the parent is the scope's active version.
+1. ``data``: the model version of this job is found (a re-delivered job) or created in
+   ``training`` with its data manifest frozen in it (the images, their checksums, the split),
+   so every attempt trains on the same images. It starts from ``init_from``: by default
+   (``active``) what the scope's completions use now, its active version or else the shipped
+   model (recorded as ``manifest["init_from"]``, ``shipped:<sha256 prefix>``).
 2. ``patchbank``: the scope's patch bank is read from the object store, grown with the images it
    does not hold yet and written back.
 3. ``train``: in this process, or on ``PIRQA_TRAIN_PROCESSES`` ranks through torchrun
@@ -15,11 +17,10 @@ Its stages:
    :class:`StoreCheckpoints`; a job whose worker was killed is delivered again (``acks_late``
    on worker loss, or the reconciler once its heartbeat stops) and resumes from ``last.pt`` at
    the step it reached. Progress is step / steps.
-4. ``evaluate``: candidate and parent complete the same held-out windows with the same synthetic
-   masks (:func:`pirqa.train.evaluate` on the held-out columns).
-5. ``record``: metrics, decision and both scores go into the version; it becomes ``active``
-   (the scope's previous active version of the same name retires) only if its score is not worse
-   than the parent's.
+4. ``evaluate``: the candidate, the scope's active version, the shipped model and OpenCV Telea
+   complete the same held-out cases (:func:`evaluate_candidate`, :mod:`pirqa.evaluation.gate`).
+5. ``record``: metrics, the gate's decision and its numbers go into the version; it becomes
+   ``active`` (the scope's previous active version retires) only if the gate promotes it.
 
 Like the inferencer, the trainer holds a GPU per worker process and initialises it lazily in
 the pool child (:mod:`pirqa.worker.runtime`): no torch import at module level.
@@ -56,6 +57,7 @@ log = logging.getLogger("pirqa.trainer")
 TRAIN_TASK = "pirqa.training.train"
 SCHEDULE_TASK = TRAIN_SCHEDULE_TASK
 GENERATOR_FILE = "generator.pt"
+SHIPPED_GENERATOR = "tiny"  # the configuration of the model shipped with Pirqa
 
 
 @app.task(name="pirqa.training.device", bind=True, ignore_result=False, acks_late=False)
@@ -118,12 +120,20 @@ def _scope_teams(job_team: str, params: TrainParams) -> tuple[str | None, list[s
     return None, shared
 
 
+SHIPPED = "shipped"  # init_from: the model shipped with Pirqa (what completions use by default)
+
+
 def _choose_parent(session: Any, owner: str | None, params: TrainParams) -> Any:
+    """The version to fine-tune from, :data:`SHIPPED` for the shipped model, or None (from
+    scratch). ``active`` is what the scope's completions use now: its active version, else
+    the shipped model, so a team's first training starts from the model it already has."""
     from pirqa import versions
     from pirqa.db import ModelVersion
 
     if params.init_from == "none":
         return None
+    if params.init_from == SHIPPED:  # TrainParams refuses it with another generator
+        return SHIPPED
     if params.init_from != "active":
         parent = session.get(ModelVersion, params.init_from)
         if parent is None or parent.team_id not in (owner, None) or not parent.checkpoint_key:
@@ -131,10 +141,24 @@ def _choose_parent(session: Any, owner: str | None, params: TrainParams) -> Any:
                                   "has no checkpoint", source="params.init_from")
         return parent
     parent = versions.active(session, team_id=owner)
-    if parent is not None and params.generator is not None \
-            and parent.name != f"pirqa-{params.generator}":
+    if parent is None:  # the scope's completions use the shipped model
+        return SHIPPED if params.generator in (None, SHIPPED_GENERATOR) else None
+    if params.generator is not None and parent.name != f"pirqa-{params.generator}":
         return None  # another architecture: train from scratch (the gate still compares)
     return parent
+
+
+def _shipped_bytes(ref: str) -> bytes:
+    """The shipped model's checkpoint, if it is still the file ``ref`` names (a re-delivered
+    job must not start from another one)."""
+    from pirqa import versions
+    from pirqa.complete import default_model_path
+
+    data = default_model_path().read_bytes()
+    if versions.SHIPPED_PREFIX + versions.sha256_bytes(data)[:16] != ref:
+        raise PirqaInputError(f"the shipped model changed since this training started (it was "
+                              f"{ref}); submit the training again", source="params.init_from")
+    return data
 
 
 def _resolve_images(session: Any, team_ids: list[str], params: TrainParams
@@ -169,19 +193,30 @@ def prepare_version(ctx: JobContext, params: TrainParams) -> VersionInfo:
         row = versions.for_job(session, ctx.job.id)
         if row is None:
             parent = _choose_parent(session, owner, params)
+            shipped = parent == SHIPPED
             generator = params.generator
-            if generator is None and parent is not None:
+            if generator is None and shipped:
+                generator = SHIPPED_GENERATOR
+            elif generator is None and parent is not None:
                 generator = parent.name.removeprefix("pirqa-")
             if generator not in GENERATOR_CONFIGS:
                 generator = "tiny"
+            if shipped:
+                from pirqa.complete import default_model_path
+
+                init_ref: str | None = versions.shipped_ref(default_model_path())
+            else:
+                init_ref = parent.id if parent is not None else None
             images = _resolve_images(session, team_ids, params)
             manifest = {"images": [i.as_dict() for i in images],
                         "digest": manifest_digest(images), "generator": generator,
                         "held_out": {"fraction": params.held_out,
                                      "split": "last columns of each image"},
-                        "scope": params.scope, "source_teams": team_ids}
+                        "scope": params.scope, "source_teams": team_ids,
+                        "init_from": init_ref}
             row = versions.start_training(session, owner=owner, name=f"pirqa-{generator}",
-                                          parent_id=parent.id if parent is not None else None,
+                                          parent_id=None if shipped or parent is None
+                                          else parent.id,
                                           manifest=manifest, job_id=ctx.job.id)
         else:
             versions.resume_training(session, row)
@@ -315,9 +350,12 @@ def train_job(ctx: JobContext) -> None:
             ctx.store.put_bytes(key, bank.to_bytes(), content_type=BANK_CONTENT_TYPE)
 
     parent_bytes = None
+    init_ref = version.manifest.get("init_from")
     if version.parent_key:
         parent_bytes, _ = _read_model(ctx, version.parent_key, sha256=version.parent_sha256,
                                       source="params.init_from")
+    elif isinstance(init_ref, str) and init_ref.startswith(versions.SHIPPED_PREFIX):
+        parent_bytes = _shipped_bytes(init_ref)
     checkpoints = StoreCheckpoints(ctx.store, version.prefix)
     with ctx.stage("train", until=0.85) as stage:
         def report(record: dict[str, Any]) -> None:
@@ -357,6 +395,7 @@ def train_job(ctx: JobContext) -> None:
                                        "crop_width": crop_width, "window": window,
                                        "batch_size": params.batch_size, "seed": params.seed,
                                        "init_from": params.init_from,
+                                       "init_ref": init_ref,
                                        "discriminator": config.discriminator,
                                        "use_sim": config.use_sim, "use_reg": config.use_reg},
                             "final_losses": {k: v for k, v in last.items() if k != "step"}},

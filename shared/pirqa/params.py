@@ -23,6 +23,8 @@ from pydantic import (
     ConfigDict,
     Field,
     ValidationError,
+    ValidationInfo,
+    field_validator,
 )
 
 from pirqa.errors import PirqaInputError
@@ -215,10 +217,21 @@ class TrainParams(_Params):
                               description="held-out cases the promotion gate scores every "
                                           "method on (at least 16: fewer decide nothing)")
     init_from: str = Field("active", min_length=1, max_length=64,
-                           description="active | none | a model version id")
+                           description="active (the scope's active version, else the model "
+                                       "shipped with Pirqa) | shipped | none (from scratch) | "
+                                       "a model version id")
     scope: Literal["team", "shared"] = "team"
     data: list[Annotated[str, Field(min_length=1, max_length=64)]] | None = Field(
         None, min_length=1, description="projection job ids; None: all current images")
+
+    @field_validator("init_from")
+    @classmethod
+    def _shipped_is_tiny(cls, value: str, info: ValidationInfo) -> str:
+        generator = info.data.get("generator")
+        if value == "shipped" and generator not in (None, "tiny"):
+            raise ValueError(f"'shipped' fine-tunes the shipped tiny generator, not a "
+                             f"{generator!r} one; use 'none' to train that from scratch")
+        return value
 
     @property
     def checkpoint_interval(self) -> int:

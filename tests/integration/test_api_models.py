@@ -134,7 +134,10 @@ def test_training_params_are_checked_at_the_door(client, make_team, pg_engine,
     assert r.status_code == 422 and r.json()["error"]["message"].startswith("params.scope")
     r = submit({"eval_windows": 4, "steps": 2})
     assert r.status_code == 422 and "eval_windows" in r.text
-    # a version the team can fine-tune is accepted (the job is queued)
+    # a version the team can fine-tune is accepted (the job is queued), and so is the
+    # model shipped with Pirqa
     r = submit({"init_from": good, "steps": 2})
     assert r.status_code == 202, r.text
     assert r.json()["params"]["init_from"] == good
+    r = submit({"init_from": "shipped", "steps": 2})
+    assert r.status_code == 202, r.text

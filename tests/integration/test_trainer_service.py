@@ -1,13 +1,15 @@
 """The trainer service on the real stack: PostgreSQL, SeaweedFS, Redis, Celery workers.
 
 A team projects two small walls (real ``project`` jobs, 64-row MCOP images); the beat's
-scheduling function submits one ``train`` job for it however often it runs; the job trains
-2 steps from scratch and records a version with its manifest, metrics and the gate's
-judgement: it is not better than the shipped model and Telea, so it is rejected and the
-inference side keeps the shipped model. A second job's worker is killed with SIGKILL after the
-first checkpoint; the job resumes from that checkpoint on the restarted worker, finishes once,
-and its version ends in a final state. A cancelled scheduled training fails its version and
-frees its key: the next beat trains the same new images.
+scheduling function submits one ``train`` job for it however often it runs; the job
+fine-tunes the shipped model (what the team's completions use) for 2 steps and records a
+version with its manifest, metrics and the gate's judgement: it is not measurably better than
+the shipped model and Telea, so it is rejected and the inference side keeps the shipped model.
+Over HTTP, a member's 2-step ``init_from: none`` job (from scratch) is rejected too. A
+second job's worker is killed with SIGKILL after the first checkpoint; the job resumes from
+that checkpoint on the restarted worker, finishes once, and its version ends in a final state.
+A cancelled scheduled training fails its version and frees its key: the next beat trains the
+same new images.
 """
 
 from __future__ import annotations
@@ -115,6 +117,7 @@ def _choose(team_id: str):
 
 def test_beat_submits_one_training_which_the_gate_rejects(stack: Stack, engine,
                                                          team: dict) -> None:
+    from pirqa.complete import default_model_path
     from pirqa.model import load_generator
     from services.trainer.schedule import submit_due_trainings
     from services.trainer.training import idempotency_key
@@ -142,7 +145,9 @@ def test_beat_submits_one_training_which_the_gate_rejects(stack: Stack, engine,
     version = _version_of(engine, job.id)
     assert version is not None and version.team_id == team["id"]
     assert version.parent_id is None and version.name == "pirqa-tiny"
-    # the gate: a 2-step model from scratch is not promoted over the shipped model
+    # init_from "active" with no active version: it fine-tuned what completions use, the
+    # shipped model; 2 steps do not make it measurably better, so the gate does not promote it
+    assert version.manifest["init_from"] == versions.shipped_ref(default_model_path())
     m = version.metrics
     gate = m["gate"]
     assert version.state == "rejected" and version.promoted_at is None

@@ -64,6 +64,7 @@ def test_params_defaults_and_values() -> None:
     ({"data": []}, "params.data"), ({"data": "job"}, "params.data"),
     ({"scope": "world"}, "params.scope"), ({"learning_rate": 1}, "params.learning_rate"),
     ({"steps": "7"}, "params.steps"), ({"data": ["a", ""]}, "params.data.1"),
+    ({"init_from": "shipped", "generator": "base"}, "params.init_from"),
 ])
 def test_bad_params_are_named(params: dict, source: str) -> None:
     with pytest.raises(PirqaInputError) as err:

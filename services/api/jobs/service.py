@@ -119,12 +119,12 @@ def _check_inputs(session: Session, *, team_id: str, body: _Request, pre: _Prefl
 def _check_init_from(session: Session, *, team_id: str, init_from: str | None) -> None:
     """A training that fine-tunes a named version: it must be one the team can use, with a
     checkpoint (refused here, not after the job has queued)."""
-    if init_from in (None, "active", "none"):
+    if init_from in (None, "active", "shipped", "none"):
         return
     row = versions.visible(session, team_id=team_id, model_id=init_from)
     if row is None:
         raise Invalid(f"params.init_from: model version {init_from} does not exist or is not "
-                      "this team's; use 'active', 'none' or one of GET /v1/models")
+                      "this team's; use 'active', 'shipped', 'none' or one of GET /v1/models")
     if not row.checkpoint_key or row.state in (versions.TRAINING, versions.FAILED):
         raise Invalid(f"params.init_from: model version {init_from} is {row.state} and has no "
                       "usable checkpoint; fine-tune an evaluated version instead")
