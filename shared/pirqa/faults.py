@@ -18,12 +18,17 @@ from pirqa.errors import PirqaInputError
 
 STOP_AT_ENV = "PIRQA_TEST_STOP_AT"
 
-# the steps of an upload commit (services/api/uploads/service.py, pirqa.storage)
+# the steps of an upload commit (services/api/uploads/service.py, pirqa.storage), in the API
 COMMIT_BEFORE_COMPLETE = "upload.commit.before_complete"  # parts stored, nothing joined
 COMPLETE_JOINED = "storage.complete_multipart.joined"  # object joined, multipart not ended
 COMPLETE_ENDED = "storage.complete_multipart.ended"  # local store: ended, folder not removed
 COMMIT_AFTER_COMPLETE = "upload.commit.after_complete"  # joined and ended, row not committed
-STEPS = (COMMIT_BEFORE_COMPLETE, COMPLETE_JOINED, COMPLETE_ENDED, COMMIT_AFTER_COMPLETE)
+# the end of a job's attempt (pirqa.queue.task), in a worker's pool process
+JOB_ARTIFACT_STORED = "job.artifact.stored"  # an artifact's object stored, its row not written
+JOB_BODY_DONE = "job.body.done"  # every artifact stored and recorded, the job not succeeded
+JOB_SUCCEEDED = "job.succeeded"  # the job marked succeeded, its message not acknowledged
+STEPS = (COMMIT_BEFORE_COMPLETE, COMPLETE_JOINED, COMPLETE_ENDED, COMMIT_AFTER_COMPLETE,
+         JOB_ARTIFACT_STORED, JOB_BODY_DONE, JOB_SUCCEEDED)
 
 
 def step(name: str) -> None:

@@ -157,6 +157,14 @@ def running(pid: int) -> bool:
     return state not in ("Z", "X")
 
 
+def stopped(pid: int) -> bool:
+    """True if ``pid`` is stopped (SIGSTOP: a crash test's ``PIRQA_TEST_STOP_AT`` step)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] in ("T", "t")
+    except (FileNotFoundError, IndexError):
+        return False
+
+
 def processes_with_env(name: str, value: str) -> set[int]:
     """Pids of this user's processes started with ``name=value`` in their environment."""
     needle = f"{name}={value}".encode()

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import httpx
 import pytest
-from fixtures_services import start_api, wait_for
+from fixtures_services import start_api, stopped, wait_for
 
 from pirqa import faults
 from pirqa.commands.admin import create_key, create_team
@@ -44,11 +44,6 @@ LEFT_BEHIND = {
     faults.COMPLETE_ENDED: (True, False),
     faults.COMMIT_AFTER_COMPLETE: (True, False),
 }
-
-
-def _stopped(pid: int) -> bool:
-    state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    return state in ("T", "t")
 
 
 def _env(tmp_path: Path, request: pytest.FixtureRequest, backend: str) -> dict[str, str]:
@@ -109,7 +104,7 @@ def test_an_api_killed_at_a_commit_step_leaves_an_upload_that_ends_committed(
 
         committing = threading.Thread(target=commit, daemon=True)
         committing.start()
-        wait_for(lambda: _stopped(doomed.proc.pid), timeout=60, interval=0.05,
+        wait_for(lambda: stopped(doomed.proc.pid), timeout=60, interval=0.05,
                  what=f"the API to stop at {step}")
         os.kill(doomed.proc.pid, signal.SIGKILL)
         doomed.proc.wait(timeout=10)
@@ -140,7 +135,7 @@ def test_an_api_killed_at_a_commit_step_leaves_an_upload_that_ends_committed(
                 assert r.json()["state"] == "committed"
                 assert r.json()["size_bytes"] == len(data)
             events = c.get("/v1/audit", headers=op, params={
-                "action": "upload.commit", "target_id": up["id"]}).json()
+                "action": "upload.commit", "target_id": up["id"]}).json()["items"]
         assert len(events) == 1, events
     finally:
         again.stop()

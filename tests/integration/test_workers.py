@@ -14,10 +14,13 @@ from pathlib import Path
 
 import pytest
 from fixtures_services import (
+    Proc,
     Seeded,
     Stack,
+    children,
     restart_redis,
     seed_projection_input,
+    stopped,
     wait_for,
     write_wall,
 )
@@ -25,6 +28,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 import pirqa.queue as q
+from pirqa import faults
 from pirqa.db import Artifact, Job, make_engine
 from pirqa.jobs import create_job, get_job, mark_enqueued
 
@@ -195,6 +199,42 @@ def test_worker_killed_mid_job_job_still_succeeds_once(stack: Stack, engine,
     keys = [o.key for o in store_from_settings(stack.settings()).list(
         f"teams/{seeded.team_id}/jobs/{job_id}/")]
     assert sorted(keys) == sorted(a.object_key for a in arts)  # nothing left over, no doubles
+
+
+@pytest.mark.parametrize("step", [faults.JOB_ARTIFACT_STORED, faults.JOB_BODY_DONE,
+                                  faults.JOB_SUCCEEDED])
+def test_worker_killed_at_a_step_of_a_jobs_end_loses_and_doubles_nothing(
+        stack: Stack, engine, wall_input: Seeded, step: str) -> None:
+    """A projection worker (and its pool) killed with -9 exactly at a step of a job's end
+    (``PIRQA_TEST_STOP_AT``: the pool child stops itself there): an artifact stored but not
+    recorded, every artifact recorded but the job not marked, the job marked but its message
+    not acknowledged. The job ends succeeded, each artifact once, nothing stray under it."""
+    from pirqa.storage import store_from_settings
+
+    stack.procs["projection"].stop()
+    argv = [*stack.procs["projection"].argv]
+    doomed = Proc("projection-doomed", argv, stack.root / "projection-doomed.log")
+    start = stack.log_size("projection-doomed")
+    doomed.start({**stack.env, faults.STOP_AT_ENV: step})
+    try:
+        wait_for(lambda: b" ready." in doomed.log.read_bytes()[start:], timeout=90,
+                 interval=0.2, what="the doomed worker to start")
+        job_id = submit(engine, wall_input)
+        wait_for(lambda: any(stopped(c) for c in children(doomed.proc.pid)), timeout=120,
+                 interval=0.05, what=f"the pool child to stop at {step}")
+        doomed.kill9()
+    finally:
+        doomed.stop()
+        stack.worker("projection")  # a worker is back; the reconciler resends a lost job
+    job = wait_finished(engine, job_id, timeout=120)
+    assert job.state == "succeeded", job.error
+    # marked succeeded before the kill: never run again; else resent and run once more
+    assert job.attempts == (1 if step == faults.JOB_SUCCEEDED else 2)
+    arts = artifacts(engine, job_id)
+    assert len(arts) == 5 and len({a.name for a in arts}) == 5
+    keys = [o.key for o in store_from_settings(stack.settings()).list(
+        f"teams/{wall_input.team_id}/jobs/{job_id}/")]
+    assert sorted(keys) == sorted(a.object_key for a in arts)
 
 
 def test_cancel_while_running_stops_the_job(stack: Stack, engine, tmp_path: Path) -> None:

@@ -67,9 +67,12 @@ def register(sub) -> None:
 
 
 def _exec(argv: list[str], *, role: str) -> int:
+    from pirqa import faults
     from pirqa.config import get_settings
 
     settings = get_settings()
+    if armed := faults.check_env():
+        print(f"pirqa: crash test: this worker stops itself at {armed}", file=sys.stderr)
     env = dict(os.environ)
     if not env.get("PROMETHEUS_MULTIPROC_DIR"):
         folder = settings.data_dir / "metrics" / f"{role}-{os.getpid()}"

@@ -31,7 +31,7 @@ from typing import Any
 from celery import Task
 from celery.exceptions import Retry, SoftTimeLimitExceeded
 
-from pirqa import metrics
+from pirqa import faults, metrics
 from pirqa.config import Settings
 from pirqa.errors import PirqaInputError
 from pirqa.queue.app import JOB_TASKS, _resources, app, current_settings, db_session
@@ -190,6 +190,7 @@ class JobContext:
             check_artifact_quota(session, job_id=self.job.id, name=name, size_bytes=size)
         digest = sha256_file(path)
         self.store.put_file(key, path, content_type=content_type)
+        faults.step(faults.JOB_ARTIFACT_STORED)
         metrics.BYTES_MOVED.labels("upload").inc(size)
         with db_session() as session:
             put_artifact(session, job_id=self.job.id, name=name, key=key,
@@ -296,9 +297,11 @@ class PirqaTask(Task):
             assert self.job_body is not None
             self.job_body(ctx)
             ctx.check()
+            faults.step(faults.JOB_BODY_DONE)
             with db_session() as session:
                 status = "succeeded" if succeed(session, job_id) else _why_not_running(
                     session, job_id)
+            faults.step(faults.JOB_SUCCEEDED)
             return {"job_id": job_id, "outcome": status, "artifacts": ctx.artifacts}
         except JobAborted as exc:
             status = "cancelled" if exc.reason == "cancelled" else "superseded"
