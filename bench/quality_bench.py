@@ -1,15 +1,16 @@
 """Restoration quality against training steps, every method on the same held-out pixels.
 
-    python bench/quality_bench.py --checkpoints 'ckpt/generator-*.pt' [--cases 48] \
-        [--json out.json] [--markdown out.md]
+    python bench/quality_bench.py --checkpoints 'ckpt/generator-*.pt' [--cases 64] \
+        [--label NAME=FILE] [--no-fid] [--json out.json] [--markdown out.md]
 
 Held-out synthetic structures (seeds 9301-9303: a wall, a building and a tower, never
 trained on) are projected at 2 cm into 256-row MCOP images; ``--cases`` full-height crops of
 128 columns get stamp-shaped holes (the images' own missing regions) hiding observed pixels;
 every checkpoint, an untrained generator, OpenCV Telea and Navier-Stokes, PatchMatch (when
 installed) and a mean fill complete the same crops (:mod:`pirqa.evaluation.heldout`). The
-table gives each metric's mean and the paired score difference against Telea with its
-bootstrap 95 % interval. A second table scores the completed structures on the pixels
+table gives each metric's mean, the FID over 4 windows of 64 pixels per case (256 windows
+for 64 cases; the completion pasted into the truth, against the truth's same windows) and
+the paired score difference against Telea with its bootstrap 95 % interval. A second table scores the completed structures on the pixels
 erosion removed against the intact truth (the issue's bar: geometry within 2 % of Telea,
 colour bias under 10/255, spread ratio 0.6-1.4).
 """
@@ -54,7 +55,10 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--checkpoints", action="append", default=[],
                     help="generator files or globs (the step is read from generator-<step>.pt)")
-    ap.add_argument("--cases", type=int, default=48)
+    ap.add_argument("--cases", type=int, default=64)
+    ap.add_argument("--label", action="append", default=[],
+                    help="NAME=FILE: a generator under a name of its own (ablations)")
+    ap.add_argument("--no-fid", action="store_true")
     ap.add_argument("--json")
     ap.add_argument("--markdown")
     args = ap.parse_args(argv)
@@ -86,7 +90,15 @@ def main(argv: list[str] | None = None) -> int:
         m = re.search(r"(\d+)", Path(f).stem)
         name = f"step {int(m.group(1))}" if m else Path(f).stem
         methods[name] = model_method(load_generator(f), tile=512)
-    scores = score_methods(cases, methods)
+    for spec in args.label:
+        name, _, f = spec.partition("=")
+        methods[name] = model_method(load_generator(f), tile=512)
+    fid = None
+    if not args.no_fid:
+        from pirqa.evaluation.metrics import InceptionFeatures
+
+        fid = InceptionFeatures()
+    scores = score_methods(cases, methods, fid=fid)
     table = scores.table("telea")
     # the structures whole, on the pixels erosion removed
     whole = {}

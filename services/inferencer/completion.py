@@ -3,9 +3,12 @@
 Thin, like every task here: ids in, one library call (:func:`pirqa.complete.complete_structure`),
 artifacts out under ``teams/<team>/jobs/<job>/``. The model is the job's own version if it
 names one, else the team's active version, else the institution's shared active version,
-else the tiny model shipped with Pirqa; each pool process keeps the models it has loaded
-(keyed by version, so promoting a new version makes the next job load it). The model used
-is recorded in the job (``result.model_ref``, ``model_version_id``) and in report.json.
+else the tiny model shipped with Pirqa. With site adaptation on, the weights the last
+completion of the same site adapted are a second start: the adaptation begins from
+whichever does better on the structure's held-out columns. Each pool process keeps the
+models it has loaded (keyed by version, so promoting a new version makes the next job load
+it). The model used is recorded in the job (``result.model_ref``, ``model_version_id``)
+and in report.json.
 """
 
 from __future__ import annotations
@@ -53,6 +56,26 @@ def choose_model(team_id: str, version_id: str | None) -> ModelChoice:
             return ModelChoice(v.id, v.name, v.checkpoint_key, ref=v.id, version_id=v.id)
     return ModelChoice("shipped", "pirqa-tiny-synth (shipped)", None,
                        ref=versions.model_ref(None, shipped_path=default_model_path()))
+
+
+def site_start(team_id: str, structure_id: str | None, job_id: str,
+               choice: ModelChoice | None) -> ModelChoice | None:
+    """The weights an earlier completion adapted to a structure of this job's site (the
+    newest such candidate of the team), unless it is the model already chosen."""
+    from pirqa import versions
+    from pirqa.db import Structure
+
+    if not structure_id:
+        return None
+    with db_session() as session:
+        structure = session.get(Structure, structure_id)
+        if structure is None:
+            return None
+        v = versions.site_adapted(session, team_id=team_id, site_id=structure.site_id,
+                                  exclude_job=job_id)
+        if v is None or (choice is not None and v.id == choice.version_id):
+            return None
+        return ModelChoice(v.id, v.name, v.checkpoint_key, ref=v.id, version_id=v.id)
 
 
 def record_trace(job_id: str, choice: ModelChoice) -> None:
@@ -137,11 +160,17 @@ def complete(ctx: JobContext) -> None:
     params: CompleteParams = parse_params("complete", ctx.job.params)
     job = load_input(ctx.job.upload_id, ctx.job.structure_id)
     footprint = parse_footprint(job.footprint, source="structure footprint")
-    choice, generator = None, None
+    choice, generator, site, adapt_from = None, None, None, []
     with ctx.stage("model", until=0.05):
         if params.method == "model":
             choice = choose_model(ctx.job.team_id, ctx.job.model_version_id)
             generator = load_model(ctx, choice)
+            # the next structure of a site starts from the weights the last one adapted,
+            # when they do better on its own held-out columns (a pinned version is kept)
+            if params.adapt_minutes > 0 and ctx.job.model_version_id is None:
+                site = site_start(ctx.job.team_id, ctx.job.structure_id, ctx.job.id, choice)
+                if site is not None:
+                    adapt_from = [("site", load_model(ctx, site))]
     # settings are metres; a cloud in feet is completed in feet (its outputs stay in feet).
     # The site's CRS sizes the box a COPC survey is read in, the cloud's own the rest.
     box = crs_units(job.crs, source="site crs").length(params.crop_buffer_m)
@@ -160,7 +189,8 @@ def complete(ctx: JobContext) -> None:
                 cloud, footprint, generator, method=params.method, guide=guide,
                 pixel_size=units.length(pixel_size), height_px=params.height_px,
                 min_observed=params.min_observed, adapt_minutes=params.adapt_minutes,
-                crop_buffer=units.length(params.crop_buffer_m), tile=params.tile,
+                adapt_from=adapt_from, crop_buffer=units.length(params.crop_buffer_m),
+                tile=params.tile,
                 device=str(device()), mesh=params.mesh, mesh_depth=params.mesh_depth,
                 progress=lambda name, fraction: stage.progress(fraction))
         except InsufficientEvidence as exc:  # the job fails with its message; keep the share
@@ -169,6 +199,8 @@ def complete(ctx: JobContext) -> None:
                                        "min_observed": exc.minimum,
                                        "image_size": exc.image_size})
             raise
+    if site is not None and result.stats.get("adaptation", {}).get("start") == "site":
+        choice = site  # the completion began from the site's weights: the trace names them
     with ctx.stage("store", until=1.0):
         out = ctx.workdir / "out"
         adapted = store_adapted(ctx, result, choice, out) if result.adapted is not None \

@@ -17,7 +17,7 @@ import dataclasses
 import json
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -94,6 +94,7 @@ def complete_structure(cloud: PointCloud, footprint: Footprint, generator=None, 
                        method: str = "model", guide=None, pixel_size: float | None = None,
                        height_px: int | None = None, min_observed: float = DEFAULT_MIN_OBSERVED,
                        adapt_minutes: float = 0.0, adapt: Callable | None = None,
+                       adapt_from: Sequence[tuple[str, Any]] = (),
                        crop_buffer: float = 1.5, tile: int | None = 1024,
                        device: str | None = None, mesh: bool = True, mesh_depth: int = 9,
                        progress: Progress = _no_progress) -> Completion:
@@ -126,6 +127,10 @@ def complete_structure(cloud: PointCloud, footprint: Footprint, generator=None, 
         library default; the CLI and the job use :data:`DEFAULT_ADAPT_MINUTES`).
     adapt : callable, optional
         ``adapt(generator, image, *, budget_s, progress)``; default ``pirqa.train.adapt``.
+    adapt_from : ``(name, generator)`` pairs
+        Other starting models for the adaptation (the weights an earlier structure of the
+        same site adapted to): it starts from whichever of them and ``generator`` does best
+        on this structure's held-out columns (``adaptation.start`` in the report).
     tile : int or None
         Columns per inference tile (bounded memory); None for whole-image inference.
     progress : callable(stage, fraction)
@@ -156,12 +161,11 @@ def complete_structure(cloud: PointCloud, footprint: Footprint, generator=None, 
     t = done("project", t)
     adaptation, adapted = None, None
     if method == "model" and adapt_minutes > 0:
-        adaptation, adapted = adapt_generator(
+        adaptation, adapted, generator = adapt_generator(
             generator, image_in, budget_s=60.0 * adapt_minutes, adapt=adapt,
+            alternatives=adapt_from,
             progress=lambda f: progress("adapt", STAGES["project"] + min(max(f, 0.0), 1.0)
                                         * (STAGES["adapt"] - STAGES["project"])))
-        if adapted is not None:
-            generator = adapted
         t = done("adapt", t)
     channels = inpaint_channels(image_in, method=method, generator=generator, tile=tile,
                                 device=device)
@@ -206,22 +210,28 @@ def inpaint_channels(image: McopImage, *, method: str, generator=None, tile: int
 
 
 def adapt_generator(generator, image: McopImage, *, budget_s: float, adapt: Callable | None,
-                    progress: Callable[[float], None]) -> tuple[dict, Any]:
-    """Fine-tune ``generator`` on ``image``'s own observed windows within ``budget_s``
-    (:func:`pirqa.train.adapt`, or ``adapt`` with its signature).
+                    progress: Callable[[float], None],
+                    alternatives: Sequence[tuple[str, Any]] = ()) -> tuple[dict, Any, Any]:
+    """Fine-tune ``generator`` (or the best of ``alternatives``) on ``image``'s own observed
+    windows within ``budget_s`` (:func:`pirqa.train.adapt`, or ``adapt`` with its signature).
 
     Returns the report (budget, steps, seconds, held-out scores before and after, their
-    gain, adopted, why) and the adapted generator, or None when it was not adopted.
+    gain, adopted, why, which start), the adapted generator (None when not adopted: no new
+    weights) and the generator to inpaint with (the adapted one, else the best start).
     """
     if adapt is None:
         from pirqa.train import adapt
-    result = adapt(generator, image, budget_s=budget_s, progress=progress)
+    extra = {"alternatives": list(alternatives)} if alternatives else {}
+    result = adapt(generator, image, budget_s=budget_s, progress=progress, **extra)
     before, after = _plain(result.score_before), _plain(result.score_after)
     gain = before - after if isinstance(before, float) and isinstance(after, float) else None
     report = {"budget_s": budget_s, "adopted": bool(result.adopted), "steps": int(result.steps),
               "seconds": round(float(result.seconds), 3), "score_before": before,
               "score_after": after, "gain": gain, "reason": str(result.reason)}
-    return report, (result.generator if result.adopted else None)
+    if alternatives:
+        report["start"] = str(getattr(result, "start", "given"))
+        report["start_scores"] = _plain(getattr(result, "start_scores", {}))
+    return report, (result.generator if result.adopted else None), result.generator
 
 
 def _plain(value):

@@ -863,13 +863,16 @@ class AdaptResult:
     score_after: float | None
     reason: str = ""
     n_windows: int = 0
+    start: str = "given"  # which starting model the adaptation began from (``alternatives``)
+    start_scores: dict[str, float] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
         gain = (self.score_before - self.score_after
                 if self.score_before is not None and self.score_after is not None else None)
         return {"adopted": self.adopted, "steps": self.steps, "seconds": round(self.seconds, 2),
                 "score_before": self.score_before, "score_after": self.score_after,
-                "gain": gain, "n_windows": self.n_windows, "reason": self.reason}
+                "gain": gain, "n_windows": self.n_windows, "reason": self.reason,
+                "start": self.start, "start_scores": dict(self.start_scores)}
 
 
 def _named_config(generator: Generator) -> str:
@@ -883,7 +886,8 @@ def _named_config(generator: Generator) -> str:
 
 def adapt(generator: Generator, image: Any, *, budget_s: float,
           progress: Callable[[float], None] | None = None, seed: int = 0,
-          config: TrainConfig | None = None) -> AdaptResult:
+          config: TrainConfig | None = None,
+          alternatives: Sequence[tuple[str, Generator]] = ()) -> AdaptResult:
     """Fine-tune ``generator`` on one structure's own observed pixels within ``budget_s``.
 
     The image's columns are cut into blocks of ``ADAPT_BLOCK``; every ``HELD_OUT_EVERY``-th
@@ -899,6 +903,11 @@ def adapt(generator: Generator, image: Any, *, budget_s: float,
     image : McopImage-like (``channels``, ``mask``) or ``(channels, mask)``.
     budget_s : seconds for everything; 0 disables.
     progress : called with the fraction of the budget used.
+    alternatives : other starting models by name (the weights an earlier structure of the
+        same site adapted): each is scored on the held-out blocks too (while the budget
+        allows), and the adaptation starts from whichever scores best (``start``;
+        ``"given"`` for ``generator``). The result's generator is the best start when the
+        fine-tune does not beat it.
 
     Returns
     -------
@@ -942,13 +951,21 @@ def adapt(generator: Generator, image: Any, *, budget_s: float,
         return float(score_methods(cases, {"m": model_method(g)}).mean("m", "score"))
 
     t_score = time.perf_counter()
-    before = score(generator)
+    starts = {"given": generator, **dict(alternatives)}
+    start_scores = {"given": score(generator)}
     t_score = time.perf_counter() - t_score
-    # the scoring after training costs what the first did; a step may finish past the limit
+    for name, alternative in alternatives:  # as many as the budget can score
+        if budget_s - (time.perf_counter() - t0) < 1.2 * t_score:
+            break
+        start_scores[name] = score(alternative)
+    start = min(start_scores, key=lambda k: (start_scores[k], k != "given"))
+    generator, before = starts[start], start_scores[start]
+    # the scoring after training costs what one before did; steps stop before the limit
     remaining = budget_s - (time.perf_counter() - t0) - 1.3 * t_score - 2.0
     if remaining < MIN_TRAIN_S:
-        return skipped(f"budget too small: scoring alone takes {t_score:.0f} s", before,
-                       len(cases))
+        out = skipped(f"budget too small: scoring alone takes {t_score:.0f} s", before,
+                      len(cases))
+        return replace(out, start=start, start_scores=start_scores)
     base = config or replace(CPU_RECIPE, lambda_adv=0.0, use_sim=False, batch_size=2,
                              lr=1e-4, max_steps=10**9, checkpoint_every=10**9, log_every=5,
                              seed=seed)
@@ -970,7 +987,7 @@ def adapt(generator: Generator, image: Any, *, budget_s: float,
     return AdaptResult(tuned if adopted else generator, adopted, result.step, seconds, before,
                        after, "better on the held-out columns" if adopted
                        else "not better on the held-out columns: kept the starting model",
-                       len(cases))
+                       len(cases), start=start, start_scores=start_scores)
 
 
 def read_checkpoint(data: bytes) -> dict[str, Any]:

@@ -224,6 +224,23 @@ def register_adapted(session: Session, *, team_id: str, name: str, parent_id: st
     return row
 
 
+def site_adapted(session: Session, *, team_id: str, site_id: str,
+                 exclude_job: str | None = None) -> ModelVersion | None:
+    """The newest weights a completion of ``team_id`` adapted to a structure of ``site_id``
+    (a candidate with a checkpoint): where the next structure of the site starts from, when
+    they do better on its held-out columns than the active model."""
+    from pirqa.db.models import Structure
+
+    rows = session.scalars(
+        select(ModelVersion).join(Job, Job.id == ModelVersion.job_id)
+        .join(Structure, Structure.id == Job.structure_id)
+        .where(ModelVersion.team_id == team_id, ModelVersion.state == CANDIDATE,
+               ModelVersion.checkpoint_key.is_not(None), Structure.site_id == site_id,
+               ModelVersion.manifest["source"].as_string() == ADAPTATION)
+        .order_by(ModelVersion.created_at.desc(), ModelVersion.id).limit(5))
+    return next((r for r in rows if r.job_id != exclude_job), None)
+
+
 def resume_training(session: Session, row: ModelVersion) -> ModelVersion:
     """A retried job trains its failed version again: back to ``training`` (commits)."""
     if row.state == FAILED:

@@ -5,6 +5,7 @@ worker): a method, the evidence gate, site adaptation, and the same one-line ref
 from __future__ import annotations
 
 import json
+from datetime import UTC
 
 import pytest
 from fixtures_services import Stack, seed_projection_input, wait_for, write_wall
@@ -104,3 +105,81 @@ def test_site_adaptation_runs_in_the_job_and_is_reported(site):
             assert store.get_bytes(row.checkpoint_key)[:2] == b"PK"
         else:
             assert row is None and "adapted-model.pt" not in arts
+
+
+def test_the_next_structure_of_a_site_starts_from_its_adapted_weights(stack, tmp_path):
+    """Weights a completion adapted to one structure are a second start for the next
+    structure of the same site: the job scores both on the structure's held-out columns and
+    begins from the better one; the trace names the model it began from."""
+    from datetime import datetime
+
+    import torch
+
+    from pirqa import versions
+    from pirqa.complete import default_model_path
+    from pirqa.db import Structure
+    from pirqa.io import write_cloud
+    from pirqa.model import Generator, GeneratorConfig, load_generator, save_generator
+    from pirqa.synth import make_structure
+
+    eroded = make_structure("wall", seed=9310, height_m=1.6, n_points=80_000)
+    cloud_path, fp = tmp_path / "wall.ply", eroded.footprint
+    write_cloud(cloud_path, eroded.input)
+    params = {**BASE, "guide_height": 1.6, "adapt_minutes": 1.0}  # time to score both
+    seeded = seed_projection_input(stack, cloud_path, fp)
+    engine, store = make_engine(stack.database_url), store_from_settings(stack.settings())
+    here = (seeded, engine, store)
+    shipped = load_generator(default_model_path())
+    torch.manual_seed(3)
+    broken = Generator(GeneratorConfig.named("tiny"))
+    with torch.no_grad():  # a head far from zero: a residual of noise on every pixel
+        for p in broken.parameters():
+            p.add_(torch.randn_like(p) * 0.5)
+
+    def put(generator, tag: str) -> tuple[str, bytes]:
+        data = save_generator(generator)
+        key = f"teams/{seeded.team_id}/models/{tag}/generator.pt"
+        store.put_bytes(key, data, content_type="application/x-pirqa-generator")
+        return key, data
+
+    def register(generator, tag: str) -> str:
+        """A candidate adapted by an earlier completion of another structure of the site."""
+        key, data = put(generator, tag)
+        with Session(engine, expire_on_commit=False) as session:
+            other = Structure(team_id=seeded.team_id, site_id=seeded.site_id, name=tag,
+                              footprint=fp)
+            session.add(other)
+            session.flush()
+            earlier = create_job(session, team_id=seeded.team_id, kind="complete",
+                                 params=BASE, structure_id=other.id,
+                                 upload_id=seeded.upload_id)
+            row = versions.register_adapted(
+                session, team_id=seeded.team_id, name=tag, parent_id=None, job_id=earlier.id,
+                checkpoint_key=key, checkpoint_sha256=versions.sha256_bytes(data),
+                checkpoint_bytes=len(data), adaptation={})
+            return row.id
+
+    # 1. the team uses the shipped model; the site's earlier weights are worse here: kept
+    register(broken, "broken-adapted")
+    job = run_job(here, params)
+    assert job.state == "succeeded", job.error
+    adaptation = report_of(here, job)[0]["adaptation"]
+    assert adaptation["start"] == "given"
+    assert adaptation["start_scores"]["site"] > adaptation["start_scores"]["given"]
+    assert job.result["model_ref"] == versions.shipped_ref(default_model_path())
+
+    # 2. the team's active version is worse here than the site's newest adapted weights
+    key, data = put(broken, "broken-active")
+    with Session(engine) as session:
+        session.add(ModelVersion(team_id=seeded.team_id, name="worse active", state="active",
+                                 checkpoint_key=key, manifest={}, metrics={},
+                                 promoted_at=datetime.now(UTC)))
+        session.commit()
+    site_id = register(shipped, "site-adapted")
+    job = run_job(here, params)
+    assert job.state == "succeeded", job.error
+    adaptation = report_of(here, job)[0]["adaptation"]
+    assert adaptation["start"] == "site", adaptation
+    assert adaptation["start_scores"]["site"] < adaptation["start_scores"]["given"]
+    assert job.result["model_ref"] == site_id and job.model_version_id == site_id
+    engine.dispose()

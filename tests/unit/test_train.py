@@ -209,3 +209,25 @@ def test_a_time_budget_is_kept_when_steps_are_slow(walls):
     took = time.perf_counter() - t0
     assert result.step >= 2  # steps of about 2 s each here
     assert took <= 10.0, f"{took:.1f} s for a 10 s budget ({result.step} steps)"
+
+
+def test_adaptation_starts_from_the_best_of_its_starts():
+    """A site's earlier adapted weights are an alternative start: the adaptation scores every
+    start on the structure's held-out columns and begins from the best one."""
+    from pirqa.train import adapt
+
+    channels, mask = wall_image(64, 512, seed=7)
+    plain = Generator(GeneratorConfig.named("tiny")).eval()  # untrained: the classical fill
+    torch.manual_seed(3)
+    broken = Generator(GeneratorConfig.named("tiny")).eval()
+    with torch.no_grad():  # a head far from zero: a residual of noise on every pixel
+        for p in broken.parameters():
+            p.add_(torch.randn_like(p) * 0.5)
+    kept = adapt(plain, (channels, mask), budget_s=4.0, alternatives=[("site", broken)])
+    assert kept.start == "given" and set(kept.start_scores) == {"given", "site"}
+    assert kept.start_scores["given"] < kept.start_scores["site"]
+    assert kept.generator is plain and not kept.adopted
+    taken = adapt(broken, (channels, mask), budget_s=4.0, alternatives=[("site", plain)])
+    assert taken.start == "site" and taken.generator is plain
+    assert taken.score_before == pytest.approx(kept.start_scores["given"])
+    assert taken.to_dict()["start"] == "site"
