@@ -10,9 +10,10 @@ every checkpoint, an untrained generator, OpenCV Telea and Navier-Stokes, PatchM
 installed) and a mean fill complete the same crops (:mod:`pirqa.evaluation.heldout`). The
 table gives each metric's mean, the FID over 4 windows of 64 pixels per case (256 windows
 for 64 cases; the completion pasted into the truth, against the truth's same windows) and
-the paired score difference against Telea with its bootstrap 95 % interval. A second table scores the completed structures on the pixels
-erosion removed against the intact truth (the issue's bar: geometry within 2 % of Telea,
-colour bias under 10/255, spread ratio 0.6-1.4).
+the paired score difference against Telea with its bootstrap 95 % interval. A second
+table scores the completed structures on the pixels erosion removed against the intact truth
+(the issue's bar: geometry within 2 % of Telea, colour bias under 10/255, spread ratio
+0.6-1.4).
 """
 
 from __future__ import annotations
