@@ -1,6 +1,7 @@
 """The web viewer with millions of points: runs the browser test
 ``tests/integration/test_web_app.py::test_the_viewer_opens_millions_of_points`` (Debian's
-Chromium, software WebGL) and renders the figures it leaves in ``PIRQA_WEB_BENCH_OUT``."""
+Chromium, software WebGL; a PLY loaded whole and a COPC streamed) and renders the figures it
+leaves in ``PIRQA_WEB_BENCH_OUT``."""
 
 from __future__ import annotations
 
@@ -33,6 +34,22 @@ def main(out: str) -> None:
           "Frames are drawn on demand only, so the page stays usable while a slow full frame "
           "is drawn; the moving copy's size is calibrated on the first full frames (about "
           "40 ms a frame, 20 k to 500 k points)."]
+    copc = Path(f"{raw}.copc")
+    if copc.exists():
+        c = json.loads(copc.read_text())
+        md += ["", f"The same {c['points']:,} points as `completed.copc.laz` ({c['ply_mb']:.0f} "
+               "MB, what the inferencer writes beside completed.laz), streamed by the viewer "
+               "with range requests, root level first, decoded by laz-perf (WebAssembly):", "",
+               "| measure | value |", "|---|---|",
+               f"| first view (header, hierarchy, the first 100 k points decoded and drawn) | "
+               f"{c['first_view_s']:.1f} s |",
+               f"| page load to the last frame's status (every node decoded, two timed full "
+               f"frames) | {c['load_s']:.1f} s |",
+               f"| full cloud, frame time (median of {c['full_frames']}) | {c['full_ms']:.0f} ms |",
+               f"| level-of-detail prefix while moving ({c['lod_points']:,} points), frame time "
+               f"(median of {c['lod_frames']}) | {c['lod_ms']:.0f} ms |",
+               f"| a control answered (colour mode switch) | {c['answer_s']:.2f} s |"]
+        r = {**r, "copc": c}
     Path(out).write_text(json.dumps({**r, "markdown": "\n".join(md)}, indent=2))
 
 

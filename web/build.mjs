@@ -30,6 +30,8 @@ const vendor = {
   "favicon-32x32.png": join(modules, "swagger-ui-dist", "favicon-32x32.png"),
   "redoc.standalone.js": join(modules, "redoc", "bundles", "redoc.standalone.js"),
 };
+// laz-perf's WebAssembly, which the viewer loads to decode a COPC result (copcstream.js)
+copyFileSync(join(modules, "laz-perf", "lib", "web", "laz-perf.wasm"), join(out, "laz-perf.wasm"));
 for (const [name, path] of Object.entries(vendor)) copyFileSync(path, join(out, "vendor", name));
 
 let total = 0;

@@ -433,6 +433,7 @@ def mesh_completion(image_in: McopImage, image_out: McopImage, observed: PointCl
 ARTIFACTS = {
     "completed.ply": "application/x-ply",
     "completed.laz": "application/vnd.laszip",
+    "completed.copc.laz": "application/vnd.laszip+copc",
     "mesh.ply": "application/x-ply",
     "mesh.glb": "model/gltf-binary",
     "mesh_provenance.glb": "model/gltf-binary",
@@ -448,6 +449,9 @@ PROVENANCE_OUTPUTS = {
     "completed.laz": "restored points have the LAS synthetic classification bit and the extra "
                      "dimension synthesised=1 (filter: Classification flags, synthetic = 0 keeps "
                      "the evidence)",
+    "completed.copc.laz": "the same points as completed.laz, indexed (COPC: the web viewer "
+                          "streams it coarse levels first); restored points have the LAS "
+                          "synthetic classification bit",
     "completed.ply": "per-point property synthesised (1 = restored)",
     "mesh.ply": "per-vertex property synthesised (1 = restored), true colours",
     "mesh.glb": "true colours; vertex attribute _SYNTHESISED (1.0 = restored)",
@@ -477,6 +481,7 @@ def write_artifacts(result: Completion, out_dir: str | Path, *, model: str = "",
     from PIL import Image
 
     from pirqa.io import write_cloud
+    from pirqa.io.copc import index_copc
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -485,6 +490,9 @@ def write_artifacts(result: Completion, out_dir: str | Path, *, model: str = "",
     paths["completed.ply"] = out / "completed.ply"
     write_cloud(out / "completed.laz", result.cloud)
     paths["completed.laz"] = out / "completed.laz"
+    # the viewer streams the result by octree levels, coarse first (range requests)
+    index_copc(out / "completed.laz", out / "completed.copc.laz")
+    paths["completed.copc.laz"] = out / "completed.copc.laz"
     if result.mesh is not None:
         write_mesh_ply(out / "mesh.ply", result.mesh)
         write_glb(out / "mesh.glb", result.mesh)

@@ -414,11 +414,12 @@ def big_wall(n: int, seed: int = 0):
                       extra={"synthesised": flags})
 
 
-@pytest.mark.parametrize("n_points", [5_000_000])
+@pytest.mark.parametrize(("n_points", "form"), [(5_000_000, "ply"), (5_000_000, "copc")])
 def test_the_viewer_opens_millions_of_points(browser, make_team, pg_url, tmp_path: Path,
-                                             n_points: int) -> None:
-    """A succeeded job whose completed.ply holds ``n_points``: the page's load time and the
-    frame times of the full cloud and of its level-of-detail copy (software WebGL)."""
+                                             n_points: int, form: str) -> None:
+    """A succeeded job whose completed.ply (or completed.copc.laz, streamed by octree level)
+    holds ``n_points``: the page's load time and the frame times of the full cloud and of its
+    level-of-detail copy (software WebGL)."""
     import os
 
     from fixtures_services import start_api
@@ -435,16 +436,26 @@ def test_the_viewer_opens_millions_of_points(browser, make_team, pg_url, tmp_pat
     team = make_team(roles=("member",))
     ply = tmp_path / "completed.ply"
     write_cloud(ply, big_wall(n_points))
+    name, ctype = "completed.ply", "application/x-ply"
+    if form == "copc":  # as the inferencer writes it: LAZ, indexed
+        from pirqa.io.copc import index_copc
+
+        laz = tmp_path / "completed.laz"
+        write_cloud(laz, big_wall(n_points))
+        ply.unlink()
+        ply = tmp_path / "completed.copc.laz"
+        index_copc(laz, ply)
+        name, ctype = "completed.copc.laz", "application/vnd.laszip+copc"
     settings = Settings.from_env(env)
     store = store_from_settings(settings)
     engine = make_engine(pg_url)
     with make_sessionmaker(engine)() as s:
         job = jobs.create_job(s, team_id=team.id, kind="complete", params={})
         jobs.start_attempt(s, job.id, task_id=None)
-        key = artifact_key(team.id, job.id, "completed.ply")
+        key = artifact_key(team.id, job.id, name)
         store.put_file(key, ply)
-        jobs.put_artifact(s, job_id=job.id, name="completed.ply", key=key,
-                          content_type="application/x-ply", size_bytes=ply.stat().st_size)
+        jobs.put_artifact(s, job_id=job.id, name=name, key=key, content_type=ctype,
+                          size_bytes=ply.stat().st_size)
         jobs.succeed(s, job.id)
         job_id = job.id
     engine.dispose()
@@ -462,13 +473,17 @@ def test_the_viewer_opens_millions_of_points(browser, make_team, pg_url, tmp_pat
         assert 1 - near(canvas_pixels(page), BACKGROUND, tol=12) > 0.005
         full = page.evaluate("window.pirqaViewer.measure(5, 'full')")
         coarse = page.evaluate("window.pirqaViewer.measure(20, 'coarse')")
-        lod = page.evaluate("window.pirqaViewer.coarse.attributes.position.count")
+        lod = page.evaluate("window.pirqaViewer.movingPoints")
+        first_view_s = page.get_attribute("#viewer-status", "data-first-view-s")
+        assert (first_view_s is not None) == (form == "copc")
         # the page answers while the full cloud is shown (a click on the colour mode)
         t1 = time.monotonic()
         page.select_option("#colour-mode", "provenance")
         answer_s = time.monotonic() - t1
-        shot(page, "5-viewer-millions")
-        print(f"\nviewer, {n_points:,} points, software WebGL (SwiftShader): page load to "
+        shot(page, f"5-viewer-millions-{form}")
+        if form == "copc":
+            print(f"\nCOPC stream: first view after {float(first_view_s):.1f} s")
+        print(f"\nviewer, {n_points:,} points ({form}), software WebGL (SwiftShader): page load to "
               f"first frame {load_s:.1f} s ({status}); full cloud frame median "
               f"{statistics.median(full):.0f} ms; level of detail ({lod:,} points) frame median "
               f"{statistics.median(coarse):.0f} ms; colour switch answered in {answer_s:.2f} s")
@@ -476,8 +491,9 @@ def test_the_viewer_opens_millions_of_points(browser, make_team, pg_url, tmp_pat
         assert not errors, errors
         bench = os.environ.get("PIRQA_WEB_BENCH_OUT")
         if bench:  # bench/web_bench.py renders these into BENCHMARKS.md
-            Path(bench).write_text(json.dumps({
+            Path(bench if form == "ply" else f"{bench}.copc").write_text(json.dumps({
                 "points": n_points, "ply_mb": ply.stat().st_size / 1e6, "load_s": load_s,
+                "first_view_s": float(first_view_s) if first_view_s else None,
                 "full_ms": statistics.median(full), "full_frames": len(full),
                 "lod_ms": statistics.median(coarse), "lod_frames": len(coarse),
                 "lod_points": lod, "answer_s": answer_s}))

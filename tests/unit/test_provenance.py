@@ -48,6 +48,24 @@ def test_las_synthetic_bit_is_set_exactly_on_restored_points(done) -> None:
     assert np.abs(world - result.observed.world()).max() < 2e-3
 
 
+def test_the_indexed_copy_the_viewer_streams_keeps_the_synthetic_bit(done) -> None:
+    from pirqa.io.copc import is_copc
+
+    result, out, paths = done
+    assert is_copc(paths["completed.copc.laz"])
+    copc = laspy.read(out / "completed.copc.laz")
+    assert len(copc.points) == len(result.cloud)
+    # the same points (COPC reorders them by octree node), each with its own flag
+    from scipy.spatial import cKDTree
+
+    restored = result.cloud.extra["synthesised"].astype(bool)
+    theirs = np.column_stack([copc.x, copc.y, copc.z])
+    distance, nearest = cKDTree(result.cloud.world()).query(theirs)
+    assert distance.max() < 2e-3
+    np.testing.assert_array_equal(np.asarray(copc.synthetic).astype(bool), restored[nearest])
+    assert restored.sum() == np.asarray(copc.synthetic).sum() > 0
+
+
 def test_no_synthetic_data_field_in_the_outputs(done) -> None:
     _, out, _ = done
     for name in ("completed.laz", "completed.ply"):

@@ -36,7 +36,8 @@ def test_deep_links_load_the_app_under_a_strict_csp(embedded) -> None:
         assert '<script type="module" src="/app/app.js">' in r.text
         csp = r.headers["content-security-policy"]
         script = next(d for d in csp.split(";") if d.strip().startswith("script-src"))
-        assert script.split()[1:] == ["'self'"]  # no inline script, no CDN
+        # no inline script, no CDN, no eval; WebAssembly compiled (the viewer's laz-perf)
+        assert script.split()[1:] == ["'self'", "'wasm-unsafe-eval'"]
         assert "frame-ancestors 'none'" in csp
     # an unknown path outside the app stays a JSON 404
     r = client.get("/no/such/page")

@@ -3,6 +3,7 @@
 import { all } from "./api.js";
 import { parsePly } from "./cloud.js";
 import { bytes, h } from "./dom.js";
+import { openCopc } from "./copcstream.js";
 import { CloudViewer } from "./viewer.js";
 
 function legend() {
@@ -39,12 +40,43 @@ function numbers(report) {
   return h("div", { class: "numbers", id: "report" }, cells);
 }
 
+async function wholePly(canvas, url) {
+  const response = await fetch(url);
+  if (!response.ok) throw new Error(`could not download completed.ply (HTTP ${response.status})`);
+  const cloud = parsePly(await response.arrayBuffer());
+  return { viewer: new CloudViewer(canvas, cloud), cloud, streamed: null };
+}
+
+// the first view once this many points (or the whole cloud) have arrived
+const FIRST_VIEW_POINTS = 100_000;
+
+async function streamCopc(canvas, url, status, t0) {
+  const stream = await openCopc(url);
+  const { cloud } = stream;
+  let viewer = null;
+  let firstS = null;
+  await stream.load((count, level) => {
+    if (!viewer && (count >= FIRST_VIEW_POINTS || count === cloud.total)) {
+      viewer = new CloudViewer(canvas, cloud);
+      viewer.startStream(); // draws the first points, sizes what is drawn while streaming
+      window.pirqaViewer = viewer;
+      firstS = (performance.now() - t0) / 1000;
+    } else if (viewer) {
+      viewer.grow(count);
+    }
+    status.textContent = `Streaming the cloud: ${count.toLocaleString()} of ${cloud.total.toLocaleString()} ` +
+                         `arrived (octree level ${level})…`;
+  });
+  viewer.finishStream();
+  return { viewer, cloud, streamed: { firstS, requests: stream.stats.requests } };
+}
+
 export async function resultView(root, job) {
   const arts = Object.fromEntries((await all(`/v1/jobs/${job.id}/artifacts`)).map((a) => [a.name, a]));
   const downloads = h("ul", { id: "downloads" }, Object.values(arts).map((a) =>
     h("li", {}, h("a", { href: a.url, download: a.name }, a.name), ` (${bytes(a.size_bytes)})`)));
   root.replaceChildren(h("h2", {}, "Result"));
-  if (arts["completed.ply"]) {
+  if (arts["completed.copc.laz"] || arts["completed.ply"]) {
     const canvas = h("canvas", { id: "viewer-canvas" });
     const status = h("span", { class: "muted", id: "viewer-status" }, "Loading the cloud…");
     const mode = h("select", { id: "colour-mode" }, h("option", { value: "captured" }, "colours as captured"),
@@ -54,15 +86,18 @@ export async function resultView(root, job) {
       h("label", {}, h("span", {}, "Mesh (GLB)"), meshBox), status),
       h("div", { class: "viewer" }, canvas, legend()));
     const t0 = performance.now();
-    const response = await fetch(arts["completed.ply"].url);
-    if (!response.ok) throw new Error(`could not download completed.ply (HTTP ${response.status})`);
-    const cloud = parsePly(await response.arrayBuffer());
-    const viewer = new CloudViewer(canvas, cloud);
+    const { viewer, cloud, streamed } = arts["completed.copc.laz"]
+      ? await streamCopc(canvas, arts["completed.copc.laz"].url, status, t0)
+      : await wholePly(canvas, arts["completed.ply"].url);
+    const loadedS = (performance.now() - t0) / 1000;
     const firstFrameMs = viewer.calibrate();
-    const restored = cloud.synthesised.reduce((s, v) => s + v, 0);
+    const restored = cloud.synthesised.subarray(0, cloud.count).reduce((s, v) => s + v, 0);
     status.textContent = `${cloud.count.toLocaleString()} points, ${restored.toLocaleString()} restored · ` +
-                         `loaded in ${((performance.now() - t0) / 1000).toFixed(1)} s · ` +
-                         `full frame ${firstFrameMs.toFixed(0)} ms, moving copy ${Math.ceil(cloud.count / viewer.stride).toLocaleString()} points`;
+                         (streamed ? `streamed (COPC): first view in ${(streamed.firstS).toFixed(1)} s, all in ${loadedS.toFixed(1)} s, ` +
+                                     `${streamed.requests} range requests · `
+                                   : `loaded in ${loadedS.toFixed(1)} s · `) +
+                         `full frame ${firstFrameMs.toFixed(0)} ms, moving copy ${viewer.movingPoints.toLocaleString()} points`;
+    if (streamed) status.dataset.firstViewS = String(streamed.firstS);
     window.pirqaViewer = viewer; // the browser test reads frame times from it
     mode.addEventListener("change", () => viewer.setMode(mode.value));
     if (arts["mesh.glb"]) {

@@ -1,5 +1,6 @@
 // The 3D view of a completed cloud: three.js points, coloured as captured or by provenance
-// (observed / restored), the GLB mesh on a toggle. Level of detail: while the camera moves a
+// (observed / restored), the GLB mesh on a toggle. A COPC cloud is streamed in (grow() as its
+// nodes arrive, coarse levels first); a PLY one is given whole. Level of detail: while the camera moves a
 // decimated copy is drawn, the full cloud once it stops; the copy's size is calibrated on
 // the first full frame's time (about LOD_FRAME_MS a frame, between LOD_MIN and LOD_POINTS
 // points), so a software renderer gets a small copy and a GPU a large one. Frames are drawn
@@ -41,6 +42,41 @@ function decimate(array, stride, width) {
   return out;
 }
 
+// a streamed cloud (copcstream.js): arrays for every point, `count` of them filled so far.
+// Both geometries share the attributes: the full one draws every point that has arrived, the
+// moving one a prefix (COPC nodes arrive coarse level first, so a prefix is an even subset).
+function streamedGeometries(viewer, cloud) {
+  const n = cloud.total;
+  viewer.colours = { captured: cloud.colors, provenance: new Uint8Array(n * 3) };
+  viewer.attributes = { position: new THREE.BufferAttribute(cloud.positions, 3),
+                        captured: new THREE.BufferAttribute(cloud.colors, 3, true),
+                        provenance: new THREE.BufferAttribute(viewer.colours.provenance, 3, true) };
+  const [ox, oy, oz] = cloud.origin;
+  const lo = new THREE.Vector3(cloud.min[0] - ox, cloud.min[1] - oy, cloud.min[2] - oz);
+  const hi = new THREE.Vector3(cloud.max[0] - ox, cloud.max[1] - oy, cloud.max[2] - oz);
+  const sphere = new THREE.Sphere(lo.clone().add(hi).multiplyScalar(0.5), lo.distanceTo(hi) / 2);
+  const make = () => {
+    const g = new THREE.BufferGeometry();
+    g.setAttribute("position", viewer.attributes.position);
+    g.setAttribute("color", viewer.attributes.captured);
+    g.boundingSphere = sphere.clone();
+    g.setDrawRange(0, 0);
+    return g;
+  };
+  viewer.full = make();
+  viewer.coarse = make();
+  viewer.shown = 0;
+  viewer.movingPoints = LOD_POINTS;
+  // while nodes arrive, a prefix is drawn that takes about STREAM_FRAME_MS a frame, at most
+  // twice a second: a full frame of millions of points would hold up the stream
+  viewer.loading = true;
+  viewer.streamBudget = LOD_POINTS;
+  viewer.lastDraw = 0;
+}
+
+const STREAM_FRAME_MS = 250;
+const STREAM_MAX_POINTS = 2_000_000;
+
 export class CloudViewer {
   constructor(canvas, cloud) {
     this.canvas = canvas;
@@ -58,12 +94,18 @@ export class CloudViewer {
     const sun = new THREE.DirectionalLight(0xffffff, 2.5);
     sun.position.set(1, -1, 2);
     this.scene.add(sun);
-    this.colours = { captured: capturedColours(cloud), provenance: provenanceColours(cloud) };
     this.mode = "captured";
-    this.full = geometryOf(cloud.positions, this.colours.captured);
-    this.stride = Math.max(1, Math.ceil(cloud.count / LOD_POINTS));
-    this.coarse = this.stride > 1 ? geometryOf(decimate(cloud.positions, this.stride, 3),
-                                               decimate(this.colours.captured, this.stride, 3)) : this.full;
+    this.streaming = cloud.total !== undefined;
+    if (this.streaming) {
+      streamedGeometries(this, cloud);
+    } else {
+      this.colours = { captured: capturedColours(cloud), provenance: provenanceColours(cloud) };
+      this.full = geometryOf(cloud.positions, this.colours.captured);
+      this.stride = Math.max(1, Math.ceil(cloud.count / LOD_POINTS));
+      this.coarse = this.stride > 1 ? geometryOf(decimate(cloud.positions, this.stride, 3),
+                                                 decimate(this.colours.captured, this.stride, 3)) : this.full;
+      this.movingPoints = Math.ceil(cloud.count / this.stride);
+    }
     const sphere = this.full.boundingSphere;
     const size = Math.max(sphere.radius, 0.1);
     this.material = new THREE.PointsMaterial({ size: size / 300, vertexColors: true, sizeAttenuation: true });
@@ -76,7 +118,10 @@ export class CloudViewer {
     this.controls.target.copy(sphere.center);
     this.controls.addEventListener("start", () => { this.points.geometry = this.coarse; });
     this.controls.addEventListener("change", () => this.requestFrame());
-    this.controls.addEventListener("end", () => { this.points.geometry = this.full; this.requestFrame(); });
+    this.controls.addEventListener("end", () => {
+      this.points.geometry = this.loading ? this.coarse : this.full;
+      this.requestFrame();
+    });
     this.resize = () => {
       const w = canvas.clientWidth || 800, h = canvas.clientHeight || 520;
       this.renderer.setSize(w, h, false);
@@ -88,6 +133,50 @@ export class CloudViewer {
     this.observer.observe(canvas);
     this.resize();
     this.controls.update();
+    if (this.streaming) this.grow(cloud.count);
+  }
+
+  // A streamed cloud has `count` points now: upload the new ones, draw them.
+  grow(count) {
+    const from = this.shown;
+    if (count <= from) return;
+    const flags = this.cloud.synthesised, prov = this.colours.provenance;
+    for (let i = from; i < count; i++) prov.set(flags[i] ? RESTORED : OBSERVED, i * 3);
+    for (const a of Object.values(this.attributes)) {
+      a.addUpdateRange(from * 3, (count - from) * 3);
+      a.needsUpdate = true;
+    }
+    this.shown = count;
+    this.full.setDrawRange(0, count);
+    if (!this.loading) {
+      this.coarse.setDrawRange(0, Math.min(count, this.movingPoints));
+      this.requestFrame();
+      return;
+    }
+    const drawn = Math.min(count, this.streamBudget);
+    this.coarse.setDrawRange(0, drawn);
+    this.points.geometry = this.coarse;
+    const now = performance.now();
+    if (drawn !== this.lastDrawn && now - this.lastDraw > 500) {
+      this.lastDrawn = drawn;
+      this.lastDraw = now;
+      this.requestFrame();
+    }
+  }
+
+  // The first points have arrived and are drawn: size the streaming prefix from their frame.
+  startStream() {
+    this.calibrate();
+    this.streamBudget = Math.max(LOD_MIN, Math.min(STREAM_MAX_POINTS,
+      Math.round(this.movingPoints * STREAM_FRAME_MS / LOD_FRAME_MS)));
+  }
+
+  // Every node has arrived: the full cloud from now on, the prefix while the camera moves.
+  finishStream() {
+    this.loading = false;
+    this.coarse.setDrawRange(0, Math.min(this.shown, this.movingPoints));
+    this.points.geometry = this.full;
+    this.requestFrame();
   }
 
   requestFrame() {
@@ -108,10 +197,15 @@ export class CloudViewer {
       gl.readPixels(0, 0, 1, 1, gl.RGBA, gl.UNSIGNED_BYTE, new Uint8Array(4));
       return performance.now() - t;
     };
-    const n = this.cloud.count;
+    const n = this.streaming ? this.shown : this.cloud.count;
     let ms = timed();
     if (n * LOD_FRAME_MS / ms < LOD_POINTS) ms = timed();
     const target = Math.max(LOD_MIN, Math.min(LOD_POINTS, Math.round(n * LOD_FRAME_MS / Math.max(ms, 1))));
+    if (this.streaming) { // the moving copy is the prefix of that many points
+      this.movingPoints = target;
+      this.coarse.setDrawRange(0, Math.min(this.shown, target));
+      return ms;
+    }
     const stride = Math.max(1, Math.ceil(n / target));
     if (stride !== this.stride) {
       if (this.coarse !== this.full) this.coarse.dispose();
@@ -119,11 +213,18 @@ export class CloudViewer {
       this.coarse = stride > 1 ? geometryOf(decimate(this.cloud.positions, stride, 3),
                                             decimate(this.colours[this.mode], stride, 3)) : this.full;
     }
+    this.movingPoints = Math.ceil(n / this.stride);
     return ms;
   }
 
   setMode(mode) {
     this.mode = mode;
+    if (this.streaming) {
+      this.full.setAttribute("color", this.attributes[mode]);
+      this.coarse.setAttribute("color", this.attributes[mode]);
+      this.requestFrame();
+      return;
+    }
     const c = this.colours[mode];
     this.full.setAttribute("color", new THREE.BufferAttribute(c, 3, true));
     if (this.coarse !== this.full) {

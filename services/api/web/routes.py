@@ -32,7 +32,7 @@ DOCS_CSP = ("default-src 'none'; script-src 'self'; style-src 'self' 'unsafe-inl
             "img-src 'self' data:; connect-src 'self'; worker-src 'self' blob:; "
             "font-src 'self'; base-uri 'none'; frame-ancestors 'none'")
 TYPES = {".js": "text/javascript", ".css": "text/css", ".html": "text/html",
-         ".png": "image/png", ".json": "application/json"}
+         ".png": "image/png", ".json": "application/json", ".wasm": "application/wasm"}
 _NOT_BUILT = ("the web app is not built here; run 'npm ci && npm run build' in web/ "
               "(scripts/install.sh does it)")
 
@@ -49,7 +49,9 @@ def content_security_policy(settings: Settings) -> str:
             endpoint = ("https://" if settings.s3_secure else "http://") + endpoint
         parts = urlsplit(endpoint)
         extra = f" {parts.scheme}://{parts.netloc}"
-    return ("default-src 'none'; script-src 'self'; worker-src 'self'; style-src 'self'; "
+    # 'wasm-unsafe-eval' lets the viewer compile laz-perf's WebAssembly (it allows no eval)
+    return ("default-src 'none'; script-src 'self' 'wasm-unsafe-eval'; worker-src 'self'; "
+            "style-src 'self'; "
             f"img-src 'self' blob: data:{extra}; connect-src 'self'{extra}; "
             "font-src 'self'; base-uri 'none'; form-action 'self'; frame-ancestors 'none'")
 
