@@ -335,6 +335,9 @@ services:
     shm_size: "8gb"  # NCCL between the ranks goes through shared memory
     deploy:
       resources:
+        limits:  # a rank per GPU: each with its own data loading and model copy
+          cpus: ${PIRQA_TRAINER_MULTIGPU_CPUS:-8}
+          memory: ${PIRQA_TRAINER_MULTIGPU_MEMORY:-32g}
         reservations:
           devices:
             - driver: nvidia

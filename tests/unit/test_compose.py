@@ -295,7 +295,7 @@ def test_every_service_has_cpu_and_memory_limits(services: dict) -> None:
     per_point = (2.19e9 - 345e6) / 20e6  # finding 2: 20 M decoded points, 345 MB -> 2.19 GB
     assert limits["projector"][1] >= 2 * Settings().max_job_points * per_point
     # the GPU services keep their device reservations beside the limits
-    for name in ("inferencer", "trainer-gpu"):
+    for name in ("inferencer", "trainer-gpu", "trainer-multigpu"):
         assert services[name]["deploy"]["resources"]["reservations"]["devices"]
 
 
