@@ -22,7 +22,7 @@ from pirqa.errors import PirqaInputError
 from pirqa.params import CompleteParams, parse_params
 from pirqa.queue.app import db_session
 from pirqa.queue.task import JobContext, job_task
-from pirqa.worker.inputs import cloud_units, fetch_cloud, guide_in_metres, load_input
+from pirqa.worker.inputs import fetch_cloud, guide_in_metres, load_input
 from pirqa.worker.runtime import cached_model, device
 
 _KEEP_MODELS = 2
@@ -155,7 +155,7 @@ def complete(ctx: JobContext) -> None:
     from pirqa.mcop import parse_footprint
     from pirqa.mcop.footprint import footprint_bounds
     from pirqa.mcop.project import DEFAULT_PIXEL_SIZE
-    from pirqa.mcop.units import crs_units
+    from pirqa.mcop.units import Lengths, cloud_frame, crs_units
 
     params: CompleteParams = parse_params("complete", ctx.job.params)
     job = load_input(ctx.job.upload_id, ctx.job.structure_id)
@@ -176,21 +176,18 @@ def complete(ctx: JobContext) -> None:
     box = crs_units(job.crs, source="site crs").length(params.crop_buffer_m)
     cloud = fetch_cloud(ctx, job, downloaded=0.12, read=0.2,
                         bounds=footprint_bounds(footprint, box))
-    units = cloud_units(cloud, job)
-    guide = units.guide(guide_in_metres(params.guide_height, job, footprint.expected_height_m))
+    frame = cloud_frame(cloud.crs or job.crs, footprint, Lengths(
+        pixel_size=params.pixel_size, crop_buffer=params.crop_buffer_m,
+        guide=guide_in_metres(params.guide_height, job, footprint.expected_height_m)),
+        source=job.upload_filename, default_pixel_size=DEFAULT_PIXEL_SIZE)
+    lengths = frame.lengths
     with ctx.stage("complete", until=0.85) as stage:
-        # unset, the pixel size is chosen to hold the guide, from 2 cm: in metres, which a
-        # cloud in other units only gets by conversion (then the rows are chosen instead)
-        pixel_size = params.pixel_size
-        if pixel_size is None and not units.metric:
-            pixel_size = DEFAULT_PIXEL_SIZE
         try:
             result = complete_structure(
-                cloud, footprint, generator, method=params.method, guide=guide,
-                pixel_size=units.length(pixel_size), height_px=params.height_px,
+                cloud, frame.footprint, generator, method=params.method, guide=lengths.guide,
+                pixel_size=lengths.pixel_size, height_px=params.height_px,
                 min_observed=params.min_observed, adapt_minutes=params.adapt_minutes,
-                adapt_from=adapt_from, crop_buffer=units.length(params.crop_buffer_m),
-                tile=params.tile,
+                adapt_from=adapt_from, crop_buffer=lengths.crop_buffer, tile=params.tile,
                 device=str(device()), mesh=params.mesh, mesh_depth=params.mesh_depth,
                 progress=lambda name, fraction: stage.progress(fraction))
         except InsufficientEvidence as exc:  # the job fails with its message; keep the share

@@ -12,7 +12,7 @@ from celery import Task
 from pirqa.params import ProjectParams, parse_params
 from pirqa.queue.app import PREVIEW_TASK, app, current_settings, db_session, open_store
 from pirqa.queue.task import JobContext, backoff_s, is_transient, job_task
-from pirqa.worker.inputs import cloud_units, fetch_cloud, guide_in_metres, load_input
+from pirqa.worker.inputs import fetch_cloud, guide_in_metres, load_input
 
 MCOP_NAME = "mcop.npz"
 MCOP_TYPE = "application/x-pirqa-mcop+npz"
@@ -25,7 +25,7 @@ def project(ctx: JobContext) -> None:
     from pirqa.mcop import crop_to_footprint, parse_footprint, project_cloud, save_mcop
     from pirqa.mcop.footprint import footprint_bounds
     from pirqa.mcop.preview import write_previews
-    from pirqa.mcop.units import crs_units
+    from pirqa.mcop.units import Lengths, cloud_frame, crs_units
 
     params: ProjectParams = parse_params("project", ctx.job.params)
     job = load_input(ctx.job.upload_id, ctx.job.structure_id)
@@ -36,14 +36,18 @@ def project(ctx: JobContext) -> None:
     box = crs_units(job.crs, source="site crs").length(params.crop_buffer_m)
     cloud = fetch_cloud(ctx, job, downloaded=0.15, read=0.35,
                         bounds=footprint_bounds(footprint, box))
-    units = cloud_units(cloud, job)
+    frame = cloud_frame(cloud.crs or job.crs, footprint, Lengths(
+        pixel_size=params.pixel_size, crop_buffer=params.crop_buffer_m,
+        camera_distance=params.camera_distance,
+        guide=guide_in_metres(params.guide_height, job, footprint.expected_height_m)),
+        source=job.upload_filename)
+    footprint, lengths = frame.footprint, frame.lengths
     with ctx.stage("crop", until=0.45):
-        cloud = crop_to_footprint(cloud, footprint, buffer_m=units.length(params.crop_buffer_m))
+        cloud = crop_to_footprint(cloud, footprint, buffer_m=lengths.crop_buffer)
     with ctx.stage("project", until=0.8):
-        guide = guide_in_metres(params.guide_height, job, footprint.expected_height_m)
-        image = project_cloud(cloud, footprint, pixel_size=units.length(params.pixel_size),
-                              height_px=params.height_px, guide=units.guide(guide),
-                              camera_distance=units.length(params.camera_distance))
+        image = project_cloud(cloud, footprint, pixel_size=lengths.pixel_size,
+                              height_px=params.height_px, guide=lengths.guide,
+                              camera_distance=lengths.camera_distance)
     with ctx.stage("previews", until=0.9):
         mcop_path = ctx.workdir / MCOP_NAME
         save_mcop(mcop_path, image)

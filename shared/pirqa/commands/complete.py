@@ -56,7 +56,10 @@ def run(args) -> int:
         default_model_path,
         write_artifacts,
     )
+    from pirqa.io import read_crs
     from pirqa.mcop.footprint import load_footprints
+    from pirqa.mcop.project import DEFAULT_PIXEL_SIZE, parse_guide
+    from pirqa.mcop.units import Lengths, cloud_frame
 
     # bad settings are refused before anything is read
     method = check_method(args.method)
@@ -64,7 +67,7 @@ def run(args) -> int:
                                         else args.adapt_minutes)
     min_observed = check_min_observed(DEFAULT_MIN_OBSERVED if args.min_observed is None
                                       else args.min_observed)
-    structures = load_footprints(args.footprint)
+    structures = load_footprints(args.footprint, read_crs(args.cloud))
     device = args.device
     generator, model, ref = None, "", ""
     if method == "model":
@@ -86,9 +89,18 @@ def run(args) -> int:
     many = len(structures) > 1
     for name, footprint, cloud in structure_clouds(args.cloud, structures, buffer_m=1.5):
         out_dir = Path(args.out_dir) / name if many else Path(args.out_dir)
-        result = complete_structure(cloud, footprint, generator, method=method,
-                                    guide=args.guide_height, pixel_size=args.pixel_size,
-                                    height_px=args.height_px, min_observed=min_observed,
+        # settings are metres; a cloud in feet is completed in feet (its outputs stay in
+        # feet), a footprint that declares another CRS is reprojected: as the workers do
+        guide = parse_guide(args.guide_height) if args.guide_height is not None \
+            else footprint.expected_height_m
+        frame = cloud_frame(cloud.crs, footprint, Lengths(pixel_size=args.pixel_size,
+                                                          guide=guide),
+                            source=args.cloud, default_pixel_size=DEFAULT_PIXEL_SIZE)
+        lengths = frame.lengths
+        result = complete_structure(cloud, frame.footprint, generator, method=method,
+                                    guide=lengths.guide, pixel_size=lengths.pixel_size,
+                                    crop_buffer=lengths.crop_buffer, height_px=args.height_px,
+                                    min_observed=min_observed,
                                     adapt_minutes=adapt_minutes, tile=args.tile or None,
                                     device=device, mesh=not args.no_mesh,
                                     mesh_depth=args.mesh_depth, progress=progress)
@@ -98,5 +110,5 @@ def run(args) -> int:
               f"synthesised points (completed.ply/.laz, property 'synthesised'), "
               f"{len(paths)} files in {s['seconds']:.0f} s; {s['observed_share']:.0%} of the "
               f"faces observed, {s['image_size']['height_px']} rows of "
-              f"{s['image_size']['pixel_size']:g} m, method {method}")
+              f"{s['image_size']['pixel_size']:.4g} {frame.units.name}, method {method}")
     return 0

@@ -38,9 +38,10 @@ def run(args) -> int:
 
     from pirqa.commands._structures import structure_clouds
     from pirqa.errors import PirqaInputError
+    from pirqa.io import read_crs
     from pirqa.mcop.footprint import load_footprints
 
-    structures = load_footprints(args.footprint)
+    structures = load_footprints(args.footprint, read_crs(args.cloud))
     out = Path(args.out)
     if len(structures) > 1 and out.suffix.lower() == ".npz":
         raise PirqaInputError(f"the footprint file holds {len(structures)} structures: give "
@@ -54,14 +55,23 @@ def run(args) -> int:
 def _project(args, footprint, cloud, out) -> None:
     from pirqa.mcop import crop_to_footprint, project_cloud, save_mcop
     from pirqa.mcop.project import parse_guide
+    from pirqa.mcop.units import Lengths, cloud_frame
     from pirqa.progress import step
 
+    # settings are metres; a cloud in feet is projected in feet (its MCOP file stays in feet),
+    # a footprint that declares another CRS is reprojected to the cloud's: as the workers do
+    guide = parse_guide(args.guide_height) if args.guide_height is not None \
+        else footprint.expected_height_m
+    frame = cloud_frame(cloud.crs, footprint, Lengths(
+        pixel_size=args.pixel_size, crop_buffer=args.crop_buffer,
+        camera_distance=args.camera_distance, guide=guide), source=args.cloud)
+    footprint, lengths = frame.footprint, frame.lengths
     with step("cropping by the footprint"):
-        cloud = crop_to_footprint(cloud, footprint, buffer_m=args.crop_buffer)
+        cloud = crop_to_footprint(cloud, footprint, buffer_m=lengths.crop_buffer)
     with step(f"projecting {len(cloud):,} points"):
-        image = project_cloud(cloud, footprint, pixel_size=args.pixel_size,
-                              height_px=args.height_px, guide=parse_guide(args.guide_height),
-                              camera_distance=args.camera_distance)
+        image = project_cloud(cloud, footprint, pixel_size=lengths.pixel_size,
+                              height_px=args.height_px, guide=lengths.guide,
+                              camera_distance=lengths.camera_distance)
     if args.deshadow:
         from pirqa.mcop.deshadow import deshadow
 
@@ -73,5 +83,5 @@ def _project(args, footprint, cloud, out) -> None:
 
         write_previews(image, args.previews)
     share = image.mask.mean()
-    print(f"{out}: {image.height} x {image.width} MCOP image from {len(cloud):,} points, "
-          f"{share:.1%} of pixels observed")
+    print(f"{out}: {image.height} x {image.width} MCOP image of {image.pixel_size:.4g} "
+          f"{frame.units.name} pixels from {len(cloud):,} points, {share:.1%} of pixels observed")

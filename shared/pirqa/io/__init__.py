@@ -21,7 +21,7 @@ from pirqa.errors import CloudReadError, PirqaInputError
 from .ply import read_ply, write_ply
 from .xyz import read_xyz, write_xyz
 
-__all__ = ["SUPPORTED_EXTENSIONS", "read_cloud", "write_cloud"]
+__all__ = ["SUPPORTED_EXTENSIONS", "read_cloud", "read_crs", "write_cloud"]
 
 
 # laspy and pyproj take a second to import: only LAS/LAZ files load them
@@ -93,6 +93,29 @@ def read_cloud(path: str | os.PathLike, *, chunk_points: int = DEFAULT_CHUNK_POI
         if is_copc(path):
             return read_copc(path, bounds, max_points=max_points)
     return reader(path, chunk_points=chunk_points, max_points=max_points)
+
+
+def read_crs(path: str | os.PathLike) -> str | None:
+    """The CRS a cloud file declares (what :func:`read_cloud` puts in ``crs``), read from its
+    header only: LAS/LAZ (and COPC) VLRs, a PLY's ``comment crs`` line; None for XYZ text or
+    a file that declares none."""
+    ext = _extension(path)
+    if ext not in _READERS:
+        raise CloudReadError(_unsupported(path, ext), source=str(path))
+    if ext == ".laz":
+        from .copc import copc_crs, is_copc
+
+        if is_copc(path):
+            return copc_crs(path)
+    if ext in (".las", ".laz"):
+        from .las import read_las_crs
+
+        return read_las_crs(path)
+    if ext == ".ply":
+        from .ply import _open_header
+
+        return _open_header(path, None)[0].crs
+    return None
 
 
 def write_cloud(path: str | os.PathLike, cloud: PointCloud) -> None:

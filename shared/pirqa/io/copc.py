@@ -22,6 +22,7 @@ import struct
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
+from typing import BinaryIO
 
 import laspy
 import lazrs
@@ -159,7 +160,7 @@ def index_copc(source: str | os.PathLike, target: str | os.PathLike, *,
         raise fail(source, f"not a readable LAS/LAZ file ({type(exc).__name__}: {exc})") from None
     spill = Path(tempfile.mkdtemp(prefix=".pirqa-index-", dir=target.parent))
     partial = target.with_name(target.name + ".partial")
-    tiles: dict[int, object] = {}
+    tiles: dict[int, BinaryIO] = {}
     try:
         with reader:
             header = reader.header
@@ -184,9 +185,9 @@ def index_copc(source: str | os.PathLike, target: str | os.PathLike, *,
             for chunk in reader.chunk_iterator(max(int(chunk_points), 1)):
                 records = _convert(chunk, target_format, header)
                 if pool_share:
-                    upper = rng.random(len(records)) < pool_share
-                    pool.append(records[upper])
-                    records = records[~upper]
+                    drawn = rng.random(len(records)) < pool_share
+                    pool.append(records[drawn])
+                    records = records[~drawn]
                 cells = cube.cells(records, tile_level)
                 tile = (cells[:, 0] << 8 | cells[:, 1]) << 8 | cells[:, 2]
                 order = np.argsort(tile, kind="stable")
@@ -387,6 +388,15 @@ def _copc_crs(path, source, header: laspy.LasHeader) -> str | None:
             return source.read(length).decode("utf-8", "replace").strip("\x00 \n") or None
         pos += 60 + length
     return None
+
+
+def copc_crs(path: str | os.PathLike) -> str | None:
+    """The CRS of the COPC survey ``path`` (WKT), from its header and EVLRs only."""
+    try:
+        with laspy.CopcReader.open(str(path)) as reader:
+            return _copc_crs(path, reader.source, reader.header)
+    except _PARSE_ERRORS as exc:
+        raise fail(path, f"not a readable COPC file ({type(exc).__name__}: {exc})") from None
 
 
 def check_bounds(path: str | os.PathLike, bounds, *, structure: str | None = None) -> None:

@@ -83,6 +83,17 @@ def read_las(path: str | os.PathLike, *, chunk_points: int = 1_000_000,
                          f"{_short(exc)})") from None
 
 
+def read_las_crs(path: str | os.PathLike) -> str | None:
+    """The CRS of a LAS or LAZ file (WKT), from its header and (E)VLRs only."""
+    read_evlrs = _check_layout(path, file_size(path))
+    try:
+        with laspy.open(path, laz_backend=LAZ_BACKEND, read_evlrs=read_evlrs) as reader:
+            return _read_crs(path, reader.header)
+    except _PARSE_ERRORS as exc:
+        raise fail(path, f"not a readable LAS/LAZ file ({type(exc).__name__}: "
+                         f"{_short(exc)})") from None
+
+
 def _check_layout(path, size: int, max_points: int | None = None) -> bool:
     """Check the header's byte layout before laspy trusts it; return whether EVLRs are sane.
 
@@ -185,7 +196,7 @@ def _read(path, reader: laspy.LasReader, size: int, chunk_points: int,
                     extra[key] = np.empty(n, dtype=col.dtype)
                 extra[key][done:done + m] = col
         done += m
-    if done < n:
+    if done < n or ints is None:
         raise fail(path, f"truncated: header declares {n:,} points but the file holds {done:,}")
 
     lo = ints.min(axis=0) * scale + offset

@@ -232,16 +232,20 @@ def safe_name(name: str) -> str:
     return out[:100]
 
 
-def load_footprints(path: str | Path) -> list[tuple[str, Footprint]]:
+def load_footprints(path: str | Path, crs: str | None = None) -> list[tuple[str, Footprint]]:
     """Read a GeoJSON file of one or many structures: ``[(folder name, Footprint), ...]``.
 
     One Feature may go unnamed (its name is then the file's stem); with several, each needs
-    a ``name`` property, and no two may share a folder name.
+    a ``name`` property, and no two may share a folder name. A file that declares its CRS
+    (``crs`` member) is reprojected to ``crs``, the cloud's (:func:`in_crs`; refused when
+    the cloud has none), before it is checked.
     """
     path = Path(path)
     obj = _read_json(path)
     features = obj.get("features") if isinstance(obj, dict) else None
     if not isinstance(features, list) or len(features) <= 1:
+        if isinstance(obj, dict):
+            obj = in_crs(obj, crs, source=str(path))
         footprint = parse_footprint(obj, source=str(path))
         name = footprint.geojson["features"][0].get("properties", {}) or {}
         return [(safe_name(str(name.get("name") or path.stem)) or "structure", footprint)]
@@ -264,14 +268,15 @@ def load_footprints(path: str | Path) -> list[tuple[str, Footprint]]:
         if "crs" in obj:
             one["crs"] = obj["crs"]
         try:
-            footprint = _parse(one)
+            footprint = _parse(in_crs(one, crs))
         except FootprintError as exc:
             raise FootprintError(f"structure {name!r}: {exc.message}", source=str(path)) from None
         out.append((folder, footprint))
     return out
 
 
-def footprint_bounds(footprint: Footprint, buffer_m: float = 1.5) -> tuple[float, ...]:
+def footprint_bounds(footprint: Footprint, buffer_m: float = 1.5
+                     ) -> tuple[float, float, float, float]:
     """(x0, y0, x1, y1) of the footprint grown by ``buffer_m``, in its CRS."""
     lo = footprint.coords.min(axis=0) - buffer_m
     hi = footprint.coords.max(axis=0) + buffer_m

@@ -77,3 +77,55 @@ def crs_units(crs: str | None, *, source: str | None = None) -> Units:
     horizontal = float(horizontal or 1.0)
     # a 2-D projected CRS says nothing of z: a survey's heights are in its horizontal unit
     return Units(horizontal=horizontal, vertical=float(vertical or horizontal), name=name)
+
+
+@dataclass(frozen=True)
+class Lengths:
+    """The length settings of a projection or completion, as jobs and commands take them
+    (metres), or as :meth:`to` gives them in a cloud's units."""
+
+    pixel_size: float | None = None
+    crop_buffer: float = 1.5
+    camera_distance: float = 0.25
+    guide: Any = None  # a height, heights along the footprint, or a GuideProfile
+
+    def to(self, units: Units, *, default_pixel_size: float | None = None) -> Lengths:
+        """The same lengths in ``units``. An unset pixel size is chosen from the guide in
+        metres, which a cloud in other units only gets by conversion: there it becomes
+        ``default_pixel_size`` (metres) first, when one is given."""
+        pixel = self.pixel_size
+        if pixel is None and not units.metric:
+            pixel = default_pixel_size
+        return Lengths(pixel_size=units.length(pixel), crop_buffer=float(units.length(
+            self.crop_buffer) or 0.0), camera_distance=float(units.length(
+                self.camera_distance) or 0.0), guide=units.guide(self.guide))
+
+
+@dataclass(frozen=True)
+class CloudFrame:
+    """A structure in its cloud's frame: the footprint in the cloud's CRS and the length
+    settings in the cloud's units."""
+
+    units: Units
+    footprint: Any  # pirqa.mcop.footprint.Footprint
+    lengths: Lengths
+
+
+def cloud_frame(crs: str | None, footprint: Any, lengths: Lengths, *,
+                source: str | None = None, default_pixel_size: float | None = None
+                ) -> CloudFrame:
+    """Put a footprint and metre settings into the frame of a cloud whose CRS is ``crs``.
+
+    The one path of the workers and of ``pirqa project|complete``: a footprint that declares
+    its CRS (GeoJSON ``crs`` member) is reprojected to ``crs`` (refused if ``crs`` is unknown);
+    one that declares none is taken to be in the cloud's coordinates. Lengths are converted to
+    the CRS's units (feet for a State Plane survey); a geographic CRS is refused.
+    """
+    from pirqa.mcop.footprint import in_crs, parse_footprint
+
+    units = crs_units(crs, source=source)
+    moved = in_crs(footprint.geojson, crs, source="footprint")
+    if moved is not footprint.geojson:
+        footprint = parse_footprint(moved, source="footprint")
+    return CloudFrame(units=units, footprint=footprint,
+                      lengths=lengths.to(units, default_pixel_size=default_pixel_size))

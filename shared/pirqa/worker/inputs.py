@@ -16,7 +16,6 @@ from pirqa.queue.task import JobContext
 
 if TYPE_CHECKING:
     from pirqa.cloud import PointCloud
-    from pirqa.mcop.units import Units
 
 
 @dataclass(frozen=True)
@@ -146,10 +145,3 @@ def guide_in_metres(guide_height: Any, job: JobInput, expected_height_m: float |
     if guide_height is not None:
         return parse_guide(guide_height)
     return job.expected_height_m if job.expected_height_m is not None else expected_height_m
-
-
-def cloud_units(cloud: PointCloud, job: JobInput) -> Units:
-    """The length units of the job's cloud: its own CRS, else the site's (metres: neither)."""
-    from pirqa.mcop.units import crs_units
-
-    return crs_units(cloud.crs or job.crs, source=job.upload_filename)
