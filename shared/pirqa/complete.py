@@ -220,7 +220,9 @@ def adapt_generator(generator, image: McopImage, *, budget_s: float, adapt: Call
     weights) and the generator to inpaint with (the adapted one, else the best start).
     """
     if adapt is None:
-        from pirqa.train import adapt
+        from pirqa.train import adapt as default_adapt
+
+        adapt = default_adapt
     extra = {"alternatives": list(alternatives)} if alternatives else {}
     result = adapt(generator, image, budget_s=budget_s, progress=progress, **extra)
     before, after = _plain(result.score_before), _plain(result.score_after)

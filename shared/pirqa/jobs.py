@@ -21,9 +21,9 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from datetime import datetime, timedelta
-from typing import Any
+from typing import Any, cast
 
-from sqlalchemy import and_, func, or_, select, update
+from sqlalchemy import CursorResult, and_, func, or_, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -123,7 +123,7 @@ def _transition(session: Session, job_id: str, where: Any, values: dict[str, Any
         update(Job).where(Job.id == job_id, where).values(**values)
         .execution_options(synchronize_session=False))
     session.commit()
-    changed = result.rowcount == 1
+    changed = cast(CursorResult, result).rowcount == 1  # an UPDATE's result has a rowcount
     if changed and values.get("state") in ("failed", "cancelled"):
         _end_training(session, job_id, values["state"])
     return changed

@@ -79,9 +79,9 @@ def poisson_mesh(xyz: np.ndarray, normals: np.ndarray, colors: np.ndarray,
     pcd.normals = o3d.utility.Vector3dVector(np.asarray(normals, dtype=np.float64))
     pcd.colors = o3d.utility.Vector3dVector(np.clip(colors, 0, 1).astype(np.float64))
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-        mesh, dens = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
+        mesh, vertex_density = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
             pcd, depth=depth, linear_fit=True)
-    dens = np.asarray(dens)
+    dens = np.asarray(vertex_density)
     verts = np.asarray(mesh.vertices)
     tree = cKDTree(xyz)
     gap, nearest = tree.query(verts, workers=-1)
@@ -146,8 +146,8 @@ RESTORED_COLOUR = (1.0, 0.45, 0.05)
 def provenance_colours(synthesised: np.ndarray) -> np.ndarray:
     """(V, 3) float32 colours that show provenance: grey where observed, orange where restored."""
     restored = np.asarray(synthesised) != 0
-    return np.where(restored[:, None], np.float32(RESTORED_COLOUR),
-                    np.float32(OBSERVED_COLOUR)).astype(np.float32)
+    return np.where(restored[:, None], np.asarray(RESTORED_COLOUR, dtype=np.float32),
+                    np.asarray(OBSERVED_COLOUR, dtype=np.float32)).astype(np.float32)
 
 
 def write_glb(path: str | Path, mesh: Mesh, *, provenance: bool = False) -> None:

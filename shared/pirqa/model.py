@@ -249,15 +249,23 @@ class FFC(nn.Module):
     def forward(self, x: Branches) -> Branches:
         x_l, x_g = x
         y_l = y_g = None
-        if self.local_channels:
-            y_l = self.l2l(x_l) if self.l2l is not None else 0
-            y_l = y_l + (self.g2l(x_g) if self.g2l is not None else 0)
-            y_l = F.relu(self.bn_l(y_l))
-        if self.global_channels:
-            y_g = self.g2g(x_g)
-            y_g = y_g + (self.l2g(x_l) if self.l2g is not None else 0)
-            y_g = F.relu(self.bn_g(y_g))
+        if self.bn_l is not None:  # the block has local channels
+            y_l = F.relu(self.bn_l(_added((self.l2l, x_l), (self.g2l, x_g))))
+        if self.bn_g is not None:  # and global ones
+            y_g = F.relu(self.bn_g(_added((self.g2g, x_g), (self.l2g, x_l))))
         return y_l, y_g
+
+
+def _added(*terms: tuple[nn.Module | None, torch.Tensor | None]) -> torch.Tensor:
+    """The sum of ``module(x)`` over the terms whose module exists (in order)."""
+    out: torch.Tensor | None = None
+    for module, x in terms:
+        if module is not None:
+            y = module(x)
+            out = y if out is None else out + y
+    if out is None:
+        raise ValueError("a branch with channels needs at least one convolution into it")
+    return out
 
 
 class FFCResBlock(nn.Module):
@@ -408,12 +416,14 @@ class Generator(nn.Module):
         self.up = nn.Sequential(*ups)
         self.fuse = nn.ModuleList(fuse)
         self.head = nn.Conv2d(c, N_CHANNELS, 7, padding=3, padding_mode="reflect")
+        bias = self.head.bias
+        assert bias is not None  # nn.Conv2d's default
         with torch.no_grad():  # rotation residual starts at zero: an untrained C keeps the guide
             self.head.weight[ROT].zero_()
-            self.head.bias[ROT].zero_()
+            bias[ROT].zero_()
             if config.fill != "none":  # and an untrained C returns the classical fill exactly
                 self.head.weight.zero_()
-                self.head.bias.zero_()
+                bias.zero_()
 
     @property
     def multiple(self) -> int:
@@ -773,6 +783,7 @@ class ProjectedDiscriminator(nn.Module):
             self.adapter.weight.zero_()
             self.adapter.weight[:, :3, 0, 0] = 2.0 * torch.eye(3)
             self.adapter.weight[:, 3:, 0, 0] = 0.1
+            assert self.adapter.bias is not None  # nn.Conv2d's default
             self.adapter.bias.fill_(-1.0)
         self.backbone = EfficientNetLite0Features()
         proj = config.proj_channels
@@ -842,15 +853,15 @@ def _vgg_normalised_state() -> dict[str, torch.Tensor]:
 def _vgg_normalised_layers(n_layers: int) -> list[nn.Module]:
     """The first ``n_layers`` modules of the AdaIN 'vgg_normalised' Sequential: a 1x1 colour
     conv, then VGG19's 3x3 convs with reflection padding, ReLUs and ceil-mode max pools."""
-    plan = [64, 64, "M", 128, 128, "M", 256, 256, 256, 256, "M", 512, 512, 512, 512, "M",
-            512, 512, 512, 512]
+    plan: list[int | str] = [64, 64, "M", 128, 128, "M", 256, 256, 256, 256, "M", 512, 512,
+                             512, 512, "M", 512, 512, 512, 512]
     # skip_init: the weights are loaded right after, so do not spend time drawing random ones
     layers: list[nn.Module] = [torch.nn.utils.skip_init(nn.Conv2d, 3, 3, 1)]
     cin = 3
     for item in plan:
         if len(layers) >= n_layers:
             break
-        if item == "M":
+        if isinstance(item, str):  # "M"
             layers.append(nn.MaxPool2d(2, 2, 0, ceil_mode=True))
         else:
             layers += [nn.ReflectionPad2d(1), torch.nn.utils.skip_init(nn.Conv2d, cin, item, 3),

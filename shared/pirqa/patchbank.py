@@ -136,7 +136,7 @@ class PatchBank:
         """Scan the images whose id the bank does not hold yet; return the windows added."""
         known_ids = set(self.image_ids)
         new_rows: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
-        stats = []
+        stats: list[Any] = []
         for item in images:
             image_id, channels, mask = _as_item(item)
             if image_id in known_ids:

@@ -58,6 +58,7 @@ def redact_record(record: logging.LogRecord) -> logging.LogRecord:
     clean = redact(message)
     if clean == message:
         return record
+    args: Any
     if isinstance(record.args, tuple):
         args = tuple(_redact_arg(a) for a in record.args)
     elif isinstance(record.args, dict):

@@ -15,6 +15,7 @@ with an HMAC over (method, key, expiry[, upload id, part]) and returns a path on
 
 from __future__ import annotations
 
+import builtins
 import contextlib
 import hashlib
 import hmac
@@ -33,7 +34,7 @@ from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
-from typing import IO, Any, BinaryIO
+from typing import IO, Any, BinaryIO, cast
 from urllib.parse import quote, urlencode
 
 from pirqa import faults
@@ -249,7 +250,7 @@ class ObjectStore(ABC):
         """Store part ``n`` (from 1); sending a part again replaces it."""
 
     @abstractmethod
-    def list_parts(self, key: str, upload_id: str) -> list[PartInfo]:
+    def list_parts(self, key: str, upload_id: str) -> builtins.list[PartInfo]:
         """The parts received so far, by number."""
 
     @abstractmethod
@@ -262,7 +263,7 @@ class ObjectStore(ABC):
         """Drop the multipart upload and its parts; aborting twice is not an error."""
 
     @abstractmethod
-    def list_multipart(self, prefix: str = "") -> list[MultipartInfo]:
+    def list_multipart(self, prefix: str = "") -> builtins.list[MultipartInfo]:
         """Multipart uploads in progress whose key starts with ``prefix`` (for retention)."""
 
     # presigned URLs
@@ -444,13 +445,13 @@ class LocalStore(ObjectStore):
         size, etag = self._write(self._mp_dir(upload_id) / f"{n:05d}", stream, length)
         return PartInfo(n=n, etag=etag, size=size)
 
-    def list_parts(self, key: str, upload_id: str) -> list[PartInfo]:
+    def list_parts(self, key: str, upload_id: str) -> builtins.list[PartInfo]:
         self._mp_info(key, upload_id)
         parts = []
         for p in sorted(self._mp_dir(upload_id).glob("[0-9]" * 5)):
             md5 = hashlib.md5(usedforsecurity=False)
             with open(p, "rb") as f:
-                for chunk in iter(lambda f=f: f.read(CHUNK), b""):
+                while chunk := f.read(CHUNK):
                     md5.update(chunk)
             parts.append(PartInfo(n=int(p.name), etag=md5.hexdigest(), size=p.stat().st_size))
         return parts
@@ -465,7 +466,7 @@ class LocalStore(ObjectStore):
             raise PirqaInputError("a multipart upload needs at least one part", source="parts")
         streams = _ConcatReader([d / f"{n:05d}" for n in numbers])
         with streams:
-            _size, etag = self._write(self._path(key), streams, None)
+            _size, etag = self._write(self._path(key), cast(IO[bytes], streams), None)
         self._write_meta(key, info["content_type"], f"{etag}-{len(numbers)}")
         faults.step(faults.COMPLETE_JOINED)
         # one rename ends the multipart upload (as S3's complete does, all at once): a crash
@@ -481,7 +482,7 @@ class LocalStore(ObjectStore):
             self._mp_info(key, upload_id)
             shutil.rmtree(self._mp_dir(upload_id), ignore_errors=True)
 
-    def list_multipart(self, prefix: str = "") -> list[MultipartInfo]:
+    def list_multipart(self, prefix: str = "") -> builtins.list[MultipartInfo]:
         out = []
         with contextlib.suppress(FileNotFoundError):
             for entry in os.scandir(self.root / "multipart"):
@@ -624,7 +625,7 @@ class S3Store(ObjectStore):
 
     def put_stream(self, key: str, stream: IO[bytes], length: int, *,
                    content_type: str = DEFAULT_TYPE) -> ObjectInfo:
-        self.client.put_object(self.bucket, check_key(key), stream, length,
+        self.client.put_object(self.bucket, check_key(key), cast(BinaryIO, stream), length,
                                content_type=content_type, part_size=16 * CHUNK)
         return self.stat(key)
 
@@ -642,7 +643,7 @@ class S3Store(ObjectStore):
         except Exception as exc:
             raise self._not_found(exc, f"object {key!r}") from exc
         try:
-            yield resp  # urllib3 response: .read(n) streams
+            yield cast(IO[bytes], resp)  # urllib3 response: .read(n) streams
         finally:
             resp.close()
             resp.release_conn()
@@ -720,8 +721,8 @@ class S3Store(ObjectStore):
             raise self._not_found(exc, f"multipart upload {upload_id!r}") from exc
         return PartInfo(n=n, etag=etag.strip('"'), size=length)
 
-    def list_parts(self, key: str, upload_id: str) -> list[PartInfo]:
-        parts: list[PartInfo] = []
+    def list_parts(self, key: str, upload_id: str) -> builtins.list[PartInfo]:
+        parts: builtins.list[Any] = []  # minio's Part rows
         marker: str | None = None
         while True:
             try:
@@ -766,8 +767,8 @@ class S3Store(ObjectStore):
             except Exception as exc:
                 raise self._not_found(exc, f"multipart upload {upload_id!r}") from exc
 
-    def list_multipart(self, prefix: str = "") -> list[MultipartInfo]:
-        out: list[MultipartInfo] = []
+    def list_multipart(self, prefix: str = "") -> builtins.list[MultipartInfo]:
+        out: builtins.list[MultipartInfo] = []
         key_marker: str | None = None
         id_marker: str | None = None
         while True:
@@ -784,8 +785,9 @@ class S3Store(ObjectStore):
         return sorted(out, key=lambda m: (m.key, m.upload_id))
 
     def presign_get(self, key: str, ttl_s: int, *, filename: str | None = None) -> str:
-        headers = ({"response-content-disposition": f'attachment; filename="{filename}"'}
-                   if filename else None)
+        headers: dict[str, str | list[str] | tuple[str]] | None = (
+            {"response-content-disposition": f'attachment; filename="{filename}"'}
+            if filename else None)
         return self.presigner.presigned_get_object(self.bucket, check_key(key),
                                                    expires=timedelta(seconds=ttl_s),
                                                    response_headers=headers)
@@ -821,8 +823,9 @@ class S3Store(ObjectStore):
             raise PirqaInputError("presigned URLs need S3 credentials", source="s3_access_key")
         if creds.session_token:
             query = {**query, "X-Amz-Security-Token": creds.session_token}
+        params: dict[str, str | list[str] | tuple[str]] = dict(query)
         url = client._base_url.build(method="PUT", region=region, bucket_name=self.bucket,
-                                     object_name=check_key(key), query_params=query)
+                                     object_name=check_key(key), query_params=params)
         date = mtime.utcnow()
         scope = signer._get_scope(date, region, "s3")
         signed_headers = "content-length;host"

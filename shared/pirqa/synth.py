@@ -535,7 +535,7 @@ class _Masonry:
         n = n_courses * self.per_course
         self.ends = rng.uniform(-0.35, 0.35, n + 1).astype(np.float32)  # delta of each end
         half_h = np.repeat(self.course_h, self.per_course) / 2
-        colour = _PALETTE[rng.choice(len(_PALETTE), n, p=_PALETTE_P)]
+        colour = _PALETTE[rng.choice(len(_PALETTE), n, p=_PALETTE_P)].astype(np.float64)
         colour = colour * rng.uniform(0.8, 1.15, (n, 1)) + rng.normal(0, 0.012, (n, 3))
         # one row per stone, gathered at once: see the column names in shade()
         self.stones = np.column_stack([
@@ -769,7 +769,7 @@ def make_structure(kind: str, seed: int, *, n_points: int | None = None,
     index = np.flatnonzero(arrays["keep"])
     eroded = truth.subset(index)
     eroded.extra["truth_index"] = index.astype(np.int64)
-    if shadows:
+    if shadows and eroded.colors is not None:
         dark = eroded.extra["shadow"]
         eroded.colors[dark] *= np.float32(shadow_level)
     return SynthSample(input=eroded, truth=truth,

@@ -112,10 +112,10 @@ class TopDown:
             rgb = self.rgb.copy()
         else:
             rgb = _height_ramp(self.top, filled)
-        rgba = np.zeros((g.height * g.width, 4), dtype=np.uint8)
-        rgba[:, :3] = rgb
-        rgba[filled, 3] = 255
-        rgba = rgba.reshape(g.height, g.width, 4)
+        flat = np.zeros((g.height * g.width, 4), dtype=np.uint8)
+        flat[:, :3] = rgb
+        flat[filled, 3] = 255
+        rgba = flat.reshape(g.height, g.width, 4)
         if fill_gaps:
             rgba = _fill_gaps(rgba)
         return rgba

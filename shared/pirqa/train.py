@@ -399,8 +399,8 @@ def stamp_holes(rng: np.random.Generator, masks: Sequence[torch.Tensor], n: int,
     return torch.from_numpy(holes.astype(np.float32))
 
 
-def aligned_windows(x: torch.Tensor, rows: Sequence[int], rng: np.random.Generator, w: int
-                    ) -> torch.Tensor:
+def aligned_windows(x: torch.Tensor, rows: Sequence[int] | np.ndarray,
+                    rng: np.random.Generator, w: int) -> torch.Tensor:
     """One ``w x w`` window per sample of x (B, C, H, W), at the given top rows (the rows of
     the real windows it is judged against, so position cannot tell them apart) and a random
     column."""
@@ -695,15 +695,17 @@ def train(config: TrainConfig, images: Iterable[Any], *,
             pred = generator.predict(x, mask_in)  # (B, 5, H, cw) raw
             out = composite(pred, x, mask_in)
             fake = None
-            if adversarial and config.observation == "patch":
-                # fake windows at the real windows' rows: position tells D nothing
-                fake = observe(aligned_windows(out, rows, rng, window), real_mask)
-            elif adversarial:
-                fake = observe(out, real_mask[torch.from_numpy(
-                    rng.permutation(config.batch_size)).to(device)])
+            if adversarial:
+                assert real is not None and real_mask is not None  # drawn above
+                if config.observation == "patch":
+                    # fake windows at the real windows' rows: position tells D nothing
+                    fake = observe(aligned_windows(out, rows, rng, window), real_mask)
+                else:
+                    fake = observe(out, real_mask[torch.from_numpy(
+                        rng.permutation(config.batch_size)).to(device)])
 
             # discriminator step
-            if fake is not None:
+            if fake is not None and real is not None:
                 loss_d = d_loss(discriminator(augment(hide_rotation(real))).float(),
                                 discriminator(augment(hide_rotation(fake.detach()))).float(),
                                 config.gan_loss)
@@ -762,9 +764,9 @@ def train(config: TrainConfig, images: Iterable[Any], *,
             now = time.perf_counter()
             speed = steps_since / max(now - t_last, 1e-9)
             t_last, steps_since = now, 0
-            lr_now = sched_g.get_last_lr()[0]
+            lr_now = float(sched_g.get_last_lr()[0])
             for term in ("loss_d", "loss_g", "adv", "cons", "reg", "sim", "spread"):
-                TRAIN_LOSS.labels(term=term).set(losses[term])
+                TRAIN_LOSS.labels(term=term).set(float(losses[term]))
             TRAIN_STEP.set(step)
             TRAIN_SPEED.set(speed)
             TRAIN_LR.set(lr_now)
@@ -978,6 +980,7 @@ def adapt(generator: Generator, image: Any, *, budget_s: float,
             progress(min((time.perf_counter() - t0) / budget_s, 1.0))
 
     result = train(cfg, segments, log=log, init_from=save_generator(generator))
+    assert result.generator is not None  # train() always returns its generator
     tuned = result.generator.eval()
     after = score(tuned)
     seconds = time.perf_counter() - t0

@@ -60,7 +60,7 @@ def write_run(run_dir: str | os.PathLike, config: Any,
     run = Path(run_dir)
     (run / CHECKPOINTS).mkdir(parents=True, exist_ok=True)
     (run / CONFIG).write_text(json.dumps(asdict(config)))
-    arrays: dict[str, np.ndarray] = {"ids": np.array([i for i, _, _ in images], dtype=str)}
+    arrays: dict[str, Any] = {"ids": np.array([i for i, _, _ in images], dtype=str)}
     for k, (_, channels, mask) in enumerate(images):
         arrays[f"channels{k}"] = np.asarray(channels, dtype=np.float32)
         arrays[f"mask{k}"] = np.asarray(mask, dtype=bool)

@@ -296,6 +296,9 @@ def settle(session: Session, version_id: str, *, read: Callable[[str], bytes]) -
         except VersionStateError as exc:  # won the comparison, but cannot be served
             reason = exc.message
     row = session.get(ModelVersion, version_id, with_for_update=True)
+    if row is None:
+        raise VersionStateError("the job's model version was deleted while it was judged",
+                                source="model_version")
     row.state = REJECTED
     row.retired_at = utcnow()
     row.metrics = {**row.metrics, "gate": {**gate, "promote": False, "reason": reason}}
@@ -337,6 +340,8 @@ def settle_lost(session: Session) -> list[str]:
                    else f"its training job {job_state} without recording it")
             if job_id is None:
                 row = session.get(ModelVersion, version_id)
+                if row is None:  # deleted meanwhile: nothing to fail
+                    continue
                 row.state, row.retired_at = FAILED, utcnow()
                 row.metrics = {**(row.metrics or {}), "status": FAILED, "reason": why}
                 _audit(session, WORKER, "model.fail", row, {"reason": why})

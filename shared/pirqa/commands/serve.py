@@ -13,6 +13,7 @@ import shutil
 import signal
 import sys
 from pathlib import Path
+from typing import TypedDict
 
 log = logging.getLogger("pirqa.serve")
 
@@ -87,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"pirqa API on http://{host}:{port} (database {_redact(settings.database_url)}, "
               f"{'local' if settings.embedded_store else 'S3'} object store, "
               f"{'embedded workers' if workers else 'no embedded workers'})", flush=True)
-        if api_workers == 1:
+        if app is not None:
             uvicorn.Server(uvicorn.Config(app, host=host, port=port,
                                           timeout_keep_alive=KEEP_ALIVE_S,
                                           log_level=settings.log_level.lower(),
@@ -128,7 +129,12 @@ def api_process_app():
     return create_app()
 
 
-def proxy_options(settings) -> dict[str, object]:
+class ProxyOptions(TypedDict):
+    proxy_headers: bool
+    forwarded_allow_ips: str | None
+
+
+def proxy_options(settings) -> ProxyOptions:
     """uvicorn's proxy-header options: trust ``X-Forwarded-For`` only from the configured
     proxies (``PIRQA_FORWARDED_ALLOW_IPS``). uvicorn's own default trusts it from 127.0.0.1,
     so any local client could dodge the failed-auth limiter, lock out any address, and forge

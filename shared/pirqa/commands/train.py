@@ -87,7 +87,7 @@ class _ResumeFrom:
 
 def run(args) -> int:
     from pirqa.errors import PirqaInputError
-    from pirqa.train import LAST, DirectoryCheckpoints, TrainConfig, train
+    from pirqa.train import LAST, CheckpointIO, DirectoryCheckpoints, TrainConfig, train
 
     method = METHOD_ALIASES.get(args.method, args.method)
     optional = {k: v for k, v in (("crop_width", args.crop_width),
@@ -98,7 +98,7 @@ def run(args) -> int:
         keep_every=args.keep_every,
         device=args.device, **optional)
     out = DirectoryCheckpoints(args.out)
-    store = out
+    store: CheckpointIO = out
     if args.resume is None and (Path(args.out) / LAST).exists():
         raise PirqaInputError("already holds a training checkpoint; pass --resume to continue "
                               "it or choose another --out", source=args.out)

@@ -298,6 +298,9 @@ def _run_method(key: str, inc: IncompleteSet, *, steps: int, seed: int,
     elif key == "given":
         from pirqa.model import load_generator
 
+        if given_model is None:
+            raise PirqaInputError("the method 'given' needs a model file (--model)",
+                                  source="method")
         generator = load_generator(given_model)
         t = time.perf_counter()
         preds = _complete_learned(generator, inc, train_overrides.get("crop_width", 256))
@@ -498,6 +501,11 @@ def _fmt(value: float | None, digits: int) -> str:
     return "–" if value is None else f"{value:.{digits}f}"
 
 
+def _field(part: str, key: str) -> Callable[[dict], float | None]:
+    """``row[part][key]`` of a result row, or None."""
+    return lambda row: row[part].get(key)
+
+
 def _best(rows: list[dict[str, Any]], get: Callable[[dict], float | None], higher: bool
           ) -> float | None:
     values = [v for v in (get(r) for r in rows) if v is not None]
@@ -532,8 +540,8 @@ def render_markdown(report: dict[str, Any]) -> str:
     lines += ["## Table 1: image-level metrics", "",
               "| Metric | Method | Texture | Geometry |", "|---|---|---|---|"]
     for key, name, digits in metrics:
-        best = {part: _best(ran, lambda r, part=part, key=key: r[part].get(key),
-                            key in _HIGHER_IS_BETTER) for part in ("texture", "geometry")}
+        best = {part: _best(ran, _field(part, key), key in _HIGHER_IS_BETTER)
+                for part in ("texture", "geometry")}
         for k, r in enumerate(rows):
             first = f"**{name}**" if k == 0 else ""
             if r["status"] != "ok":
@@ -548,8 +556,7 @@ def render_markdown(report: dict[str, Any]) -> str:
             lines.append(f"| {first} | {r['label']} | {cells[0]} | {cells[1]} |")
     lines += ["", "## Table 2: point-cloud metrics (cm)", "",
               "| Method | P↓ | C↓ | CD↓ |", "|---|---|---|---|"]
-    best = {key: _best(ran, lambda r, key=key: r["chamfer_cm"].get(key), False)
-            for key in ("P", "C", "CD")}
+    best = {key: _best(ran, _field("chamfer_cm", key), False) for key in ("P", "C", "CD")}
     for r in rows:
         if r["status"] != "ok":
             lines.append(f"| {r['label']} — not run ({r['reason']}) | – | – | – |")

@@ -29,6 +29,7 @@ Everything is seeded: the same images, seed and count give the same cases.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -165,7 +166,7 @@ def classical_methods(names: Sequence[str] = ("telea", "ns")) -> dict[str, Metho
         if name == "mean":
             out[name] = mean_fill
         elif name in ("telea", "ns"):
-            out[name] = lambda ch, m, _n=name: baselines.opencv_inpaint(ch, m, method=_n)
+            out[name] = functools.partial(baselines.opencv_inpaint, method=name)
         elif name == "patchmatch" and hasattr(baselines, "patchmatch_inpaint"):
             out[name] = baselines.patchmatch_inpaint
         else:
@@ -330,7 +331,7 @@ def score_methods(cases: Sequence[Case], methods: Mapping[str, Method], *,
                 paste[:, case.hidden] = out[:3, case.hidden]
                 pasted.append(paste)
         scores.values[name] = {k: np.array([r[k] for r in rows]) for k in METRICS}
-        if fid:
+        if fid and real is not None:
             scores.fid[name] = frechet(fid(_cut(pasted, windows, size)), real)
     scores.fid_windows = len(windows)
     return scores

@@ -232,7 +232,8 @@ def make_incomplete_set(images: Iterable[Any], *, window: int = WINDOW,
                                   source="images")
         out.append(IncompleteImage(id=image_id, original=image, incomplete=erase(image, removed),
                                    removed=removed, stamps=stamps))
-    return IncompleteSet(items=out, window=window, completeness=tuple(completeness),
+    lo, hi = completeness
+    return IncompleteSet(items=out, window=window, completeness=(float(lo), float(hi)),
                          seed=int(seed))
 
 

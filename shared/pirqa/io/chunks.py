@@ -221,7 +221,8 @@ def _open_copc(opener: Callable[[], Any], name: str, resolution: float | None) -
                         has_colors="red" in dims, chunks=chunks)
 
 
-def open_copc_chunks(opener: Callable[[], Any], *, resolution: float | None = None,
+def open_copc_chunks(opener: Callable[[], Any], *,
+                     resolution: float | Callable[[Any, Any], float] | None = None,
                      name: str | None = None) -> ChunkedCloud:
     """:func:`open_chunks` for a COPC file that ``opener()`` opens afresh each time (e.g. a
     :class:`pirqa.storage.RangedObject`, whose reads are range requests): with
@@ -238,7 +239,7 @@ def open_copc_chunks(opener: Callable[[], Any], *, resolution: float | None = No
 
 
 def _open_ply(path, name: str, chunk_points: int, size: int) -> ChunkedCloud:
-    from .ply import _FORMATS, _color_full_scale, _color_names, _open_header, _vertex_offset
+    from .ply import _color_full_scale, _color_names, _open_header, _vertex_offset
 
     header, vertex, before, _ = _open_header(path, None)
     names = [p for p, _kind in vertex.props]
@@ -277,7 +278,7 @@ def _open_ply(path, name: str, chunk_points: int, size: int) -> ChunkedCloud:
             return table[:, columns[prop]]
     else:
         offset = _vertex_offset(name, header, vertex, before, size)
-        dtype = vertex.dtype(_FORMATS[header.fmt])
+        dtype = vertex.dtype(header.endian)
 
         def tables() -> Iterator[np.ndarray]:
             table = np.memmap(path, dtype=dtype, mode="r", offset=offset, shape=(vertex.count,))

@@ -17,6 +17,7 @@ import itertools
 import mmap
 import os
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -76,6 +77,14 @@ class _Header:
     elements: list[_Element]
     data_start: int
     crs: str | None
+
+    @property
+    def endian(self) -> str:
+        """numpy's byte-order character of a binary PLY ("<" or ">")."""
+        endian = _FORMATS[self.fmt]
+        if endian is None:
+            raise ValueError("an ASCII PLY has no byte order")
+        return endian
 
 
 def _parse_header(path, head: bytes) -> _Header:
@@ -194,7 +203,7 @@ def read_ply(path: str | os.PathLike, *, chunk_points: int = 1_000_000,
             return _to_cloud_fast(path, table, vertex, header.crs)
         return _to_cloud(path, table, vertex, header.crs, chunk_points)
     offset = _vertex_offset(path, header, vertex, before, size)
-    dtype = vertex.dtype(_FORMATS[header.fmt])
+    dtype = vertex.dtype(header.endian)
     if not _native(dtype):
         table = np.memmap(path, dtype=dtype, mode="r", offset=offset, shape=(vertex.count,))
         return _to_cloud(path, table, vertex, header.crs, chunk_points)
@@ -229,7 +238,8 @@ def _open_header(path, max_points: int | None) -> tuple[_Header, _Element, list[
 
 def _native(dtype: np.dtype) -> bool:
     """Whether every field of a structured dtype is in the machine's byte order."""
-    return all(dtype.fields[name][0].isnative for name in dtype.names)
+    fields = dtype.fields
+    return fields is not None and all(fields[name][0].isnative for name in dtype.names or ())
 
 
 @contextlib.contextmanager
@@ -256,7 +266,7 @@ def _mapped(path, length: int):
 def _vertex_offset(path, header: _Header, vertex: _Element, before: list[_Element],
                    size: int) -> int:
     """The byte offset of the vertex element, refusing files too short to hold it."""
-    endian = _FORMATS[header.fmt]
+    endian = header.endian
     offset = header.data_start
     for element in before:
         if element.has_lists:
@@ -275,7 +285,7 @@ def _vertex_offset(path, header: _Header, vertex: _Element, before: list[_Elemen
 def _map_binary_vertices(path, header: _Header, vertex: _Element, before: list[_Element],
                          size: int) -> np.ndarray:
     offset = _vertex_offset(path, header, vertex, before, size)
-    dtype = vertex.dtype(_FORMATS[header.fmt])
+    dtype = vertex.dtype(header.endian)
     return np.memmap(path, dtype=dtype, mode="r", offset=offset, shape=(vertex.count,))
 
 
@@ -357,8 +367,9 @@ def _to_cloud(path, table: np.ndarray, vertex: _Element, crs: str | None,
     skip = {"x", "y", "z", *(triple or ())}
     extra = {name: np.array(table[name], dtype=np.dtype(kinds[name]))
              for name in names if name not in skip}
-    if isinstance(table, np.memmap):
-        table._mmap.close()  # release the file now rather than at garbage collection
+    mapped = getattr(table, "_mmap", None) if isinstance(table, np.memmap) else None
+    if mapped is not None:
+        mapped.close()  # release the file now rather than at garbage collection
     return PointCloud(xyz=xyz, origin=origin, colors=colors, crs=crs, extra=restore_flags(extra))
 
 
@@ -432,7 +443,7 @@ def write_ply(path: str | os.PathLike, cloud: PointCloud, *, chunk_points: int =
         if not name or not name.isascii() or any(c.isspace() for c in name) or name in taken:
             raise PirqaInputError(f"per-point attribute name {name!r} cannot be a PLY property "
                                   f"name", source=name)
-    fields = [("x", "<f8"), ("y", "<f8"), ("z", "<f8")]
+    fields: list[tuple[str, Any]] = [("x", "<f8"), ("y", "<f8"), ("z", "<f8")]
     if cloud.colors is not None:
         fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
     extra_types = {name: _write_dtype(name, np.asarray(v)) for name, v in cloud.extra.items()}
@@ -443,8 +454,8 @@ def write_ply(path: str | os.PathLike, cloud: PointCloud, *, chunk_points: int =
     if comment:
         lines.append("comment " + comment)
     lines.append(f"element vertex {len(cloud)}")
-    for name, dt in fields:
-        lines.append(f"property {_WRITE_TYPES[np.dtype(dt).newbyteorder('=')]} {name}")
+    for name, kind in fields:
+        lines.append(f"property {_WRITE_TYPES[np.dtype(kind).newbyteorder('=')]} {name}")
     lines.append("end_header")
     n = len(cloud)
     chunk_points = max(int(chunk_points), 1)

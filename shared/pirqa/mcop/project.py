@@ -398,12 +398,12 @@ def size_image(top_m: float, *, pixel_size: float, height_px: int | None,
             coarser = _pixel_for(top_m, height_px, camera_distance, top_width)
             fixes = [f"--height-px {rows}" if rows <= MAX_HEIGHT_PX else None,
                      f"--pixel-size {coarser:g}" if coarser <= MAX_PIXEL_SIZE else None]
-            fixes = [f for f in fixes if f]
+            named = [f for f in fixes if f]
             raise PirqaInputError(
                 f"the guide reaches {top_m:.2f} m but {height_px} rows of {pixel_size:g} m "
                 f"hold {held_height(pixel_size=pixel_size, height_px=height_px, shape=shape):.2f}"
                 f" m up the face before the turn over the top; use "
-                f"{' or '.join(fixes) or 'a lower guide'}, or leave --pixel-size or "
+                f"{' or '.join(named) or 'a lower guide'}, or leave --pixel-size or "
                 f"--height-px out to have it chosen", source="--height-px")
         coarser = _pixel_for(top_m, height_px, camera_distance, top_width)
         if coarser > MAX_PIXEL_SIZE:
@@ -549,7 +549,7 @@ def assemble(cloud: PointCloud, footprint: Footprint, cam: Camera, depth: np.nda
         min_neighbours, colors, cloud.colors is not None, flags, has_shadow, channels, mask,
         shadow))
     rotation_channel(cam.turn_rows, height_px=height, shape=cam.shape, out=channels[4])
-    shadow = shadow if has_shadow else None
+    shadow_channel = shadow if has_shadow else None
     centers = np.concatenate([cam.curve.centers, cam.curve.centers[::-1]])
     normals = np.concatenate([cam.curve.normals, -cam.curve.normals[::-1]])
     ground = np.concatenate([cam.ground, cam.ground[::-1]])
@@ -561,7 +561,8 @@ def assemble(cloud: PointCloud, footprint: Footprint, cam: Camera, depth: np.nda
         column_spacing=cam.curve.spacing, centers=centers, normals=normals,
         ground=ground.astype(np.float64), guide=cam.guide.astype(np.float64),
         start_u=cam.start_u.astype(np.float64), turn=cam.shape, paths=paths,
-        origin=cloud.origin.copy(), crs=cloud.crs, footprint=footprint.geojson, shadow=shadow,
+        origin=cloud.origin.copy(), crs=cloud.crs, footprint=footprint.geojson,
+        shadow=shadow_channel,
         meta={"points_in": int(len(cloud)), "pixels_observed": int(mask.sum()),
               "pixels_gap_filled": filled, "end_extension_m": cam.curve.extension,
               "face_offsets_m": list(cam.faces),
@@ -644,17 +645,19 @@ def project_reference(xyz: np.ndarray, cam: Camera) -> tuple[np.ndarray, np.ndar
     v = xyz[:, 2] - cam.ground[c]
     depth = np.full((cam.height_px, 2 * w), np.inf, dtype=np.float32)
     index = np.full((cam.height_px, 2 * w), -1, dtype=np.int64)
-    pix, dep, idx = [], [], []
+    pixs: list[np.ndarray] = []
+    deps: list[np.ndarray] = []
+    idxs: list[np.ndarray] = []
     for side in (0, 1):
         col = c if side == 0 else 2 * w - 1 - c
         us = u if side == 0 else -u
         row, d = _row_depth_reference(us, v, cam.turn_rows[col], cam.start_u[col],
                                       cam.pixel_size, cam.shape)
         ok = inside & (row >= 0) & (row < cam.height_px) & (d > 0)
-        pix.append(row[ok] * 2 * w + col[ok])
-        dep.append(d[ok].astype(np.float32))
-        idx.append(np.nonzero(ok)[0])
-    pix, dep, idx = np.concatenate(pix), np.concatenate(dep), np.concatenate(idx)
+        pixs.append(row[ok] * 2 * w + col[ok])
+        deps.append(d[ok].astype(np.float32))
+        idxs.append(np.nonzero(ok)[0])
+    pix, dep, idx = np.concatenate(pixs), np.concatenate(deps), np.concatenate(idxs)
     order = np.lexsort((idx, dep, pix))
     pix, dep, idx = pix[order], dep[order], idx[order]
     first = np.ones(len(pix), dtype=bool)

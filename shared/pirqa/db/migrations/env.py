@@ -8,7 +8,7 @@ from pirqa.db.models import Base
 from pirqa.db.session import make_engine
 
 config = context.config
-url = config.get_main_option("sqlalchemy.url")
+url: str = config.get_main_option("sqlalchemy.url") or ""
 if not url:
     from pirqa.config import get_settings
 

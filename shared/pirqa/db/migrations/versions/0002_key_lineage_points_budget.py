@@ -25,11 +25,12 @@ def upgrade() -> None:
                               unique=False)
     # existing keys: follow rotated_from_id back to the first key of each chain
     bind = op.get_bind()
-    parent = dict(bind.execute(sa.text("SELECT id, rotated_from_id FROM api_keys")).all())
+    rows = bind.execute(sa.text("SELECT id, rotated_from_id FROM api_keys")).all()
+    parent: dict[str, str | None] = {row[0]: row[1] for row in rows}
     for key_id in parent:
         root, seen = key_id, {key_id}
-        while parent.get(root) and parent[root] in parent and parent[root] not in seen:
-            root = parent[root]
+        while (up := parent.get(root)) and up in parent and up not in seen:
+            root = up
             seen.add(root)
         bind.execute(sa.text("UPDATE api_keys SET lineage_id = :root WHERE id = :id"),
                      {"root": root, "id": key_id})
