@@ -135,7 +135,7 @@ def test_registration_refuses_private_targets_with_a_422(api) -> None:
         assert r.status_code == 422, r.text
         assert r.json()["error"]["code"] == "webhook_target_refused"
         assert says in r.json()["error"]["message"], r.json()
-    assert client.get("/v1/webhooks", headers=auth).json() == []
+    assert client.get("/v1/webhooks", headers=auth).json()["items"] == []
 
 
 def test_a_name_rebound_to_loopback_after_registration_is_not_posted_to(api, receiver) -> None:
@@ -150,7 +150,8 @@ def test_a_name_rebound_to_loopback_after_registration_is_not_posted_to(api, rec
     _end_a_job(app, team_id)
     _dispatch(app)
     assert got == []  # nothing reached the loopback receiver
-    (d,) = client.get(f"/v1/webhooks/{r.json()['id']}/deliveries", headers=auth).json()
+    (d,) = client.get(f"/v1/webhooks/{r.json()['id']}/deliveries",
+                      headers=auth).json()["items"]
     assert d["state"] == "pending" and d["attempts"] == 1 and d["last_status"] is None
     assert d["last_error"].startswith("not sent: webhooks may not post to private networks: "
                                       "'hooks.example.org' resolves to 127.0.0.1")
