@@ -223,7 +223,7 @@ def adapt_generator(generator, image: McopImage, *, budget_s: float, adapt: Call
         from pirqa.train import adapt as default_adapt
 
         adapt = default_adapt
-    extra = {"alternatives": list(alternatives)} if alternatives else {}
+    extra: dict[str, Any] = {"alternatives": list(alternatives)} if alternatives else {}
     result = adapt(generator, image, budget_s=budget_s, progress=progress, **extra)
     before, after = _plain(result.score_before), _plain(result.score_after)
     gain = before - after if isinstance(before, float) and isinstance(after, float) else None
