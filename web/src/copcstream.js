@@ -1,6 +1,7 @@
 // Streaming a COPC cloud (completed.copc.laz) into the viewer: the header and the octree
 // hierarchy first, then the nodes level by level, coarse first, each by one range request and
-// decoded with laz-perf (WebAssembly, served with the app). The arrays are allocated once
+// decoded with laz-perf (WebAssembly, served with the app); the LAS records (formats 6-8) are
+// read here directly. The arrays are allocated once
 // for the whole cloud; the viewer draws whatever prefix has arrived, so the first frame comes
 // after the root level, not after the whole file.
 import { Copc } from "copc";
@@ -21,6 +22,24 @@ function rangeGetter(url, stats) {
     // a server that ignores Range sends the whole object: cut the part asked for
     return response.status === 200 ? bytes.slice(begin, end) : bytes;
   };
+}
+
+// A node's points as raw LAS records, decoded by laz-perf into one block of its memory (one
+// copy out, not one small array a point)
+function decode(lp, compressed, count, format, length) {
+  const blob = lp._malloc(compressed.byteLength);
+  const out = lp._malloc(count * length);
+  const decoder = new lp.ChunkDecoder();
+  try {
+    lp.HEAPU8.set(compressed, blob);
+    decoder.open(format, length, blob);
+    for (let i = 0; i < count; i++) decoder.getPoint(out + i * length);
+    return lp.HEAPU8.slice(out, out + count * length);
+  } finally {
+    lp._free(blob);
+    lp._free(out);
+    decoder.delete();
+  }
 }
 
 async function allNodes(get, copc) {
@@ -50,30 +69,37 @@ export async function openCopc(url) {
                   synthesised: new Uint8Array(total), origin, total,
                   min: copc.header.min, max: copc.header.max };
   const lazPerf = createLazPerf({ locateFile: () => WASM });
+  const { pointDataRecordFormat: format, pointDataRecordLength: length, scale, offset } = copc.header;
+  if (![6, 7, 8].includes(format)) throw new Error(`COPC point format ${format} is not one COPC allows (6, 7, 8)`);
+  const rgb = format >= 7; // PDRF 7 and 8 carry colours at byte 30
   async function load(onNodes) {
     const lp = await lazPerf;
-    let scale = null;
+    let colourScale = null;
+    const [ox, oy, oz] = origin;
     for (const { node, level } of nodes) {
-      const view = await Copc.loadPointDataView(get, copc, node, { lazPerf: lp });
-      const X = view.getter("X"), Y = view.getter("Y"), Z = view.getter("Z");
-      const has = (d) => d in view.dimensions;
-      const R = has("Red") ? view.getter("Red") : null;
-      const G = R && view.getter("Green"), B = R && view.getter("Blue");
-      const S = has("Synthetic") ? view.getter("Synthetic") : null;
+      const compressed = await get(node.pointDataOffset, node.pointDataOffset + node.pointDataLength);
+      const records = decode(lp, compressed, node.pointCount, format, length);
+      const dv = new DataView(records.buffer, records.byteOffset, records.byteLength);
       const p = cloud.positions, c = cloud.colors, s = cloud.synthesised;
-      const [ox, oy, oz] = origin;
-      if (R && scale === null) { // 8-bit colours in 16-bit fields are common: decide once
+      if (rgb && colourScale === null) { // 8-bit colours in 16-bit fields are common: decide once
         let top = 0;
-        for (let i = 0; i < view.pointCount; i++) top = Math.max(top, R(i), G(i), B(i));
-        scale = top > 255 ? 1 / 257 : 1;
+        for (let i = 0, at = 30; i < node.pointCount; i++, at += length) {
+          top = Math.max(top, dv.getUint16(at, true), dv.getUint16(at + 2, true), dv.getUint16(at + 4, true));
+        }
+        colourScale = top > 255 ? 1 / 257 : 1;
       }
-      for (let i = 0, j = cloud.count; i < view.pointCount; i++, j++) {
-        p[j * 3] = X(i) - ox; p[j * 3 + 1] = Y(i) - oy; p[j * 3 + 2] = Z(i) - oz;
-        if (R) { c[j * 3] = R(i) * scale; c[j * 3 + 1] = G(i) * scale; c[j * 3 + 2] = B(i) * scale; }
-        else c.fill(200, j * 3, j * 3 + 3);
-        s[j] = S ? S(i) : 0;
+      for (let i = 0, j = cloud.count, at = 0; i < node.pointCount; i++, j++, at += length) {
+        p[j * 3] = dv.getInt32(at, true) * scale[0] + offset[0] - ox;
+        p[j * 3 + 1] = dv.getInt32(at + 4, true) * scale[1] + offset[1] - oy;
+        p[j * 3 + 2] = dv.getInt32(at + 8, true) * scale[2] + offset[2] - oz;
+        s[j] = dv.getUint8(at + 15) & 1; // classification flags: bit 0 is "synthetic"
+        if (rgb) {
+          c[j * 3] = dv.getUint16(at + 30, true) * colourScale;
+          c[j * 3 + 1] = dv.getUint16(at + 32, true) * colourScale;
+          c[j * 3 + 2] = dv.getUint16(at + 34, true) * colourScale;
+        } else c.fill(200, j * 3, j * 3 + 3);
       }
-      cloud.count += view.pointCount;
+      cloud.count += node.pointCount;
       onNodes(cloud.count, level);
     }
   }
