@@ -488,6 +488,14 @@ def test_the_viewer_opens_millions_of_points(browser, make_team, pg_url, tmp_pat
               f"{statistics.median(full):.0f} ms; level of detail ({lod:,} points) frame median "
               f"{statistics.median(coarse):.0f} ms; colour switch answered in {answer_s:.2f} s")
         assert 20_000 <= lod <= 500_000
+        if form == "copc":  # a budget below the cloud: whole levels, an even subset
+            page.goto(f"{url}/jobs/{job_id}?points=1000000")
+            expect(page.locator("#viewer-status")).to_contain_text("points", timeout=300_000)
+            status = page.inner_text("#viewer-status")
+            shown = int(status.split(" points", 1)[0].replace(",", ""))
+            assert 20_000 <= shown <= 1_000_000 and f"of {n_points:,} (octree levels 0-" in \
+                status, status
+            print(f"with ?points=1000000: {status}")
         assert not errors, errors
         bench = os.environ.get("PIRQA_WEB_BENCH_OUT")
         if bench:  # bench/web_bench.py renders these into BENCHMARKS.md

@@ -58,15 +58,38 @@ async function allNodes(get, copc) {
 // Open the COPC file at `url`; return { cloud, nodes, load(onNodes) }. `cloud` has the
 // viewer's shape (positions around `origin`, colours, synthesised) sized for every point, with
 // `count` = 0 until load() fills it node by node (onNodes(count, level) after each node).
-export async function openCopc(url) {
+// the most points a tab holds (about 19 bytes each, with both colourings): deeper levels of a
+// bigger cloud are left out, whole levels at a time, so what is shown stays an even subset
+export const POINT_BUDGET = 10_000_000;
+
+// the nodes of the levels that fit in `budget` points (at least the root level)
+function withinBudget(nodes, budget) {
+  const kept = [];
+  let sum = 0;
+  for (let i = 0; i < nodes.length;) {
+    const level = nodes[i].level;
+    const of = nodes.filter((n) => n.level === level);
+    const add = of.reduce((s, n) => s + n.node.pointCount, 0);
+    if (kept.length && sum + add > budget) break;
+    kept.push(...of);
+    sum += add;
+    i += of.length;
+  }
+  return kept;
+}
+
+export async function openCopc(url, { budget = POINT_BUDGET } = {}) {
   const stats = { requests: 0, bytes: 0 };
   const get = rangeGetter(url, stats);
   const copc = await Copc.create(get);
-  const nodes = await allNodes(get, copc);
+  const every = await allNodes(get, copc);
+  const nodes = withinBudget(every, budget);
   const total = nodes.reduce((s, n) => s + n.node.pointCount, 0);
+  const inFile = every.reduce((s, n) => s + n.node.pointCount, 0);
   const origin = copc.header.min.map((v) => Math.floor(v));
   const cloud = { count: 0, positions: new Float32Array(total * 3), colors: new Uint8Array(total * 3),
-                  synthesised: new Uint8Array(total), origin, total,
+                  synthesised: new Uint8Array(total), origin, total, inFile,
+                  levels: nodes.length ? nodes[nodes.length - 1].level + 1 : 0,
                   min: copc.header.min, max: copc.header.max };
   const lazPerf = createLazPerf({ locateFile: () => WASM });
   const { pointDataRecordFormat: format, pointDataRecordLength: length, scale, offset } = copc.header;

@@ -51,7 +51,9 @@ async function wholePly(canvas, url) {
 const FIRST_VIEW_POINTS = 100_000;
 
 async function streamCopc(canvas, url, status, t0) {
-  const stream = await openCopc(url);
+  // ?points=N caps what the tab holds (default POINT_BUDGET): deeper levels are left out
+  const asked = Number(new URLSearchParams(location.search).get("points"));
+  const stream = await openCopc(url, asked > 0 ? { budget: asked } : {});
   const { cloud } = stream;
   let viewer = null;
   let firstS = null;
@@ -92,7 +94,9 @@ export async function resultView(root, job) {
     const loadedS = (performance.now() - t0) / 1000;
     const firstFrameMs = viewer.calibrate();
     const restored = cloud.synthesised.subarray(0, cloud.count).reduce((s, v) => s + v, 0);
-    status.textContent = `${cloud.count.toLocaleString()} points, ${restored.toLocaleString()} restored · ` +
+    const partial = cloud.inFile !== undefined && cloud.inFile > cloud.count
+      ? ` of ${cloud.inFile.toLocaleString()} (octree levels 0-${cloud.levels - 1}, the point budget)` : "";
+    status.textContent = `${cloud.count.toLocaleString()} points${partial}, ${restored.toLocaleString()} restored · ` +
                          (streamed ? `streamed (COPC): first view in ${(streamed.firstS).toFixed(1)} s, all in ${loadedS.toFixed(1)} s, ` +
                                      `${streamed.requests} range requests · `
                                    : `loaded in ${loadedS.toFixed(1)} s · `) +
