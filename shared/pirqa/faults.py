@@ -27,8 +27,9 @@ COMMIT_AFTER_COMPLETE = "upload.commit.after_complete"  # joined and ended, row 
 JOB_ARTIFACT_STORED = "job.artifact.stored"  # an artifact's object stored, its row not written
 JOB_BODY_DONE = "job.body.done"  # every artifact stored and recorded, the job not succeeded
 JOB_SUCCEEDED = "job.succeeded"  # the job marked succeeded, its message not acknowledged
-STEPS = (COMMIT_BEFORE_COMPLETE, COMPLETE_JOINED, COMPLETE_ENDED, COMMIT_AFTER_COMPLETE,
-         JOB_ARTIFACT_STORED, JOB_BODY_DONE, JOB_SUCCEEDED)
+COMMIT_STEPS = (COMMIT_BEFORE_COMPLETE, COMPLETE_JOINED, COMPLETE_ENDED, COMMIT_AFTER_COMPLETE)
+JOB_STEPS = (JOB_ARTIFACT_STORED, JOB_BODY_DONE, JOB_SUCCEEDED)
+STEPS = COMMIT_STEPS + JOB_STEPS
 
 
 def step(name: str) -> None:

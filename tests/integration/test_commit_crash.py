@@ -65,8 +65,8 @@ def _parts_left(store, key: str, multipart_id: str) -> bool:
 
 
 # S3 ends a multipart upload in the call that joins it: it has no COMPLETE_ENDED step
-CASES = [("embedded", step) for step in faults.STEPS] + [
-    ("postgres+s3", step) for step in faults.STEPS if step != faults.COMPLETE_ENDED]
+CASES = [("embedded", step) for step in faults.COMMIT_STEPS] + [
+    ("postgres+s3", step) for step in faults.COMMIT_STEPS if step != faults.COMPLETE_ENDED]
 
 
 @pytest.mark.parametrize(("backend", "step"), CASES)

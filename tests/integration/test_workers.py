@@ -201,8 +201,7 @@ def test_worker_killed_mid_job_job_still_succeeds_once(stack: Stack, engine,
     assert sorted(keys) == sorted(a.object_key for a in arts)  # nothing left over, no doubles
 
 
-@pytest.mark.parametrize("step", [faults.JOB_ARTIFACT_STORED, faults.JOB_BODY_DONE,
-                                  faults.JOB_SUCCEEDED])
+@pytest.mark.parametrize("step", faults.JOB_STEPS)
 def test_worker_killed_at_a_step_of_a_jobs_end_loses_and_doubles_nothing(
         stack: Stack, engine, wall_input: Seeded, step: str) -> None:
     """A projection worker (and its pool) killed with -9 exactly at a step of a job's end
