@@ -223,11 +223,13 @@ def run(*, clients: int = 50, duration_s: float = 20.0, warmup_s: float = 2.0,
                     "PIRQA_LOG_LEVEL": "warning"})
         env.pop("PROMETHEUS_MULTIPROC_DIR", None)
         log = open(root / "api.log", "wb")  # noqa: SIM115 - the child writes it
-        proc = subprocess.Popen([sys.executable, "-m", "pirqa.cli", "serve", "--host",
-                                 "127.0.0.1", "--port", str(port), "--workers", "no",
-                                 "--api-workers", str(api_workers)],
-                                env=env, stdout=log, stderr=subprocess.STDOUT,
-                                start_new_session=True)
+        # the integration suite's spawn: the API dies with this process, even killed with -9
+        sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "integration"))
+        from fixtures_services import spawn
+
+        proc = spawn([sys.executable, "-m", "pirqa.cli", "serve", "--host", "127.0.0.1",
+                      "--port", str(port), "--workers", "no", "--api-workers", str(api_workers)],
+                     env=env, stdout=log, stderr=subprocess.STDOUT)
         base = f"http://127.0.0.1:{port}"
         deadline = time.monotonic() + 60
         while True:

@@ -121,3 +121,19 @@ def test_kill9_of_pytest_leaves_none_of_its_fixture_processes(tmp_path: Path) ->
         if facts:
             drop_database(facts["database_url"])
             unlock_redis_db(facts["redis_db"], facts["token"])
+
+
+def test_every_process_the_suite_and_the_benchmarks_start_goes_through_spawn() -> None:
+    """A new fixture or benchmark that starts a server with ``subprocess.Popen`` directly
+    would outlive a killed pytest again: only :func:`fixtures_services.spawn` may call it
+    (``subprocess.run`` waits for its child, so it cannot leave one behind)."""
+    import re
+
+    repo = HERE.parents[1]
+    found = [f"{path.relative_to(repo)}:{n}"
+             for folder in (HERE, repo / "bench") for path in sorted(folder.rglob("*.py"))
+             for n, line in enumerate(path.read_text().splitlines(), 1)
+             if re.search(r"\bPopen\(", line) and path.name != "fixtures_services.py"]
+    assert found == [], found
+    spawn_source = (HERE / "fixtures_services.py").read_text()
+    assert len(re.findall(r"\bPopen\(", spawn_source)) == 1  # spawn's own
