@@ -56,7 +56,7 @@ def test_a_teams_first_good_candidate_is_promoted_and_named_by_completions(
     _, team = create_team(stack.database_url, f"first-{uuid.uuid4().hex[:8]}")
     key = create_key(stack.database_url, team=team, role="member")[1]
     with PirqaClient(live_api, key, timeout=60) as api:
-        assert api._json(api.http.get("/v1/models"), 200) == []  # nothing of its own yet
+        assert list(api.pages("/v1/models")) == []  # nothing of its own yet
         site = api.create_site("Tower field", "EPSG:32718")
         structures = []
         for seed, pixel in TOWERS.items():
@@ -76,7 +76,7 @@ def test_a_teams_first_good_candidate_is_promoted_and_named_by_completions(
         train = api.wait_job(r.json()["id"], timeout=900, poll=1.0)
         assert train["state"] == "succeeded", train["error"]
 
-        models = api._json(api.http.get("/v1/models"), 200)
+        models = list(api.pages("/v1/models"))
         assert len(models) == 1
         version = models[0]
         assert version["job_id"] == train["id"]
