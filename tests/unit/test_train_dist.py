@@ -129,12 +129,17 @@ train_with_torchrun(replace(CONFIG, max_steps=10_000), walls, nproc=2,
 
 def test_ranks_die_with_the_process_that_launched_them(tmp_path) -> None:
     """A kill -9 of the Celery pool child that holds the job leaves no rank training."""
+    import ctypes
     import signal
     import subprocess
     import sys
 
+    def die_with_pytest() -> None:  # a killed pytest must not leave this run training
+        ctypes.CDLL(None).prctl(1, signal.SIGKILL, 0, 0, 0)  # PR_SET_PDEATHSIG
+
     code = PARENT.format(tests=str(Path(__file__).parent), root=str(tmp_path))
-    parent = subprocess.Popen([sys.executable, "-c", code], env=os.environ.copy())
+    parent = subprocess.Popen([sys.executable, "-c", code], env=os.environ.copy(),
+                              preexec_fn=die_with_pytest)
     try:
         deadline = time.monotonic() + 120
         store = _checkpoints(tmp_path)
