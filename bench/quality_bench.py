@@ -3,7 +3,7 @@
     python bench/quality_bench.py --checkpoints 'ckpt/generator-*.pt' [--cases 64] \
         [--label NAME=FILE] [--no-fid] [--json out.json] [--markdown out.md]
 
-Held-out synthetic structures (seeds 9301-9303: a wall, a building and a tower, never
+Held-out synthetic structures (seeds 9301-9306: two walls, buildings and towers, never
 trained on) are projected at 2 cm into 256-row MCOP images; ``--cases`` full-height crops of
 128 columns get stamp-shaped holes (the images' own missing regions) hiding observed pixels;
 every checkpoint, an untrained generator, OpenCV Telea and Navier-Stokes, PatchMatch (when
@@ -28,7 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
-HELD_OUT = (("wall", 9301), ("building", 9302), ("tower", 9303))
+HELD_OUT = (("wall", 9301), ("building", 9302), ("tower", 9303),
+            ("wall", 9304), ("building", 9305), ("tower", 9306))
 
 
 def held_out_images(height_px: int = 256):
@@ -80,7 +81,9 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     t0 = time.perf_counter()
     images = held_out_images()
-    cases = make_cases([(i, img) for i, img, _, _ in images], n=args.cases, seed=0)
+    # the eroded images are 70-80 % unobserved: crops need only a fifth of their pixels seen
+    cases = make_cases([(i, img) for i, img, _, _ in images], n=args.cases, seed=0,
+                       min_known=0.2)
     classical = ["telea", "ns", "mean"]
     if hasattr(baselines, "patchmatch_inpaint"):
         classical.insert(2, "patchmatch")
