@@ -32,8 +32,8 @@ from pirqa.errors import PirqaInputError
 # the training methods and generator sizes the trainer knows (pirqa.train.METHODS and
 # pirqa.model.GENERATOR_CONFIGS; a unit test keeps the lists equal without the API loading torch)
 TrainMethod = Literal["ours_cpu", "ours_cpu_no_sim", "uair_cpu", "ssii_patch_cpu",
-                      "reconstruction", "ours", "uair", "ssii_patch", "ours_no_sim",
-                      "ours_no_reg"]
+                      "reconstruction", "ours_cpu_warmup", "ours", "uair", "ssii_patch",
+                      "ours_no_sim", "ours_no_reg"]
 Generator = Literal["tiny", "base"]
 CompletionMethod = Literal["model", "telea", "ns", "patchmatch"]
 TRAIN_METHODS: tuple[str, ...] = get_args(TrainMethod)

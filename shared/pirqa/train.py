@@ -221,6 +221,9 @@ METHODS = {
     "ssii_patch_cpu": replace(CPU_RECIPE, use_sim=False, discriminator="patch"),
     "reconstruction": replace(CPU_RECIPE, lambda_adv=0.0, lambda_spread=0.0, use_sim=False,
                               adv_start=10**9),
+    # the warm-up alone, with a weaker spread term (how the shipped model's last 500 steps
+    # were trained, from step 800 of ours_cpu: the full spread weight made streaks)
+    "ours_cpu_warmup": replace(CPU_RECIPE, lambda_spread=0.25, adv_start=10**9),
     "ours": TrainConfig(),
     "uair": TrainConfig(observation="mask"),
     "ssii_patch": TrainConfig(observation="patch", use_sim=False, discriminator="patch"),

@@ -21,7 +21,8 @@ def register(sub) -> None:
                    help="generator size (default: tiny)")
     p.add_argument("--method", default="ours_cpu",
                    help="ours_cpu (default: the CPU-first recipe), ours_cpu_no_sim, uair_cpu, "
-                        "ssii_patch_cpu, reconstruction; the paper's schedule: ours (= patch), "
+                        "ssii_patch_cpu, reconstruction, ours_cpu_warmup (the shipped model's "
+                        "last 500 steps); the paper's schedule: ours (= patch), "
                         "uair (= mask), ssii_patch, ours_no_sim, ours_no_reg")
     p.add_argument("--steps", "--iterations", dest="steps", type=int, default=10_000,
                    help="train up to this iteration (default: 10000)")
