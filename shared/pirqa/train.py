@@ -399,6 +399,17 @@ def stamp_holes(rng: np.random.Generator, masks: Sequence[torch.Tensor], n: int,
             union = holes[i, 0] | missing
             if union.mean() <= max(2 * fraction, 0.1):
                 holes[i, 0] = union
+        if not holes[i].any():
+            # every stamp was too big: an eroded structure's own image is mostly missing
+            # (70-80 % under a guide), so whole stamps would hide all it shows. Use a piece
+            # of the last one instead, a rectangle holding about ``fraction`` of the crop
+            # (its own generator, so that images whose stamps fit draw exactly as before)
+            piece = np.random.default_rng([i, k, s, height, width])
+            ph = max(1, int(round(height * min(1.0, np.sqrt(fraction) * 1.5))))
+            pw = max(1, int(round(width * min(1.0, np.sqrt(fraction) * 1.5))))
+            r0 = int(piece.integers(0, height - ph + 1))
+            c0 = int(piece.integers(0, width - pw + 1))
+            holes[i, 0, r0:r0 + ph, c0:c0 + pw] = missing[r0:r0 + ph, c0:c0 + pw]
     return torch.from_numpy(holes.astype(np.float32))
 
 

@@ -231,3 +231,25 @@ def test_adaptation_starts_from_the_best_of_its_starts():
     assert taken.start == "site" and taken.generator is plain
     assert taken.score_before == pytest.approx(kept.start_scores["given"])
     assert taken.to_dict()["start"] == "site"
+
+
+def test_stamps_hide_pixels_of_a_mostly_missing_image():
+    """An eroded structure's own image under its guide is 70-80 % missing: whole stamps of
+    it would hide most of a crop and were all passed over, so adaptation trained on nothing
+    (every loss 0, the held-out score unchanged to the last digit). A piece of a stamp is
+    used instead."""
+    from pirqa.train import stamp_holes
+
+    rng = np.random.default_rng(0)
+    masks = [torch.from_numpy(rng.random((64, 400)) < 0.2) for _ in range(2)]  # 80 % missing
+    holes = stamp_holes(np.random.default_rng(1), masks, 6, 128, 0.3)
+    assert holes.shape == (6, 1, 64, 128)
+    for i in range(6):
+        assert holes[i].mean() > 0.05  # every sample hides something
+    known = masks[0][:, :128].float()
+    assert (known * holes[0, 0]).sum() > 0  # and some of what a crop shows
+    # images whose stamps fit draw exactly as before (the fallback has its own generator)
+    half = [torch.from_numpy(rng.random((64, 400)) < 0.8) for _ in range(2)]
+    a = stamp_holes(np.random.default_rng(2), half, 4, 128, 0.3)
+    b = stamp_holes(np.random.default_rng(2), half, 4, 128, 0.3)
+    assert torch.equal(a, b) and all(a[i].any() for i in range(4))
