@@ -399,7 +399,7 @@ def stamp_holes(rng: np.random.Generator, masks: Sequence[torch.Tensor], n: int,
             union = holes[i, 0] | missing
             if union.mean() <= max(2 * fraction, 0.1):
                 holes[i, 0] = union
-        if not holes[i].any():
+        if fraction > 0 and not holes[i].any():
             # every stamp was too big: an eroded structure's own image is mostly missing
             # (70-80 % under a guide), so whole stamps would hide all it shows. Use a piece
             # of the last one instead, a rectangle holding about ``fraction`` of the crop
