@@ -13,6 +13,7 @@ from __future__ import annotations
 import os
 import signal
 import sys
+import threading
 
 from pirqa.errors import PirqaInputError
 
@@ -37,7 +38,11 @@ def step(name: str) -> None:
     if os.environ.get(STOP_AT_ENV) == name:
         sys.stderr.write(f"pirqa: stopped at {name} ({STOP_AT_ENV})\n")
         sys.stderr.flush()
-        os.kill(os.getpid(), signal.SIGSTOP)
+        # to this thread, not the process: a process-wide SIGSTOP may be taken by another
+        # thread (the main one, asleep in its event loop) while this one runs on a few more
+        # lines (seen in CI: the multipart folder renamed after "joined"); sent to itself the
+        # thread stops on the way out of the call, and the group stop takes the rest with it
+        signal.pthread_kill(threading.get_ident(), signal.SIGSTOP)
 
 
 def check_env(env: dict[str, str] | None = None) -> str | None:
