@@ -33,6 +33,12 @@ FROM base AS app
 COPY shared ./shared
 COPY services ./services
 RUN pip install --no-deps . && python -c "import pirqa.queue, services.api.main"
+# Numba's machine code built into the image (pirqa.warmup): a fresh worker's first job loads
+# it instead of compiling for 17 s. Generic x86-64 code, so every host can load it; the cache
+# folder belongs to the unprivileged user (Numba uses a cache folder only if it can write it).
+ENV NUMBA_CACHE_DIR=/var/cache/pirqa/numba \
+    NUMBA_CPU_NAME=generic
+RUN mkdir -p "$NUMBA_CACHE_DIR" && pirqa warmup && chown -R pirqa:pirqa /var/cache/pirqa
 
 FROM app AS api
 USER pirqa

@@ -13,7 +13,10 @@ for 64 cases; the completion pasted into the truth, against the truth's same win
 the paired score difference against Telea with its bootstrap 95 % interval. A second
 table scores the completed structures on the pixels erosion removed against the intact truth
 (the issue's bar: geometry within 2 % of Telea, colour bias under 10/255, spread ratio
-0.6-1.4).
+0.6-1.4). With ``--adapt-seconds S`` each named model is also scored there after the site
+adaptation ``pirqa complete`` runs before inpainting (``train.adapt``, S seconds on the
+structure's own observed pixels): on whole structures only, since the adaptation trains on
+every observed pixel, the crops' hidden ones included.
 """
 
 from __future__ import annotations
@@ -61,6 +64,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--label", action="append", default=[],
                     help="NAME=FILE: a generator under a name of its own (ablations)")
     ap.add_argument("--no-fid", action="store_true")
+    ap.add_argument("--adapt-seconds", type=float, default=0.0,
+                    help="also score, on the whole structures only, each --label/--checkpoints "
+                         "model after the site adaptation `pirqa complete` runs (train.adapt "
+                         "on the structure's own observed pixels, this many seconds each)")
     ap.add_argument("--json")
     ap.add_argument("--markdown")
     args = ap.parse_args(argv)
@@ -90,13 +97,15 @@ def main(argv: list[str] | None = None) -> int:
     methods = {**classical_methods(classical),
                "untrained": model_method(Generator(GeneratorConfig.named("tiny")), tile=512)}
     files = sorted({f for spec in args.checkpoints for f in glob.glob(spec)})
+    generators = {}
     for f in files:
         m = re.search(r"(\d+)", Path(f).stem)
-        name = f"step {int(m.group(1))}" if m else Path(f).stem
-        methods[name] = model_method(load_generator(f), tile=512)
+        generators[f"step {int(m.group(1))}" if m else Path(f).stem] = load_generator(f)
     for spec in args.label:
         name, _, f = spec.partition("=")
-        methods[name] = model_method(load_generator(f), tile=512)
+        generators[name] = load_generator(f)
+    for name, gen in generators.items():
+        methods[name] = model_method(gen, tile=512)
     fid = None
     if not args.no_fid:
         from pirqa.evaluation.metrics import InceptionFeatures
@@ -113,6 +122,28 @@ def main(argv: list[str] | None = None) -> int:
             out = method(observed.channels, observed.mask)
             rows.append(case_metrics(Case(sid, 0, full.channels, observed.mask, region), out))
         whole[name] = {k: float(np.nanmean([r[k] for r in rows])) for k in rows[0]}
+    # after the site adaptation (whole structures only: the adaptation trains on every
+    # observed pixel, the crops' hidden ones included, so scoring it on crops would leak)
+    adapted: dict[str, list[dict]] = {}
+    if args.adapt_seconds > 0:
+        from pirqa.train import adapt
+
+        for name, gen in generators.items():
+            rows, runs = [], []
+            for sid, _, observed, full in images:
+                res = adapt(gen, observed, budget_s=args.adapt_seconds)
+                region = ~observed.mask & full.mask
+                out = model_method(res.generator.eval(), tile=512)(observed.channels,
+                                                                   observed.mask)
+                rows.append(case_metrics(Case(sid, 0, full.channels, observed.mask, region),
+                                         out))
+                runs.append({"structure": sid, **res.to_dict()})
+                print(f"adapted {name} on {sid}: {res.steps} steps, {res.seconds:.0f} s, "
+                      f"{res.score_before} -> {res.score_after}, adopted {res.adopted}",
+                      flush=True)
+            label = f"{name} + {args.adapt_seconds:.0f} s adaptation"
+            whole[label] = {k: float(np.nanmean([r[k] for r in rows])) for k in rows[0]}
+            adapted[label] = runs
     lines = ["| method | depth MAE | far | colour bias /255 | spread ratio | SSIM |",
              "|---|---|---|---|---|---|"]
     for name, v in whole.items():
@@ -120,7 +151,8 @@ def main(argv: list[str] | None = None) -> int:
                      f" | {v['color_bias']:.1f} | {v['spread_ratio']:.2f} | {v['ssim']:.3f} |")
     report = {"cases": len(cases), "seconds": time.perf_counter() - t0,
               "held_out": scores.summary(), "whole": whole,
-              "vs_telea": {m: scores.paired(m, "telea") for m in scores.methods}}
+              "vs_telea": {m: scores.paired(m, "telea") for m in scores.methods},
+              "adaptation": adapted}
     text = (f"Held-out crops ({len(cases)}, stamp-shaped holes):\n\n{table}\n\n"
             f"Whole structures, pixels erosion removed:\n\n" + "\n".join(lines) + "\n")
     report["markdown"] = text

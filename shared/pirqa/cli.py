@@ -20,7 +20,7 @@ from pirqa.errors import PirqaInputError
 
 # module names under pirqa.commands, in the order they appear in --help
 COMMAND_MODULES = ("synth", "index", "project", "reproject", "preview", "complete", "inpaint",
-                   "eval", "train", "serve", "admin", "worker", "beat", "demo")
+                   "eval", "train", "serve", "admin", "worker", "beat", "warmup", "demo")
 # commands that another command's module registers
 _REGISTERED_BY = {"beat": "worker"}
 
