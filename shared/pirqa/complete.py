@@ -485,6 +485,7 @@ def write_artifacts(result: Completion, out_dir: str | Path, *, model: str = "",
     from pirqa.io import write_cloud
     from pirqa.io.copc import index_copc
 
+    t_write = time.perf_counter()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths: dict[str, Path] = {}
@@ -513,8 +514,12 @@ def write_artifacts(result: Completion, out_dir: str | Path, *, model: str = "",
     paths["before_after.png"] = out / "before_after.png"
     method = result.stats.get("method", "model")
     learned = method == "model"
+    # everything above this line (the report itself is the last and smallest file)
+    timings = {**result.stats.get("timings_s", {}),
+               "write": round(time.perf_counter() - t_write, 3)}
     report = {"model": model if learned else "", "model_ref": model_ref if learned else "",
-              "crs": result.cloud.crs, **result.stats,
+              "crs": result.cloud.crs, **result.stats, "timings_s": timings,
+              "peak_rss_mb": peak_rss_mb(),
               "provenance": "points and mesh vertices with synthesised=1 were restored by "
                             f"{'the model' if learned else method}; they are not evidence",
               "outputs": PROVENANCE_OUTPUTS if result.mesh is not None else {
@@ -522,6 +527,13 @@ def write_artifacts(result: Completion, out_dir: str | Path, *, model: str = "",
     (out / "report.json").write_text(json.dumps(report, indent=2))
     paths["report.json"] = out / "report.json"
     return paths
+
+
+def peak_rss_mb() -> float:
+    """This process's peak resident memory so far, in MiB (Linux reports KiB)."""
+    import resource
+
+    return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
 
 
 def default_model_path() -> Path:

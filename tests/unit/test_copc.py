@@ -192,3 +192,10 @@ def test_complete_restores_each_named_structure_into_its_own_folder(site, indexe
     for name in ("house_1", "wall_A"):
         restored = read_cloud(out / name / "completed.ply")
         assert restored.extra["synthesised"].any() and not restored.extra["synthesised"].all()
+        # every stage of the whole command is timed, this structure's read of its bounds first
+        report = json.loads((out / name / "report.json").read_text())
+        stages = list(report["timings_s"])
+        assert stages[0] == "read" and stages[-1] == "write", stages
+        assert {"crop", "project", "inpaint", "reproject"} <= set(stages)
+        assert all(v >= 0 for v in report["timings_s"].values())
+        assert report["peak_rss_mb"] > 50

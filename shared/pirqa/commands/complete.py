@@ -43,6 +43,7 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
+    import time
     from pathlib import Path
 
     from pirqa.commands._structures import structure_clouds
@@ -87,7 +88,14 @@ def run(args) -> int:
             print(f"  {stage:<10} done  [{fraction:>4.0%}]", file=sys.stderr, flush=True)
 
     many = len(structures) > 1
-    for name, footprint, cloud in structure_clouds(args.cloud, structures, buffer_m=1.5):
+    clouds = structure_clouds(args.cloud, structures, buffer_m=1.5)
+    while True:
+        t_read = time.perf_counter()
+        item = next(clouds, None)
+        if item is None:
+            break
+        name, footprint, cloud = item
+        t_read = time.perf_counter() - t_read
         out_dir = Path(args.out_dir) / name if many else Path(args.out_dir)
         # settings are metres; a cloud in feet is completed in feet (its outputs stay in
         # feet), a footprint that declares another CRS is reprojected: as the workers do
@@ -104,6 +112,8 @@ def run(args) -> int:
                                     adapt_minutes=adapt_minutes, tile=args.tile or None,
                                     device=device, mesh=not args.no_mesh,
                                     mesh_depth=args.mesh_depth, progress=progress)
+        # the read comes first in the report's stages (a COPC survey: this structure's bounds)
+        result.stats["timings_s"] = {"read": round(t_read, 3), **result.stats["timings_s"]}
         paths = write_artifacts(result, out_dir, model=model, model_ref=ref)
         s = result.stats
         print(f"{out_dir}: {s['points_observed']:,} observed + {s['points_synthesised']:,} "
