@@ -14,8 +14,8 @@ $(VENV)/.installed: pyproject.toml scripts/install.sh
 # process of their own, after everything else, so no state of earlier tests leaks into them
 test: install
 	bash scripts/services.sh
-	OMP_NUM_THREADS=1 $(PY) -m pytest -q -ra -m "not outage"
-	OMP_NUM_THREADS=1 $(PY) -m pytest -q -ra -m outage
+	OMP_NUM_THREADS=1 $(PY) -m pytest -q -ra --durations=30 -m "not outage"
+	OMP_NUM_THREADS=1 $(PY) -m pytest -q -ra --durations=30 -m outage
 
 test-unit: install
 	OMP_NUM_THREADS=1 $(PY) -m pytest -q -ra tests/unit
