@@ -8,6 +8,11 @@ sent again): the upload must end committed with the declared bytes, one ``upload
 event, and no multipart upload or part left behind. Both stacks a user runs: the embedded
 default (SQLite, the local store) and PostgreSQL with S3 (SeaweedFS).
 
+The second ``pirqa serve`` of a backend is one process for all its steps (the API keeps
+nothing of an upload in memory and recovers nothing at start-up: every request reads the
+database and the store), each step's upload in a team of its own; the killed one is a new
+process per step, started with that step's ``PIRQA_TEST_STOP_AT``.
+
 Before the fix of finding 5 the API killed after ``complete_multipart`` left the row
 ``created`` and every later commit or part PUT a 500.
 """
@@ -20,6 +25,7 @@ import random
 import signal
 import threading
 import uuid
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import httpx
@@ -46,15 +52,40 @@ LEFT_BEHIND = {
 }
 
 
-def _env(tmp_path: Path, request: pytest.FixtureRequest, backend: str) -> dict[str, str]:
+def _env(root: Path, request: pytest.FixtureRequest, backend: str) -> dict[str, str]:
     env = {k: v for k, v in os.environ.items() if not k.startswith("PIRQA_")}
-    env.update({"PIRQA_DATA_DIR": str(tmp_path / "var"), "PIRQA_SECRET_KEY": "crash-test",
+    env.update({"PIRQA_DATA_DIR": str(root / "var"), "PIRQA_SECRET_KEY": "crash-test",
                 "PIRQA_PART_SIZE": str(PART),
                 "PYTHONPATH": os.pathsep.join([str(REPO / "shared"), str(REPO)])})
     if backend == "postgres+s3":
         env.update(request.getfixturevalue("seaweed").env())
         env["PIRQA_DATABASE_URL"] = request.getfixturevalue("pg_url")
     return env
+
+
+@pytest.fixture(scope="module")
+def survivors(tmp_path_factory: pytest.TempPathFactory
+              ) -> Iterator[Callable[..., tuple[dict[str, str], str]]]:
+    """Per backend, started on its first step: its environment and the ``pirqa serve`` that
+    takes the retries after each kill."""
+    started: dict[str, tuple[dict[str, str], str]] = {}
+    procs = []
+
+    def get(backend: str, request: pytest.FixtureRequest) -> tuple[dict[str, str], str]:
+        if backend not in started:
+            root = tmp_path_factory.mktemp(backend.replace("+", "-"))
+            env = _env(root, request, backend)
+            init_db(Settings.from_env(env).database_url)
+            proc, url = start_api(env, root / "api-survivor.log")
+            procs.append(proc)
+            started[backend] = (env, url)
+        return started[backend]
+
+    try:
+        yield get
+    finally:
+        for proc in procs:
+            proc.stop()
 
 
 def _parts_left(store, key: str, multipart_id: str) -> bool:
@@ -71,11 +102,11 @@ CASES = [("embedded", step) for step in faults.COMMIT_STEPS] + [
 
 @pytest.mark.parametrize(("backend", "step"), CASES)
 def test_an_api_killed_at_a_commit_step_leaves_an_upload_that_ends_committed(
-        tmp_path: Path, request: pytest.FixtureRequest, backend: str, step: str) -> None:
-    env = _env(tmp_path, request, backend)
+        tmp_path: Path, request: pytest.FixtureRequest, survivors, backend: str,
+        step: str) -> None:
+    env, survivor = survivors(backend, request)
     settings = Settings.from_env(env)
     store = store_from_settings(settings)
-    init_db(settings.database_url)
     _team_id, team = create_team(settings.database_url, f"crash-{uuid.uuid4().hex[:10]}")
     h = {"Authorization": "Bearer " + create_key(settings.database_url, team=team,
                                                  role="member")[1]}
@@ -121,24 +152,20 @@ def test_an_api_killed_at_a_commit_step_leaves_an_upload_that_ends_committed(
     assert store.exists(key) == joined
     assert _parts_left(store, key, _multipart_id(settings, up["id"])) == parts
 
-    again, url = start_api(env, tmp_path / "api-2.log")
-    try:
-        with httpx.Client(base_url=url, timeout=60) as c:
-            row = c.get(f"/v1/uploads/{up['id']}", headers=h).json()
-            assert row["state"] == "created", row  # the row is written last: not stuck
-            # the client does not know how far the commit got: it sends the last part again
-            r = c.put(f"/v1/uploads/{up['id']}/parts/2", headers=h, content=data[PART:])
-            assert r.status_code in (200, 409), r.text
-            for _ in range(2):  # then commits; a second commit changes nothing
-                r = c.post(f"/v1/uploads/{up['id']}/commit", headers=h)
-                assert r.status_code == 200, r.text
-                assert r.json()["state"] == "committed"
-                assert r.json()["size_bytes"] == len(data)
-            events = c.get("/v1/audit", headers=op, params={
-                "action": "upload.commit", "target_id": up["id"]}).json()["items"]
-        assert len(events) == 1, events
-    finally:
-        again.stop()
+    with httpx.Client(base_url=survivor, timeout=60) as c:
+        row = c.get(f"/v1/uploads/{up['id']}", headers=h).json()
+        assert row["state"] == "created", row  # the row is written last: not stuck
+        # the client does not know how far the commit got: it sends the last part again
+        r = c.put(f"/v1/uploads/{up['id']}/parts/2", headers=h, content=data[PART:])
+        assert r.status_code in (200, 409), r.text
+        for _ in range(2):  # then commits; a second commit changes nothing
+            r = c.post(f"/v1/uploads/{up['id']}/commit", headers=h)
+            assert r.status_code == 200, r.text
+            assert r.json()["state"] == "committed"
+            assert r.json()["size_bytes"] == len(data)
+        events = c.get("/v1/audit", headers=op, params={
+            "action": "upload.commit", "target_id": up["id"]}).json()["items"]
+    assert len(events) == 1, events
     # retention, run now (a day later for the uploads' age), finds nothing to abort or delete
     # of this upload, and sweeps what the killed process left in the local store's tmp/
     report = _retention(settings, store)

@@ -13,7 +13,7 @@ from sqlalchemy.orm import Session
 
 import pirqa.queue as q
 from pirqa.db import Job, ModelVersion, make_engine
-from pirqa.jobs import create_job, list_artifacts, mark_enqueued
+from pirqa.jobs import create_job, list_artifacts, mark_enqueued, start_attempt, succeed
 from pirqa.storage import store_from_settings
 
 pytestmark = pytest.mark.integration
@@ -125,7 +125,10 @@ def test_the_next_structure_of_a_site_starts_from_its_adapted_weights(stack, tmp
     eroded = make_structure("wall", seed=9310, height_m=1.6, n_points=80_000)
     cloud_path, fp = tmp_path / "wall.ply", eroded.footprint
     write_cloud(cloud_path, eroded.input)
-    params = {**BASE, "guide_height": 1.6, "adapt_minutes": 1.0}  # time to score both
+    # time to score both starts: the second is scored only while 1.2 scorings are left of the
+    # budget, and a fresh worker's first scoring took over 13 s at load 6 (half a minute was
+    # too little)
+    params = {**BASE, "guide_height": 1.6, "adapt_minutes": 1.0}
     seeded = seed_projection_input(stack, cloud_path, fp)
     engine, store = make_engine(stack.database_url), store_from_settings(stack.settings())
     here = (seeded, engine, store)
@@ -153,6 +156,11 @@ def test_the_next_structure_of_a_site_starts_from_its_adapted_weights(stack, tmp
             earlier = create_job(session, team_id=seeded.team_id, kind="complete",
                                  params=BASE, structure_id=other.id,
                                  upload_id=seeded.upload_id)
+            # ended, as that completion has: a job left queued is sent by the reconciler
+            # and runs for real (a 3-minute adaptation ahead of the jobs under test, whose
+            # own adapted weights would then be the site's newest)
+            start_attempt(session, earlier.id, task_id=None)
+            succeed(session, earlier.id)
             row = versions.register_adapted(
                 session, team_id=seeded.team_id, name=tag, parent_id=None, job_id=earlier.id,
                 checkpoint_key=key, checkpoint_sha256=versions.sha256_bytes(data),

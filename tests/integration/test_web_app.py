@@ -414,38 +414,73 @@ def big_wall(n: int, seed: int = 0):
                       extra={"synthesised": flags})
 
 
+@pytest.fixture(scope="module")
+def millions(tmp_path_factory: pytest.TempPathFactory):
+    """``get(n_points, form)``: the completed cloud of :func:`big_wall`, made once for the
+    module (the same points in both forms) and written once per form, as ``completed.ply``
+    or as the inferencer writes it, ``completed.copc.laz`` (LAZ, indexed)."""
+    from pirqa.io import write_cloud
+    from pirqa.io.copc import index_copc
+
+    folder = tmp_path_factory.mktemp("millions")
+    clouds: dict = {}
+    files: dict = {}
+
+    def get(n_points: int, form: str) -> Path:
+        if (n_points, form) not in files:
+            cloud = clouds.setdefault(n_points, big_wall(n_points))
+            if form == "ply":
+                path = folder / f"{n_points}-completed.ply"
+                write_cloud(path, cloud)
+            else:
+                laz = folder / f"{n_points}-completed.laz"
+                write_cloud(laz, cloud)
+                path = folder / f"{n_points}-completed.copc.laz"
+                index_copc(laz, path)
+                laz.unlink()
+            files[(n_points, form)] = path
+        return files[(n_points, form)]
+
+    return get
+
+
+@pytest.fixture(scope="module")
+def viewer_api(pg_url: str, tmp_path_factory: pytest.TempPathFactory):
+    """``pirqa serve`` on the session's database and a local store of its own, for the
+    viewer's tests: yields its environment and URL."""
+    import os
+
+    from fixtures_services import start_api
+
+    root = tmp_path_factory.mktemp("viewer-api")
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PIRQA_")}
+    env.update(PIRQA_DATA_DIR=str(root / "var"), PIRQA_DATABASE_URL=pg_url,
+               PIRQA_SECRET_KEY="viewer-test", PYTHONUNBUFFERED="1")
+    proc, url = start_api(env, root / "api.log")
+    try:
+        yield env, url
+    finally:
+        proc.stop()
+
+
 @pytest.mark.parametrize(("n_points", "form"), [(5_000_000, "ply"), (5_000_000, "copc")])
-def test_the_viewer_opens_millions_of_points(browser, make_team, pg_url, tmp_path: Path,
+def test_the_viewer_opens_millions_of_points(browser, make_team, pg_url, millions, viewer_api,
                                              n_points: int, form: str) -> None:
     """A succeeded job whose completed.ply (or completed.copc.laz, streamed by octree level)
     holds ``n_points``: the page's load time and the frame times of the full cloud and of its
     level-of-detail copy (software WebGL)."""
     import os
 
-    from fixtures_services import start_api
-
     from pirqa import jobs
     from pirqa.config import Settings
     from pirqa.db import make_engine, make_sessionmaker
-    from pirqa.io import write_cloud
     from pirqa.storage import artifact_key, store_from_settings
 
-    env = {k: v for k, v in os.environ.items() if not k.startswith("PIRQA_")}
-    env.update(PIRQA_DATA_DIR=str(tmp_path / "var"), PIRQA_DATABASE_URL=pg_url,
-               PIRQA_SECRET_KEY="viewer-test", PYTHONUNBUFFERED="1")
+    env, url = viewer_api
     team = make_team(roles=("member",))
-    ply = tmp_path / "completed.ply"
-    write_cloud(ply, big_wall(n_points))
-    name, ctype = "completed.ply", "application/x-ply"
-    if form == "copc":  # as the inferencer writes it: LAZ, indexed
-        from pirqa.io.copc import index_copc
-
-        laz = tmp_path / "completed.laz"
-        write_cloud(laz, big_wall(n_points))
-        ply.unlink()
-        ply = tmp_path / "completed.copc.laz"
-        index_copc(laz, ply)
-        name, ctype = "completed.copc.laz", "application/vnd.laszip+copc"
+    ply = millions(n_points, form)
+    name, ctype = ("completed.ply", "application/x-ply") if form == "ply" else (
+        "completed.copc.laz", "application/vnd.laszip+copc")
     settings = Settings.from_env(env)
     store = store_from_settings(settings)
     engine = make_engine(pg_url)
@@ -459,7 +494,7 @@ def test_the_viewer_opens_millions_of_points(browser, make_team, pg_url, tmp_pat
         jobs.succeed(s, job.id)
         job_id = job.id
     engine.dispose()
-    proc, url = start_api(env, tmp_path / "api.log")
+    page = None
     try:
         errors: list[str] = []
         page = new_page(browser, errors)
@@ -506,4 +541,5 @@ def test_the_viewer_opens_millions_of_points(browser, make_team, pg_url, tmp_pat
                 "lod_ms": statistics.median(coarse), "lod_frames": len(coarse),
                 "lod_points": lod, "answer_s": answer_s}))
     finally:
-        proc.stop()
+        if page is not None:  # its millions of points leave the browser with it
+            page.context.close()

@@ -20,7 +20,7 @@ import os
 import shutil
 import struct
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import BinaryIO
 
@@ -94,12 +94,16 @@ class _Cube:
 
     def cells(self, records: np.ndarray, level: int) -> np.ndarray:
         """(N, 3) int64 cell indices at ``level`` of raw records (their X, Y, Z)."""
+        return self.cells_of([records[name] for name in "XYZ"], level)
+
+    def cells_of(self, raw: Sequence[np.ndarray], level: int) -> np.ndarray:
+        """(N, 3) int64 cell indices at ``level`` of raw X, Y and Z integers."""
         n = 1 << level
         size = 2 * self.halfsize / n
         corner = self.center - self.halfsize
-        out = np.empty((len(records), 3), dtype=np.int64)
-        for k, name in enumerate("XYZ"):
-            world = records[name] * self.scale[k] + self.offset[k]
+        out = np.empty((len(raw[0]), 3), dtype=np.int64)
+        for k in range(3):
+            world = raw[k] * self.scale[k] + self.offset[k]
             out[:, k] = np.clip(np.floor((world - corner[k]) / size), 0, n - 1)
         return out
 
@@ -113,14 +117,18 @@ def _split(records: np.ndarray, cube: _Cube, level: int, node_points: int,
     ``(None, ..., rest)``.
     """
     idx = rng.permutation(len(records))
+    # the raw coordinates in the draw's order, carried from level to level with the points
+    # still to place (cheaper than taking the 30-odd-byte records each level)
+    raw = [records[name][idx] for name in "XYZ"]
     while len(idx):
         if stop_level is not None and level > stop_level:
             yield None, 0, 0, 0, records[idx]
             return
-        cells = cube.cells(records[idx], level)
+        cells = cube.cells_of(raw, level)
         key = (cells[:, 0] << 42) | (cells[:, 1] << 21) | cells[:, 2]
         order = np.argsort(key, kind="stable")  # stable: the random priority within a cell
         key, idx, cells = key[order], idx[order], cells[order]
+        raw = [r[order] for r in raw]
         first = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
         rank = np.arange(len(key)) - np.repeat(first, np.diff(np.r_[first, len(key)]))
         take = rank < node_points if level < MAX_LEVEL else np.ones(len(key), dtype=bool)
@@ -131,6 +139,7 @@ def _split(records: np.ndarray, cube: _Cube, level: int, node_points: int,
             cx, cy, cz = (int(v) for v in kept_cells[a])
             yield level, cx, cy, cz, records[np.sort(kept[a:b])]
         idx = idx[~take]
+        raw = [r[~take] for r in raw]
         level += 1
 
 
