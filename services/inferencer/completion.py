@@ -187,7 +187,10 @@ def complete(ctx: JobContext) -> None:
                 cloud, frame.footprint, generator, method=params.method, guide=lengths.guide,
                 pixel_size=lengths.pixel_size, height_px=params.height_px,
                 min_observed=params.min_observed, adapt_minutes=params.adapt_minutes,
-                adapt_from=adapt_from, crop_buffer=lengths.crop_buffer, tile=params.tile,
+                adapt_from=adapt_from, crop_buffer=lengths.crop_buffer,
+                camera_distance=lengths.camera_distance, corner_radius=lengths.corner_radius,
+                end_extension=lengths.end_extension, observed_cell=lengths.observed_cell,
+                units=frame.units, tile=params.tile,
                 device=str(device()), mesh=params.mesh, mesh_depth=params.mesh_depth,
                 progress=lambda name, fraction: stage.progress(fraction))
         except InsufficientEvidence as exc:  # the job fails with its message; keep the share

@@ -47,7 +47,9 @@ def project(ctx: JobContext) -> None:
     with ctx.stage("project", until=0.8):
         image = project_cloud(cloud, footprint, pixel_size=lengths.pixel_size,
                               height_px=params.height_px, guide=lengths.guide,
-                              camera_distance=lengths.camera_distance)
+                              camera_distance=lengths.camera_distance,
+                              corner_radius=lengths.corner_radius,
+                              end_extension=lengths.end_extension, units=frame.units)
     with ctx.stage("previews", until=0.9):
         mcop_path = ctx.workdir / MCOP_NAME
         save_mcop(mcop_path, image)

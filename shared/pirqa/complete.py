@@ -33,6 +33,7 @@ from pirqa.mcop.image import DEPTH, ROT
 from pirqa.mcop.preview import preview_arrays, write_previews
 from pirqa.mcop.project import parse_guide
 from pirqa.mcop.reproject import camera_positions, reproject_arrays
+from pirqa.mcop.units import METRES, Units
 from pirqa.mesh import Mesh, estimate_normals, poisson_mesh, write_glb, write_mesh_ply
 from pirqa.params import (  # noqa: F401  (the defaults are re-exported for the CLI)
     COMPLETION_METHODS,
@@ -95,7 +96,10 @@ def complete_structure(cloud: PointCloud, footprint: Footprint, generator=None, 
                        height_px: int | None = None, min_observed: float = DEFAULT_MIN_OBSERVED,
                        adapt_minutes: float = 0.0, adapt: Callable | None = None,
                        adapt_from: Sequence[tuple[str, Any]] = (),
-                       crop_buffer: float = 1.5, tile: int | None = 1024,
+                       crop_buffer: float = 1.5, camera_distance: float = 0.25,
+                       corner_radius: float = 0.5, end_extension: float = 1.0,
+                       observed_cell: float = 0.1, units: Units = METRES,
+                       tile: int | None = 1024,
                        device: str | None = None, mesh: bool = True, mesh_depth: int = 9,
                        progress: Progress = _no_progress) -> Completion:
     """Complete one structure.
@@ -131,6 +135,14 @@ def complete_structure(cloud: PointCloud, footprint: Footprint, generator=None, 
         Other starting models for the adaptation (the weights an earlier structure of the
         same site adapted to): it starts from whichever of them and ``generator`` does best
         on this structure's held-out columns (``adaptation.start`` in the report).
+    crop_buffer, camera_distance, corner_radius, end_extension, observed_cell : float
+        The crop around the footprint, the slit camera's distance from the faces, the arcs
+        that round the footprint's corners, how far an open footprint is imaged past its
+        ends, the evidence gate's cell (:func:`observed_share`).
+    units : Units
+        The cloud's units: every length given here is in them (metres for a cloud in
+        metres; :func:`pirqa.mcop.units.cloud_frame` converts metre settings for a cloud in
+        feet). The report names them (``length_unit``) and gives the guide in metres.
     tile : int or None
         Columns per inference tile (bounded memory); None for whole-image inference.
     progress : callable(stage, fraction)
@@ -154,8 +166,10 @@ def complete_structure(cloud: PointCloud, footprint: Footprint, generator=None, 
     observed = crop_to_footprint(cloud, footprint, buffer_m=crop_buffer)
     t = done("crop", t)
     image_in = project_cloud(observed, footprint, pixel_size=pixel_size, height_px=height_px,
-                             guide=parse_guide(guide))
-    share = observed_share(image_in)
+                             guide=parse_guide(guide), camera_distance=camera_distance,
+                             corner_radius=corner_radius, end_extension=end_extension,
+                             units=units)
+    share = observed_share(image_in, cell_m=observed_cell)
     if share < min_observed:
         raise InsufficientEvidence(share, min_observed, image_in.meta.get("image_size"))
     t = done("project", t)
@@ -184,7 +198,9 @@ def complete_structure(cloud: PointCloud, footprint: Footprint, generator=None, 
                  points_observed=int(len(observed)), points_out=int(len(merged)),
                  pixels=int(image_in.mask.size), pixels_observed=int(image_in.mask.sum()),
                  timings_s=timings, seconds=round(time.perf_counter() - t0, 3),
-                 guide_max_m=float(image_in.guide.max()), guide_min_m=float(image_in.guide.min()))
+                 length_unit=units.name,
+                 guide_max_m=float(image_in.guide.max()) * units.vertical,
+                 guide_min_m=float(image_in.guide.min()) * units.vertical)
     stats["texture"] = texture_stats(image_in, image_out)
     if adaptation is not None:
         stats["adaptation"] = adaptation
@@ -293,7 +309,8 @@ def _masked_spread(rgb: np.ndarray, where: np.ndarray, size: int = 5) -> np.ndar
 def observed_share(image: McopImage, *, cell_m: float = 0.1) -> float:
     """The share of the structure's faces (:func:`face_pixels`) that was observed.
 
-    Counted in cells of about ``cell_m`` (square blocks of pixels): a face pixel counts as
+    Counted in cells of about ``cell_m`` (in the image's units, as its ``pixel_size``: 0.1 m
+    is 0.328 ft for a cloud in feet; square blocks of pixels): a face pixel counts as
     observed when its cell holds an observed pixel, so that a sparse scan of a whole face
     (points farther apart than a pixel, say 4 cm at 2 cm pixels) is not mistaken for a
     missing one; erosion and unscanned faces are far larger than a cell.

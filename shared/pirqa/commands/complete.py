@@ -107,7 +107,12 @@ def run(args) -> int:
         lengths = frame.lengths
         result = complete_structure(cloud, frame.footprint, generator, method=method,
                                     guide=lengths.guide, pixel_size=lengths.pixel_size,
-                                    crop_buffer=lengths.crop_buffer, height_px=args.height_px,
+                                    crop_buffer=lengths.crop_buffer,
+                                    camera_distance=lengths.camera_distance,
+                                    corner_radius=lengths.corner_radius,
+                                    end_extension=lengths.end_extension,
+                                    observed_cell=lengths.observed_cell, units=frame.units,
+                                    height_px=args.height_px,
                                     min_observed=min_observed,
                                     adapt_minutes=adapt_minutes, tile=args.tile or None,
                                     device=device, mesh=not args.no_mesh,

@@ -71,7 +71,9 @@ def _project(args, footprint, cloud, out) -> None:
     with step(f"projecting {len(cloud):,} points"):
         image = project_cloud(cloud, footprint, pixel_size=lengths.pixel_size,
                               height_px=args.height_px, guide=lengths.guide,
-                              camera_distance=lengths.camera_distance)
+                              camera_distance=lengths.camera_distance,
+                              corner_radius=lengths.corner_radius,
+                              end_extension=lengths.end_extension, units=frame.units)
     if args.deshadow:
         from pirqa.mcop.deshadow import deshadow
 

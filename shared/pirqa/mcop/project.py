@@ -23,6 +23,7 @@ from pirqa.mcop import _kernels
 from pirqa.mcop.camera import TurnShape, rotation_channel, turn_rows_for_heights, turn_shape
 from pirqa.mcop.footprint import BaseCurve, Footprint, base_curve, outside_message
 from pirqa.mcop.image import McopImage, PathLayout
+from pirqa.mcop.units import METRES, Units
 
 STANDARD_HEIGHTS = (256, 384)
 _REACH = 3.0  # metres from the base curve that the lookup grid covers
@@ -110,36 +111,45 @@ def _smooth(values: np.ndarray, window: int, closed: bool, kind: str) -> np.ndar
     return ndimage.uniform_filter1d(values, size=window, mode=mode)
 
 
+# The estimates' own lengths are metres: for a cloud in other units they are converted with
+# ``units`` (a band of 1.5 m is 4.92 ft).
+
+
 def estimate_ground(col: np.ndarray, u: np.ndarray, z: np.ndarray, width: int, *,
-                    spacing: float, closed: bool) -> np.ndarray:
+                    spacing: float, closed: bool, units: Units = METRES) -> np.ndarray:
     """Per-column ground height: the lowest points near the curve, median-smoothed over 1 m."""
-    low = _kernels.column_extreme(col, z, np.abs(u) < 1.5, width, False)
+    h = 1.0 / units.horizontal
+    low = _kernels.column_extreme(col, z, np.abs(u) < 1.5 * h, width, False)
     low[~np.isfinite(low)] = np.nan
     low = _fill_columns(low, closed)
-    return _smooth(low, round(1.0 / spacing), closed, "median")
+    return _smooth(low, round(h / spacing), closed, "median")
 
 
-def estimate_face_offsets(u: np.ndarray, v: np.ndarray) -> tuple[float, float]:
+def estimate_face_offsets(u: np.ndarray, v: np.ndarray, units: Units = METRES
+                          ) -> tuple[float, float]:
     """Distances from the base curve to the near (left) and far face: high quantiles of the
     points' offsets on each side, above the ground band."""
-    body = (v > 0.15) & (np.abs(u) < 1.5)
+    h, up = 1.0 / units.horizontal, 1.0 / units.vertical
+    body = (v > 0.15 * up) & (np.abs(u) < 1.5 * h)
     left, right = u[body & (u > 0)], -u[body & (u < 0)]
-    a = float(np.quantile(left, 0.995)) if len(left) > 20 else 0.05
-    b = float(np.quantile(right, 0.995)) if len(right) > 20 else 0.05
-    return float(np.clip(a, 0.02, 1.5)), float(np.clip(b, 0.02, 1.5))
+    a = float(np.quantile(left, 0.995)) if len(left) > 20 else 0.05 * h
+    b = float(np.quantile(right, 0.995)) if len(right) > 20 else 0.05 * h
+    return float(np.clip(a, 0.02 * h, 1.5 * h)), float(np.clip(b, 0.02 * h, 1.5 * h))
 
 
 def estimate_guide(col: np.ndarray, u: np.ndarray, v: np.ndarray, width: int, *,
-                   spacing: float, closed: bool, face: float) -> np.ndarray:
+                   spacing: float, closed: bool, face: float,
+                   units: Units = METRES) -> np.ndarray:
     """Expected height per column from the highest observed points along the footprint:
     the per-column maximum, spread over 1.5 m either side (eroded stretches take their
     neighbours' height) and averaged over 1 m."""
-    top = _kernels.column_extreme(col, v, (np.abs(u) <= face + 0.1) & (v > 0), width, True)
+    h, up = 1.0 / units.horizontal, 1.0 / units.vertical
+    top = _kernels.column_extreme(col, v, (np.abs(u) <= face + 0.1 * h) & (v > 0), width, True)
     top[~np.isfinite(top)] = np.nan
     top = _fill_columns(top, closed)
-    top = _smooth(top, round(3.0 / spacing), closed, "max")
-    top = _smooth(top, round(1.0 / spacing), closed, "mean")
-    return np.maximum(top, 0.3)
+    top = _smooth(top, round(3.0 * h / spacing), closed, "max")
+    top = _smooth(top, round(h / spacing), closed, "mean")
+    return np.maximum(top, 0.3 * up)
 
 
 @dataclass(frozen=True)
@@ -248,23 +258,27 @@ class Camera:
 
 def plan_camera(cloud: PointCloud, footprint: Footprint, *, pixel_size: float | None = None,
                 height_px: int | None = None, guide=None, camera_distance: float = 0.25,
-                corner_radius: float = 0.5) -> Camera:
+                corner_radius: float = 0.5, end_extension: float = 1.0,
+                units: Units = METRES) -> Camera:
     """Build the base curve and lookup, estimate ground, faces and guide, size the image.
 
     The image holds the whole guided height, up the face and over the top; what is left
     unset is chosen so that it does (:func:`size_image`), and a size the caller set that
-    cannot hold it is refused. The choice is kept in ``Camera.sizing``.
+    cannot hold it is refused. The choice is kept in ``Camera.sizing``. Lengths are in the
+    cloud's ``units`` (:func:`pirqa.mcop.units.cloud_frame` converts metre settings).
     """
-    if pixel_size is not None and not (MIN_PIXEL_SIZE <= pixel_size <= MAX_PIXEL_SIZE):
+    if pixel_size is not None and not (
+            MIN_PIXEL_SIZE <= round(pixel_size * units.horizontal, 9) <= MAX_PIXEL_SIZE):
         raise PirqaInputError(f"pixel size must be between {MIN_PIXEL_SIZE} and "
-                              f"{MAX_PIXEL_SIZE} m, got {pixel_size}", source="--pixel-size")
+                              f"{MAX_PIXEL_SIZE} m, got {pixel_size * units.horizontal:g}",
+                              source="--pixel-size")
     if height_px is not None and not (MIN_HEIGHT_PX <= int(height_px) <= MAX_HEIGHT_PX):
         raise PirqaInputError(f"image height must be {MIN_HEIGHT_PX}..{MAX_HEIGHT_PX} pixels, "
                               f"got {height_px}", source="--height-px")
     p = DEFAULT_PIXEL_SIZE if pixel_size is None else float(pixel_size)
     for _ in range(4):
         est = _estimate(cloud, footprint, pixel_size=p, guide=guide,
-                        corner_radius=corner_radius)
+                        corner_radius=corner_radius, end_extension=end_extension, units=units)
         shape = turn_shape(pixel_size=p, camera_distance=camera_distance,
                            top_width=est.faces[0] + est.faces[1])
         guide2 = np.concatenate([est.heights, est.heights[::-1]])
@@ -272,7 +286,7 @@ def plan_camera(cloud: PointCloud, footprint: Footprint, *, pixel_size: float | 
                           height_px=None if height_px is None else int(height_px),
                           pixel_size_given=pixel_size is not None, shape=shape,
                           camera_distance=camera_distance,
-                          top_width=est.faces[0] + est.faces[1])
+                          top_width=est.faces[0] + est.faces[1], units=units)
         if size.pixel_size == p:
             break
         # a coarser pixel: the curve, the lookup and the estimates are redone at that size
@@ -301,10 +315,10 @@ class _Estimates:
 
 
 def _estimate(cloud: PointCloud, footprint: Footprint, *, pixel_size: float, guide,
-              corner_radius: float) -> _Estimates:
+              corner_radius: float, end_extension: float, units: Units) -> _Estimates:
     """The base curve and lookup at ``pixel_size``; ground, faces and guide heights."""
     curve = base_curve(footprint, cloud.origin[:2], pixel_size=pixel_size,
-                       corner_radius=corner_radius)
+                       corner_radius=corner_radius, end_extension=end_extension, units=units)
     lookup = build_lookup(curve)
     xyz = np.ascontiguousarray(cloud.xyz, dtype=np.float32)
     col, u, z, bad = _kernels.sample_columns(
@@ -321,15 +335,15 @@ def _estimate(cloud: PointCloud, footprint: Footprint, *, pixel_size: float, gui
         ground = np.full(curve.width, footprint.ground_z - cloud.origin[2])
     else:
         ground = estimate_ground(col, u, z, curve.width, spacing=curve.spacing,
-                                 closed=curve.closed)
+                                 closed=curve.closed, units=units)
     v = z - ground[col]
-    faces = estimate_face_offsets(u, v)
+    faces = estimate_face_offsets(u, v, units)
     heights = guide_heights(guide, footprint, curve)
     if heights is None or guide is None:
         # without an explicit guide, the footprint's expected height is a floor: where
         # points stand higher (a gable, a tower's crown), the structure is that tall there
         observed = estimate_guide(col, u, v, curve.width, spacing=curve.spacing,
-                                  closed=curve.closed, face=max(faces))
+                                  closed=curve.closed, face=max(faces), units=units)
         heights = observed if heights is None else np.maximum(heights, observed)
     return _Estimates(curve=curve, lookup=lookup, ground=ground, faces=faces,
                       heights=np.asarray(heights, dtype=np.float64))
@@ -380,35 +394,47 @@ def _rows_for(top_m: float, pixel_size: float, shape: TurnShape) -> int:
 
 def size_image(top_m: float, *, pixel_size: float, height_px: int | None,
                pixel_size_given: bool, shape: TurnShape, camera_distance: float,
-               top_width: float) -> ImageSize:
+               top_width: float, units: Units = METRES) -> ImageSize:
     """Choose what is left unset so that a guide ``top_m`` high fits (see the module text).
 
     ``shape`` is the turn at ``pixel_size``. Returns the size to use; when a coarser pixel
     is needed, ``pixel_size`` differs from the one given and the caller plans again at it.
     Raises :class:`PirqaInputError` naming the limit and the fix when the sizes the user
-    set cannot hold the guide.
+    set cannot hold the guide. Every length is in the cloud's ``units``; the messages give
+    metres, as the user's settings are.
     """
     if not math.isfinite(top_m) or top_m <= 0:
         top_m = 0.0
+    max_pixel = MAX_PIXEL_SIZE / units.horizontal
+
+    def up_m(v: float) -> str:  # a height, in metres
+        return f"{v * units.vertical:.2f}"
+
+    def px_m(v: float) -> str:  # a pixel size, in metres
+        return f"{v * units.horizontal:g}"
+
+    def fix_m(v: float) -> str:  # a pixel size to set: metres, up to the whole millimetre
+        return f"{math.ceil(round(v * units.horizontal * 1000, 6)) / 1000:g}"
+
     if height_px is not None:
         if guide_fits(top_m, pixel_size=pixel_size, height_px=height_px, shape=shape):
             return ImageSize(pixel_size, height_px)
         if pixel_size_given:
             rows = _rows_for(top_m, pixel_size, shape)
-            coarser = _pixel_for(top_m, height_px, camera_distance, top_width)
+            coarser = _pixel_for(top_m, height_px, camera_distance, top_width, max_pixel)
             fixes = [f"--height-px {rows}" if rows <= MAX_HEIGHT_PX else None,
-                     f"--pixel-size {coarser:g}" if coarser <= MAX_PIXEL_SIZE else None]
+                     f"--pixel-size {fix_m(coarser)}" if coarser <= max_pixel else None]
             named = [f for f in fixes if f]
+            held = held_height(pixel_size=pixel_size, height_px=height_px, shape=shape)
             raise PirqaInputError(
-                f"the guide reaches {top_m:.2f} m but {height_px} rows of {pixel_size:g} m "
-                f"hold {held_height(pixel_size=pixel_size, height_px=height_px, shape=shape):.2f}"
-                f" m up the face before the turn over the top; use "
+                f"the guide reaches {up_m(top_m)} m but {height_px} rows of {px_m(pixel_size)} m "
+                f"hold {up_m(held)} m up the face before the turn over the top; use "
                 f"{' or '.join(named) or 'a lower guide'}, or leave --pixel-size or "
                 f"--height-px out to have it chosen", source="--height-px")
-        coarser = _pixel_for(top_m, height_px, camera_distance, top_width)
-        if coarser > MAX_PIXEL_SIZE:
+        coarser = _pixel_for(top_m, height_px, camera_distance, top_width, max_pixel)
+        if coarser > max_pixel:
             raise PirqaInputError(
-                f"the guide reaches {top_m:.2f} m: {height_px} rows cannot hold it at any "
+                f"the guide reaches {up_m(top_m)} m: {height_px} rows cannot hold it at any "
                 f"pixel size up to {MAX_PIXEL_SIZE} m; use a larger --height-px",
                 source="--height-px")
         return ImageSize(max(coarser, pixel_size), height_px)
@@ -416,28 +442,30 @@ def size_image(top_m: float, *, pixel_size: float, height_px: int | None,
     if rows <= (MAX_HEIGHT_PX if pixel_size_given else AUTO_MAX_HEIGHT_PX):
         return ImageSize(pixel_size, rows)
     if pixel_size_given:
-        coarser = _pixel_for(top_m, MAX_HEIGHT_PX, camera_distance, top_width)
+        coarser = _pixel_for(top_m, MAX_HEIGHT_PX, camera_distance, top_width, max_pixel)
         raise PirqaInputError(
-            f"the guide reaches {top_m:.2f} m: at {pixel_size:g} m a pixel that takes {rows} "
-            f"rows, more than the {MAX_HEIGHT_PX} an image may have; use a --pixel-size of "
-            f"at least {coarser:g}, or leave it out to have it chosen", source="--pixel-size")
-    coarser = _pixel_for(top_m, AUTO_MAX_HEIGHT_PX, camera_distance, top_width)
-    if coarser > MAX_PIXEL_SIZE:
+            f"the guide reaches {up_m(top_m)} m: at {px_m(pixel_size)} m a pixel that takes "
+            f"{rows} rows, more than the {MAX_HEIGHT_PX} an image may have; use a --pixel-size "
+            f"of at least {fix_m(coarser)}, or leave it out to have it chosen",
+            source="--pixel-size")
+    coarser = _pixel_for(top_m, AUTO_MAX_HEIGHT_PX, camera_distance, top_width, max_pixel)
+    if coarser > max_pixel:
         raise PirqaInputError(
-            f"the guide reaches {top_m:.2f} m, more than an image of {AUTO_MAX_HEIGHT_PX} rows "
-            f"holds at any pixel size up to {MAX_PIXEL_SIZE} m; check the guide "
+            f"the guide reaches {up_m(top_m)} m, more than an image of {AUTO_MAX_HEIGHT_PX} "
+            f"rows holds at any pixel size up to {MAX_PIXEL_SIZE} m; check the guide "
             "(--guide-height) and the footprint's expected height", source="guide")
     return ImageSize(coarser, AUTO_MAX_HEIGHT_PX)
 
 
-def _pixel_for(top_m: float, height_px: int, camera_distance: float, top_width: float
-               ) -> float:
-    """The finest pixel size (a whole millimetre) at which ``height_px`` rows hold a guide
-    ``top_m`` high: face, quarter arcs and top all shrink in rows as the pixel grows."""
+def _pixel_for(top_m: float, height_px: int, camera_distance: float, top_width: float,
+               max_pixel: float = MAX_PIXEL_SIZE) -> float:
+    """The finest pixel size (a whole thousandth of the unit) at which ``height_px`` rows hold
+    a guide ``top_m`` high: face, quarter arcs and top all shrink in rows as the pixel grows.
+    Above ``max_pixel`` (the largest allowed, in the same unit) there is none."""
     # rows ~ top / p + pi * d / p + w / p (+ rounding): a first guess, then millimetre steps
     p = (top_m + math.pi * camera_distance + top_width) / max(height_px - 4, 1)
     p = math.ceil(p * 1000) / 1000
-    while p <= MAX_PIXEL_SIZE:
+    while p <= max_pixel:
         shape = turn_shape(pixel_size=p, camera_distance=camera_distance, top_width=top_width)
         if _rows_needed(top_m, p, shape) <= height_px and guide_fits(
                 top_m, pixel_size=p, height_px=height_px, shape=shape):
@@ -465,7 +493,8 @@ def _refuse_nonfinite(bad: int) -> None:
 
 def project_cloud(cloud: PointCloud, footprint: Footprint, *, pixel_size: float | None = None,
                   height_px: int | None = None, guide=None, camera_distance: float = 0.25,
-                  corner_radius: float = 0.5, fill_holes: bool = True,
+                  corner_radius: float = 0.5, end_extension: float = 1.0,
+                  units: Units = METRES, fill_holes: bool = True,
                   reference: bool = False) -> McopImage:
     """Project a structure's points into an MCOP image.
 
@@ -489,6 +518,14 @@ def project_cloud(cloud: PointCloud, footprint: Footprint, *, pixel_size: float 
         either, the guide is estimated from the highest points.
     camera_distance : float
         Distance of the slit camera from the faces, metres.
+    corner_radius, end_extension : float
+        The arcs that round the footprint's corners; how far an open footprint is imaged
+        past each end.
+    units : Units
+        The cloud's units. Every length above is in them (metres for a cloud in metres;
+        :func:`pirqa.mcop.units.cloud_frame` converts metre settings for a cloud in feet);
+        the image is in them too, ``meta["image_size"]`` names them (``length_unit``) and
+        gives the guide's top in metres (``guide_max_m``), and messages speak metres.
     fill_holes : bool
         Fill single-pixel sampling gaps from their neighbours (see
         :func:`assemble`); the count is kept in ``meta["pixels_gap_filled"]``.
@@ -502,10 +539,11 @@ def project_cloud(cloud: PointCloud, footprint: Footprint, *, pixel_size: float 
     """
     _check_cloud(cloud)
     cam = plan_camera(cloud, footprint, pixel_size=pixel_size, height_px=height_px,
-                      guide=guide, camera_distance=camera_distance, corner_radius=corner_radius)
+                      guide=guide, camera_distance=camera_distance, corner_radius=corner_radius,
+                      end_extension=end_extension, units=units)
     run = project_reference if reference else project_kernel
     depth, index = run(cloud.xyz, cam)
-    return assemble(cloud, footprint, cam, depth, index, fill_holes=fill_holes)
+    return assemble(cloud, footprint, cam, depth, index, fill_holes=fill_holes, units=units)
 
 
 def project_kernel(xyz: np.ndarray, cam: Camera) -> tuple[np.ndarray, np.ndarray]:
@@ -525,7 +563,7 @@ def project_kernel(xyz: np.ndarray, cam: Camera) -> tuple[np.ndarray, np.ndarray
 
 def assemble(cloud: PointCloud, footprint: Footprint, cam: Camera, depth: np.ndarray,
              index: np.ndarray, *, fill_holes: bool = True,
-             min_neighbours: int = 5) -> McopImage:
+             min_neighbours: int = 5, units: Units = METRES) -> McopImage:
     """Turn the kernel's depth and index buffers (left as they are) into an
     :class:`McopImage`.
 
@@ -567,7 +605,8 @@ def assemble(cloud: PointCloud, footprint: Footprint, cam: Camera, depth: np.nda
               "pixels_gap_filled": filled, "end_extension_m": cam.curve.extension,
               "face_offsets_m": list(cam.faces),
               "image_size": {"pixel_size": cam.pixel_size, "height_px": height,
-                             "chosen": cam.sizing, "guide_max_m": float(cam.guide.max())}},
+                             "chosen": cam.sizing, "length_unit": units.name,
+                             "guide_max_m": float(cam.guide.max()) * units.vertical}},
     )
 
 

@@ -49,13 +49,16 @@ class Units:
         return float(guide) / self.vertical
 
 
+METRES = Units()  # a cloud in metres, or one without a CRS (its own frame)
+
+
 def crs_units(crs: str | None, *, source: str | None = None) -> Units:
     """The :class:`Units` of ``crs`` (metres when there is no CRS: the cloud's own frame).
 
     Raises PirqaInputError for a geographic CRS (degrees) or an unparsable one.
     """
     if not crs:
-        return Units()
+        return METRES
     import pyproj
 
     try:
@@ -82,12 +85,18 @@ def crs_units(crs: str | None, *, source: str | None = None) -> Units:
 @dataclass(frozen=True)
 class Lengths:
     """The length settings of a projection or completion, as jobs and commands take them
-    (metres), or as :meth:`to` gives them in a cloud's units."""
+    (metres), or as :meth:`to` gives them in a cloud's units. Besides the settings a user
+    gives, the method's own fixed lengths: the radius of the arcs that round the footprint's
+    corners, how far an open footprint is imaged past each end, and the cell of the evidence
+    gate (:func:`pirqa.complete.observed_share`)."""
 
     pixel_size: float | None = None
     crop_buffer: float = 1.5
     camera_distance: float = 0.25
     guide: Any = None  # a height, heights along the footprint, or a GuideProfile
+    corner_radius: float = 0.5
+    end_extension: float = 1.0
+    observed_cell: float = 0.1
 
     def to(self, units: Units, *, default_pixel_size: float | None = None) -> Lengths:
         """The same lengths in ``units``. An unset pixel size is chosen from the guide in
@@ -96,9 +105,16 @@ class Lengths:
         pixel = self.pixel_size
         if pixel is None and not units.metric:
             pixel = default_pixel_size
-        return Lengths(pixel_size=units.length(pixel), crop_buffer=float(units.length(
-            self.crop_buffer) or 0.0), camera_distance=float(units.length(
-                self.camera_distance) or 0.0), guide=units.guide(self.guide))
+
+        def length(metres: float) -> float:
+            return float(units.length(metres) or 0.0)
+
+        return Lengths(pixel_size=units.length(pixel), crop_buffer=length(self.crop_buffer),
+                       camera_distance=length(self.camera_distance),
+                       guide=units.guide(self.guide),
+                       corner_radius=length(self.corner_radius),
+                       end_extension=length(self.end_extension),
+                       observed_cell=length(self.observed_cell))
 
 
 @dataclass(frozen=True)
