@@ -82,14 +82,16 @@ def check_room_for_outputs(session: Session, *, team_id: str) -> None:
                        code="quota_exceeded")
 
 
-def check_jobs(session: Session, *, team_id: str, retry_after_s: int) -> None:
-    """Raise 429 (with Retry-After) if the team has as many queued jobs as its quota allows."""
+def check_jobs(session: Session, *, team_id: str, retry_after_s: int, adding: int = 1) -> None:
+    """Raise 429 (with Retry-After) if ``adding`` more queued jobs would take the team over
+    its queued-jobs quota."""
     team = _team_under_quota(session, team_id=team_id, column=Team.quota_queued_jobs)
     if team is None:
         return
     queued = usage(session, team_id=team_id).queued_jobs
-    if queued >= team.quota_queued_jobs:
+    if queued + adding > team.quota_queued_jobs:
+        these = f"; these {adding} would take it over" if adding > 1 else ""
         raise ApiError(f"the team has {queued} queued jobs, its quota is "
-                       f"{team.quota_queued_jobs}; wait for some to start or finish and submit "
-                       "again", status_code=429, code="quota_exceeded",
+                       f"{team.quota_queued_jobs}{these}; wait for some to start or finish and "
+                       "submit again", status_code=429, code="quota_exceeded",
                        headers={"Retry-After": str(retry_after_s)})

@@ -23,6 +23,7 @@ from pirqa.params import CompleteParams, parse_params
 from pirqa.queue.app import db_session
 from pirqa.queue.task import JobContext, job_task
 from pirqa.worker.inputs import fetch_cloud, guide_in_metres, load_input
+from pirqa.worker.results import record_result
 from pirqa.worker.runtime import cached_model, device
 
 _KEEP_MODELS = 2
@@ -83,21 +84,6 @@ def record_trace(job_id: str, choice: ModelChoice) -> None:
     unpinned job that used a version, ``model_version_id``."""
     record_result(job_id, {"model_ref": choice.ref, "model": choice.name},
                   version_id=choice.version_id)
-
-
-def record_result(job_id: str, values: dict[str, Any], *, version_id: str | None = None
-                  ) -> None:
-    """Add ``values`` to the job's ``result`` (and ``model_version_id`` when unset)."""
-    from pirqa.db import Job
-
-    with db_session() as session:
-        job = session.get(Job, job_id)
-        if job is None:
-            return
-        job.result = {**(job.result or {}), **values}
-        if job.model_version_id is None and version_id is not None:
-            job.model_version_id = version_id
-        session.commit()
 
 
 def outcome(stats: dict[str, Any]) -> dict[str, Any]:

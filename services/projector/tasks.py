@@ -9,7 +9,8 @@ from __future__ import annotations
 
 from celery import Task
 
-from pirqa.params import ProjectParams, parse_params
+from pirqa.errors import PirqaInputError
+from pirqa.params import IndexParams, ProjectParams, parse_params
 from pirqa.queue.app import PREVIEW_TASK, app, current_settings, db_session, open_store
 from pirqa.queue.task import JobContext, backoff_s, is_transient, job_task
 from pirqa.worker.inputs import fetch_cloud, guide_in_metres, load_input
@@ -59,6 +60,65 @@ def project(ctx: JobContext) -> None:
         for i, preview in enumerate(previews, start=1):
             ctx.store_artifact(preview.name, preview, PREVIEW_TYPE)
             ctx.progress(i / len(previews))
+
+
+@job_task("pirqa.projection.index")
+def index(ctx: JobContext) -> None:
+    """Index the committed LAS/LAZ survey into COPC once (the artifact survey.copc.laz):
+    every structure job of the upload then reads only its bounds, by range requests. A
+    survey that is COPC already is checked, not copied."""
+    import io
+
+    from pirqa.io.copc import COPC_HEAD_BYTES, check_copc, index_copc, is_copc_head
+    from pirqa.jobs import INDEX_ARTIFACT, INDEX_CONTENT_TYPE
+    from pirqa.storage import ObjectNotFoundError, RangedObject
+    from pirqa.worker.inputs import load_upload, points_budget, upload_gone
+    from pirqa.worker.results import record_result
+
+    params: IndexParams = parse_params("index", ctx.job.params)
+    upload = load_upload(ctx.job.upload_id)
+    with ctx.stage("download", until=0.3):
+        try:
+            head = ctx.store.get_range(upload.key, 0, COPC_HEAD_BYTES)
+            if is_copc_head(head):
+                ranged = RangedObject(ctx.store, upload.key)
+                summary = check_copc(io.BufferedReader(ranged, buffer_size=1 << 14),
+                                     name=upload.filename)
+                record_result(ctx.job.id, {"copc": "upload", **summary,
+                                           "bytes": ranged.size})
+                return
+            if head[:4] != b"LASF":
+                raise PirqaInputError("a survey is indexed from a LAS or LAZ file, and this "
+                                      "one is not (it does not start with 'LASF'); convert "
+                                      "it to LAZ and upload it again", source=upload.filename)
+            path = ctx.download(upload.key, "survey.laz")
+        except ObjectNotFoundError:
+            raise upload_gone(upload.filename) from None
+    target = ctx.workdir / INDEX_ARTIFACT
+    with ctx.stage("index", until=0.9) as stage:
+        shown = [0.0]
+
+        def progress(step: str, fraction: float) -> None:  # spill, then octree
+            done = fraction / 2 + (0.5 if step == "octree" else 0.0)
+            if done - shown[0] >= 0.02:  # each report is a database write
+                shown[0] = done
+                stage.progress(done)
+
+        try:
+            report = index_copc(path, target, node_points=params.node_points,
+                                max_points=points_budget(ctx.settings.max_job_points,
+                                                         upload.team_max_points),
+                                progress=progress)
+        except PirqaInputError as exc:  # named by the user's file, not the worker's copy
+            raise type(exc)(exc.message, source=upload.filename) from None
+        finally:
+            path.unlink(missing_ok=True)
+        ctx.count_points(report["points"])
+    with ctx.stage("store", until=1.0):
+        ctx.store_artifact(INDEX_ARTIFACT, target, INDEX_CONTENT_TYPE)
+    record_result(ctx.job.id, {"copc": "artifact", "bytes": target.stat().st_size,
+                               **{k: report[k] for k in ("points", "nodes", "levels",
+                                                         "bounds")}})
 
 
 @app.task(name=PREVIEW_TASK, bind=True, ignore_result=True, max_retries=6)

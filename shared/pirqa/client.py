@@ -89,6 +89,9 @@ class PirqaClient:
         return self._json(self.http.post("/v1/sites", json={"name": name, "crs": crs, **extra}),
                           201)
 
+    def site(self, site_id: str) -> dict:
+        return self._json(self.http.get(f"/v1/sites/{site_id}"), 200)
+
     def create_structure(self, site_id: str, name: str, footprint: dict, **extra) -> dict:
         return self._json(self.http.post(f"/v1/sites/{site_id}/structures",
                                          json={"name": name, "footprint": footprint, **extra}),
@@ -125,6 +128,22 @@ class PirqaClient:
         return self._json(self.http.post("/v1/jobs", headers=headers, json={
             "kind": kind, "structure_id": structure_id, "upload_id": upload_id,
             "params": params or {}}), 200, 202)
+
+    def index_survey(self, site_id: str, upload_id: str, params: dict | None = None) -> dict:
+        """Index the committed upload into COPC once and make it the site's survey; return
+        the upload's index job (the same one when it was indexed before)."""
+        return self._json(self.http.post("/v1/jobs", json={
+            "kind": "index", "site_id": site_id, "upload_id": upload_id,
+            "params": params or {}}), 200, 202)
+
+    def submit_site_jobs(self, site_id: str, kind: str, params: dict | None = None, *,
+                         structure_ids: list[str] | None = None, **extra) -> list[dict]:
+        """One ``kind`` job per listed structure of the site (every one without
+        ``structure_ids``), on its survey; return the jobs."""
+        body = {"kind": kind, "params": params or {}, **extra}
+        if structure_ids is not None:
+            body["structure_ids"] = structure_ids
+        return self._json(self.http.post(f"/v1/sites/{site_id}/jobs", json=body), 202)["items"]
 
     def job(self, job_id: str) -> dict:
         return self._json(self.http.get(f"/v1/jobs/{job_id}"), 200)

@@ -71,12 +71,9 @@ def create_job(
                                            idempotency_key=idempotency_key)
         if existing is not None:
             return existing
-    job = Job(team_id=team_id, kind=kind, state="queued", structure_id=structure_id,
-              upload_id=upload_id, params=dict(params or {}), idempotency_key=idempotency_key,
-              max_attempts=max_attempts, model_version_id=model_version_id, progress=0.0,
-              attempts=0, created_at=utcnow())
-    if task_id is not None:
-        job.task_id, job.enqueued_at = task_id, job.created_at
+    job = new_job(team_id=team_id, kind=kind, structure_id=structure_id, upload_id=upload_id,
+                  params=params, idempotency_key=idempotency_key, max_attempts=max_attempts,
+                  model_version_id=model_version_id, task_id=task_id)
     session.add(job)
     try:
         if before_commit is not None:
@@ -93,6 +90,25 @@ def create_job(
         if existing is None:
             raise
         return existing
+    return job
+
+
+def new_job(*, team_id: str, kind: str, structure_id: str | None = None,
+            upload_id: str | None = None, params: dict[str, Any] | None = None,
+            idempotency_key: str | None = None, max_attempts: int = 3,
+            model_version_id: str | None = None, task_id: str | None = None) -> Job:
+    """A queued job's row, not yet added to a session (:func:`create_job` adds and commits
+    one; a batch adds several and commits them together). With ``task_id`` it is written as
+    already sent."""
+    if kind not in JOB_KINDS:
+        raise PirqaInputError(f"unknown job kind {kind!r}; use one of {', '.join(JOB_KINDS)}",
+                              source="kind")
+    job = Job(team_id=team_id, kind=kind, state="queued", structure_id=structure_id,
+              upload_id=upload_id, params=dict(params or {}), idempotency_key=idempotency_key,
+              max_attempts=max_attempts, model_version_id=model_version_id, progress=0.0,
+              attempts=0, created_at=utcnow())
+    if task_id is not None:
+        job.task_id, job.enqueued_at = task_id, job.created_at
     return job
 
 
@@ -375,3 +391,28 @@ def list_artifacts(session: Session, job_id: str) -> Sequence[Artifact]:
 def is_finished(state: str) -> bool:
     """True for succeeded, failed and cancelled."""
     return state in JOB_FINISHED
+
+
+# ---------------------------------------------------------------------------------------------
+# a survey's COPC index: the ``index`` job of an upload
+
+INDEX_ARTIFACT = "survey.copc.laz"  # the index job's artifact: the survey as COPC
+INDEX_CONTENT_TYPE = "application/vnd.laszip+copc"
+
+
+def index_key(upload_id: str) -> str:
+    """The idempotency key of an upload's index job: one index job per upload and team."""
+    return f"index:{upload_id}"
+
+
+def survey_index(session: Session, *, upload_id: str) -> tuple[Job, Artifact | None] | None:
+    """The upload's index job and its COPC artifact (None while it has not succeeded, or
+    when the upload was COPC already and needed no copy); None when it was never indexed."""
+    job = session.scalars(select(Job).where(Job.kind == "index", Job.upload_id == upload_id)
+                          .order_by(Job.created_at.desc())).first()
+    if job is None:
+        return None
+    art = session.scalars(select(Artifact).where(Artifact.job_id == job.id,
+                                                 Artifact.name == INDEX_ARTIFACT)).first() \
+        if job.state == "succeeded" else None
+    return job, art

@@ -238,14 +238,26 @@ class TrainParams(_Params):
         return self.checkpoint_every or max(1, self.steps // 20)
 
 
-JobKind = Literal["project", "complete", "train"]
+DEFAULT_NODE_POINTS = 50_000  # pirqa.io.copc.NODE_POINTS (a unit test keeps them equal)
+
+
+class IndexParams(_Params):
+    """Params of an ``index`` job: a committed LAS/LAZ survey written once as COPC, so that
+    each structure's job reads only its bounds (``pirqa index``)."""
+
+    node_points: int = Field(DEFAULT_NODE_POINTS, ge=100, le=1_000_000,
+                             description="points an octree node keeps before its children "
+                                         "take the rest (pirqa index --node-points)")
+
+
+JobKind = Literal["project", "complete", "train", "index"]
 JOB_KINDS: tuple[str, ...] = get_args(JobKind)
 PARAMS: dict[str, type[_Params]] = dict(zip(JOB_KINDS, (ProjectParams, CompleteParams,
-                                                        TrainParams), strict=True))
+                                                        TrainParams, IndexParams), strict=True))
 # the inputs each kind needs besides its params (the API refuses a job without them)
 NEEDS_INPUTS: dict[str, tuple[str, ...]] = {"project": ("structure_id", "upload_id"),
                                            "complete": ("structure_id", "upload_id"),
-                                           "train": ()}
+                                           "train": (), "index": ("upload_id",)}
 
 
 def _where(loc: tuple[Any, ...]) -> str:

@@ -63,6 +63,9 @@ def _bodies(ids) -> dict[tuple[str, str], dict]:
                                            "sha256": "0" * 64}},
         ("post", "/v1/jobs"): {"json": {"kind": "project", "structure_id": ids["structure_id"],
                                         "upload_id": ids["upload_id"]}},
+        ("post", "/v1/sites/{site_id}/jobs"): {"json": {
+            "kind": "project", "structure_ids": [ids["structure_id"]],
+            "upload_id": ids["upload_id"]}},
         ("post", "/v1/teams"): {"json": {"name": "viewer-made"}},
         ("post", "/v1/webhooks"): {"json": {"url": "http://127.0.0.1:9/intruder"}},
         ("post", "/v1/teams/{team_id}/keys"): {"json": {"role": "operator"}},

@@ -188,6 +188,8 @@ BAD_PARAMS = [
     ("train", {"method": "gan"}, "train.params.method"),
     ("train", {"scope": "world"}, "train.params.scope"),
     ("train", {"learning_rate": 0.1}, "train.params.learning_rate"),
+    ("index", {"node_points": 10}, "index.params.node_points"),
+    ("index", {"node_points": "many"}, "index.params.node_points"),
 ]
 
 
@@ -195,8 +197,10 @@ BAD_PARAMS = [
 def test_bad_params_are_refused_at_submission(client, inputs, kind, params, field) -> None:
     team, st, up = inputs
     body = {"kind": kind, "params": params}
-    if kind != "train":
+    if kind in ("project", "complete"):
         body |= {"structure_id": st, "upload_id": up}
+    if kind == "index":
+        body |= {"upload_id": up}
     r = client.post("/v1/jobs", headers=team.auth(), json=body)
     assert r.status_code == 422, r.text
     assert field in r.json()["error"]["message"]
@@ -205,11 +209,14 @@ def test_bad_params_are_refused_at_submission(client, inputs, kind, params, fiel
 
 @pytest.mark.parametrize(("kind", "missing"), [("project", "upload_id"),
                                                ("complete", "upload_id"),
-                                               ("complete", "structure_id")])
+                                               ("complete", "structure_id"),
+                                               ("index", "upload_id")])
 def test_a_job_without_its_inputs_is_refused_at_submission(client, inputs, kind,
                                                            missing) -> None:
     team, st, up = inputs
     body = {"kind": kind, "structure_id": st, "upload_id": up}
+    if kind == "index":
+        del body["structure_id"]
     del body[missing]
     r = client.post("/v1/jobs", headers=team.auth(), json=body)
     assert r.status_code == 422
@@ -239,14 +246,19 @@ def test_the_openapi_schema_shows_each_kinds_params(client) -> None:
     schema = client.get("/openapi.json").json()
     body = schema["paths"]["/v1/jobs"]["post"]["requestBody"]["content"]["application/json"]
     union = body["schema"]
-    assert set(union["discriminator"]["mapping"]) == {"project", "complete", "train"}
+    assert set(union["discriminator"]["mapping"]) == {"project", "complete", "train", "index"}
     components = schema["components"]["schemas"]
     assert {"pixel_size", "guide_height", "camera_distance"} <= set(
         components["ProjectParams"]["properties"])
     assert {"method", "adapt_minutes", "min_observed", "guide_height", "mesh"} <= set(
         components["CompleteParams"]["properties"])
     assert {"steps", "scope", "init_from"} <= set(components["TrainParams"]["properties"])
+    assert set(components["IndexParams"]["properties"]) == {"node_points"}
     assert components["CompleteParams"]["additionalProperties"] is False
+    site_jobs = schema["paths"]["/v1/sites/{site_id}/jobs"]["post"]
+    union = site_jobs["requestBody"]["content"]["application/json"]["schema"]
+    assert set(union["discriminator"]["mapping"]) == {"project", "complete"}
+    assert "202" in site_jobs["responses"]
 
 
 def test_jobs_filter_by_structure_and_unknown_query_parameters_are_refused(client, inputs,

@@ -22,7 +22,7 @@ def test_kinds_are_defined_once() -> None:
     from pirqa.db import JOB_KINDS as db_kinds
     from pirqa.queue import JOB_TASKS
 
-    assert JOB_KINDS == ("project", "complete", "train") == db_kinds == tuple(PARAMS)
+    assert JOB_KINDS == ("project", "complete", "train", "index") == db_kinds == tuple(PARAMS)
     assert tuple(JOB_TASKS) == JOB_KINDS
 
 
@@ -34,6 +34,16 @@ def test_defaults_of_each_kind() -> None:
     assert (c.method, c.adapt_minutes, c.min_observed, c.mesh, c.mesh_depth, c.tile) == (
         "model", 3.0, 0.10, True, 9, 1024)
     assert parse_params("train", {}).steps == 2000
+    assert parse_params("index", {}).node_points == 50_000
+
+
+def test_the_index_default_is_the_cli_s() -> None:
+    from pirqa.io.copc import NODE_POINTS
+    from pirqa.params import DEFAULT_NODE_POINTS
+
+    assert DEFAULT_NODE_POINTS == NODE_POINTS
+    with pytest.raises(PirqaInputError, match="greater than or equal to 100"):
+        parse_params("index", {"node_points": 10})
 
 
 @pytest.mark.parametrize(("text", "value"), [

@@ -10,8 +10,9 @@ from services.api.audit import service as audit
 from services.api.deps import CurrentKey, SessionDep, SettingsDep, WriterKey, require_writer
 from services.api.errors import COMMON_ERRORS, error_responses, not_found
 from services.api.jobs import service
-from services.api.jobs.schemas import JobCreate, JobPublic
+from services.api.jobs.schemas import JobCreate, JobPublic, SiteJobsCreate
 from services.api.pagination import LINK_HEADER, Page, PagingDep
+from services.api.sites import service as sites
 
 router = APIRouter(tags=["jobs"], responses=error_responses(*COMMON_ERRORS, 403, 404))
 
@@ -51,15 +52,44 @@ def submit_job(body: JobCreate, key: WriterKey, session: SessionDep, settings: S
     return job
 
 
+@router.post("/v1/sites/{site_id}/jobs", response_model=Page[JobPublic], status_code=202,
+             responses=error_responses(409, 413, 422, 429))
+def submit_site_jobs(site_id: str, body: SiteJobsCreate, key: CurrentKey, session: SessionDep,
+                     settings: SettingsDep, background: BackgroundTasks) -> dict:
+    """Submit one project or complete job per listed structure of the site (every structure
+    without ``structure_ids``), all with the same params, on the site's survey.
+
+    All or nothing: a structure of another team (404), of another site or off the survey
+    (422) submits none. The answer lists the jobs, in the order of ``structure_ids``."""
+    site = sites.get(session, team_id=key.team_id, site_id=site_id)
+    if site is None:
+        raise not_found("site", site_id)
+    require_writer(key)
+
+    def audited(job: Job) -> None:
+        audit.record(session, key=key, action="job.submit", target_type="job", target_id=job.id,
+                     details={"kind": job.kind, "structure_id": job.structure_id,
+                              "upload_id": job.upload_id, "site_id": site_id}, commit=False)
+
+    made = service.submit_for_site(session, site=site, request=body,
+                                   max_attempts=settings.job_max_attempts,
+                                   retry_after_s=settings.quota_retry_after_s,
+                                   on_create=audited, send_later=background.add_task)
+    return {"items": made, "total": len(made), "next": None}
+
+
 @router.get("/v1/jobs", response_model=Page[JobPublic], responses=LINK_HEADER)
 def list_jobs(key: CurrentKey, session: SessionDep, paging: PagingDep,
               state: Literal["queued", "running", "succeeded", "failed", "cancelled"]
               | None = None,
               kind: JobKind | None = None,
-              structure_id: Annotated[str | None, Query(max_length=36)] = None) -> dict:
-    """List the team's jobs, newest first (of one structure with ``structure_id``)."""
+              structure_id: Annotated[str | None, Query(max_length=36)] = None,
+              upload_id: Annotated[str | None, Query(max_length=36)] = None) -> dict:
+    """List the team's jobs, newest first (of one structure with ``structure_id``, of one
+    upload with ``upload_id``: ``kind=index&upload_id=...`` is an upload's index job)."""
     return paging.rows(session, service.jobs_query(team_id=key.team_id, state=state, kind=kind,
-                                                   structure_id=structure_id))
+                                                   structure_id=structure_id,
+                                                   upload_id=upload_id))
 
 
 @router.get("/v1/jobs/{job_id}", response_model=JobPublic)

@@ -5,7 +5,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from pirqa.params import CompleteParams, JobKind, ProjectParams, TrainParams
+from pirqa.params import CompleteParams, IndexParams, JobKind, ProjectParams, TrainParams
 
 Id = Annotated[str, Field(max_length=36)]
 
@@ -41,9 +41,50 @@ class TrainJobCreate(_JobCreate):
     params: TrainParams = Field(default_factory=TrainParams)
 
 
+class IndexJobCreate(_JobCreate):
+    """An index: a committed LAS/LAZ survey written once as COPC (one index per upload: a
+    second submission answers the first job, 200), made the survey of ``site_id``."""
+
+    kind: Literal["index"]
+    upload_id: Id = Field(description="the committed survey upload (LAS, LAZ or COPC)")
+    site_id: Id | None = Field(default=None, description="the site whose survey it becomes: "
+                               "POST /v1/sites/{id}/jobs reads each structure's bounds from it")
+    params: IndexParams = Field(default_factory=IndexParams)
+
+
 # one schema per job kind, told apart by ``kind`` (the OpenAPI schema shows each one's params)
-JobCreate = Annotated[ProjectJobCreate | CompleteJobCreate | TrainJobCreate,
+JobCreate = Annotated[ProjectJobCreate | CompleteJobCreate | TrainJobCreate | IndexJobCreate,
                       Field(discriminator="kind")]
+
+MAX_SITE_JOBS = 1000  # structures one POST /v1/sites/{id}/jobs may list
+
+
+class _SiteJobsCreate(_JobCreate):
+    structure_ids: list[Id] | None = Field(
+        default=None, min_length=1, max_length=MAX_SITE_JOBS,
+        description="the site's structures, one job each; default: every structure of the site")
+    upload_id: Id | None = Field(default=None, description="the committed cloud upload; "
+                                 "default: the site's survey (set by its index job)")
+
+
+class SiteProjectJobsCreate(_SiteJobsCreate):
+    """One projection per structure of the site, with the same params."""
+
+    kind: Literal["project"]
+    params: ProjectParams = Field(default_factory=ProjectParams)
+
+
+class SiteCompleteJobsCreate(_SiteJobsCreate):
+    """One completion per structure of the site, with the same params."""
+
+    kind: Literal["complete"]
+    model_version_id: Id | None = Field(default=None, description="default: the team's active "
+                                                                  "model, else the shared one")
+    params: CompleteParams = Field(default_factory=CompleteParams)
+
+
+SiteJobsCreate = Annotated[SiteProjectJobsCreate | SiteCompleteJobsCreate,
+                           Field(discriminator="kind")]
 
 
 class JobPublic(BaseModel):

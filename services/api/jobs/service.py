@@ -8,12 +8,12 @@ from sqlalchemy import Select, literal, select
 from sqlalchemy.orm import Session
 
 from pirqa import jobs, versions
-from pirqa.db import Job, Structure, Team, Upload
+from pirqa.db import Job, Site, Structure, Team, Upload
 from pirqa.errors import PirqaInputError
 from pirqa.params import stored_params
 from pirqa.queue import send
-from services.api.errors import Conflict, Invalid, not_found
-from services.api.jobs.schemas import JobCreate
+from services.api.errors import Conflict, Invalid, NotFound, not_found
+from services.api.jobs.schemas import MAX_SITE_JOBS, JobCreate, SiteJobsCreate
 from services.api.models import service as models
 from services.api.quotas import check_jobs, check_room_for_outputs
 from services.api.uploads.service import check_footprint_on
@@ -30,13 +30,14 @@ class _Request:
     upload_id: str | None
     model_version_id: str | None
     params: dict
+    site_id: str | None = None  # an index job's site: the upload becomes its survey
 
     @classmethod
     def of(cls, body: JobCreate) -> _Request:
         return cls(kind=body.kind, structure_id=getattr(body, "structure_id", None),
                    upload_id=getattr(body, "upload_id", None),
                    model_version_id=getattr(body, "model_version_id", None),
-                   params=stored_params(body.params))
+                   params=stored_params(body.params), site_id=getattr(body, "site_id", None))
 
 
 def get(session: Session, *, team_id: str, job_id: str) -> Job | None:
@@ -44,11 +45,13 @@ def get(session: Session, *, team_id: str, job_id: str) -> Job | None:
 
 
 def jobs_query(*, team_id: str, state: str | None, kind: str | None,
-               structure_id: str | None = None) -> Select:
+               structure_id: str | None = None, upload_id: str | None = None) -> Select:
     """The team's jobs, newest first."""
     stmt = select(Job).where(Job.team_id == team_id)
     if structure_id:
         stmt = stmt.where(Job.structure_id == structure_id)
+    if upload_id:
+        stmt = stmt.where(Job.upload_id == upload_id)
     if state:
         stmt = stmt.where(Job.state == state)
     if kind:
@@ -143,6 +146,22 @@ def _twin(job: Job, body: _Request, idempotency_key: str | None) -> tuple[Job, b
     return job, False
 
 
+def _same_index(session: Session, job: Job, body: _Request, *, site: Site | None,
+                retry_after_s: int) -> tuple[Job, bool]:
+    """A second index job of an upload: the first one answers (a failed or cancelled one is
+    run again), and the upload becomes ``site``'s survey."""
+    if (job.params or {}) != body.params:
+        raise Conflict(f"upload {body.upload_id} is indexed by job {job.id} with params "
+                       f"{job.params or {}}; an upload has one index: submit without params "
+                       "or with the same ones", code="index_exists")
+    if site is not None and site.survey_upload_id != job.upload_id:
+        site.survey_upload_id = job.upload_id
+        session.commit()
+    if job.state in ("failed", "cancelled"):
+        return retry(session, job=job, retry_after_s=retry_after_s), True
+    return job, False
+
+
 def submit(session: Session, *, team_id: str, request: JobCreate, idempotency_key: str | None,
            max_attempts: int, retry_after_s: int = 30,
            shared_teams: tuple[str, ...] | None = None,
@@ -162,10 +181,21 @@ def submit(session: Session, *, team_id: str, request: JobCreate, idempotency_ke
         idempotency_key = idempotency_key.strip()
         if not 1 <= len(idempotency_key) <= 255 or not idempotency_key.isprintable():
             raise Invalid("the Idempotency-Key header must be 1 to 255 printable characters")
+    site = None
+    if body.kind == "index":  # one index per upload: the upload's own key, not the client's
+        idempotency_key = jobs.index_key(str(body.upload_id))
+        if body.site_id is not None:
+            site = session.get(Site, body.site_id)
+            if site is None or site.team_id != team_id:
+                raise not_found("site", body.site_id)
     pre = _preflight(session, team_id=team_id, body=body, idempotency_key=idempotency_key)
     if pre.existing_id is not None:
         existing = jobs.get_job(session, pre.existing_id)
         if existing is not None:
+            if body.kind == "index":  # only while its upload is still committed
+                _check_inputs(session, team_id=team_id, body=body, pre=pre)
+                return _same_index(session, existing, body, site=site,
+                                   retry_after_s=retry_after_s)
             return _twin(existing, body, idempotency_key)
     _check_inputs(session, team_id=team_id, body=body, pre=pre)
     if body.kind == "train" and body.params.get("scope") == "shared" \
@@ -181,6 +211,8 @@ def submit(session: Session, *, team_id: str, request: JobCreate, idempotency_ke
 
     def created(job: Job) -> None:
         ours.append(job.id)
+        if site is not None:  # the site's survey changes with the job, or not at all
+            site.survey_upload_id = job.upload_id
         if on_create is not None:
             on_create(job)
 
@@ -190,6 +222,8 @@ def submit(session: Session, *, team_id: str, request: JobCreate, idempotency_ke
                           max_attempts=max_attempts, model_version_id=body.model_version_id,
                           check_existing=False, before_commit=created, task_id=task_id)
     if job.id not in ours:  # a concurrent request with the same key made it first
+        if body.kind == "index":
+            return _same_index(session, job, body, site=site, retry_after_s=retry_after_s)
         return _twin(job, body, idempotency_key)
     if send_later is not None:  # the kind was checked against the queue's tasks above
         send_later(send.send_job, job.id, job.kind, task_id=task_id)
@@ -220,3 +254,129 @@ def retry(session: Session, *, job: Job, retry_after_s: int = 30) -> Job:
     queued = jobs.retry(session, job.id)
     enqueue(session, job=queued)
     return jobs.get_job(session, job.id) or queued
+
+
+# ---------------------------------------------------------------------------------------------
+# one job per structure of a site: POST /v1/sites/{id}/jobs
+
+
+def _site_structures(session: Session, *, site: Site, ids: list[str] | None) -> list[Structure]:
+    """The structures a site submission names (all of the site's without ``ids``), checked:
+    another team's is a 404 (as if it did not exist), another site's a 422."""
+    if ids is None:
+        rows = list(session.scalars(select(Structure).where(Structure.site_id == site.id)
+                                    .order_by(Structure.created_at, Structure.id)))
+        if not rows:
+            raise Invalid(f"site {site.id} has no structures yet; add them with POST "
+                          f"/v1/sites/{site.id}/structures", code="no_structures")
+        if len(rows) > MAX_SITE_JOBS:
+            raise Invalid(f"site {site.id} has {len(rows)} structures, more than the "
+                          f"{MAX_SITE_JOBS} one request may submit; list them in "
+                          "structure_ids, in batches")
+        return rows
+    twice = sorted({i for i in ids if ids.count(i) > 1})
+    if twice:
+        raise Invalid(f"structure_ids: {', '.join(twice)} listed more than once; list each "
+                      "structure once")
+    found = {s.id: s for s in session.scalars(select(Structure).where(
+        Structure.id.in_(ids), Structure.team_id == site.team_id))}
+    missing = [i for i in ids if i not in found]
+    if missing:
+        raise NotFound(f"structure {missing[0]} does not exist"
+                       + (f" (nor {len(missing) - 1} more of structure_ids)"
+                          if len(missing) > 1 else "")
+                       + "; nothing was submitted")
+    elsewhere = [found[i] for i in ids if found[i].site_id != site.id]
+    if elsewhere:
+        s = elsewhere[0]
+        raise Invalid(f"structure {s.id} ({s.name!r}) belongs to site {s.site_id}, not to site "
+                      f"{site.id}; submit it with its own site. Nothing was submitted",
+                      code="structure_of_another_site")
+    return [found[i] for i in ids]
+
+
+def _check_on_survey(session: Session, *, upload: Upload, rows: list[Structure]) -> None:
+    """422 ``footprint_outside_cloud`` naming the first structure off the survey: the index's
+    bounds when the upload is indexed, else its preview's."""
+    from pirqa.mcop.footprint import footprint_bounds, outside_survey, parse_footprint
+
+    found = jobs.survey_index(session, upload_id=upload.id)
+    bounds = (found[0].result or {}).get("bounds") if found and found[0].state == "succeeded" \
+        else None
+    for row in rows:
+        try:
+            if bounds is not None:
+                why = outside_survey(footprint_bounds(
+                    parse_footprint(row.footprint, source="footprint"), 0.0), bounds)
+                if why:
+                    raise Invalid(f"its footprint {why}", code="footprint_outside_cloud")
+            check_footprint_on(upload, row.footprint)
+        except Invalid as exc:
+            raise Invalid(f"structure {row.id} ({row.name!r}): {exc.message.rstrip('.')}. "
+                          "Nothing was submitted", code=exc.code) from None
+
+
+def _check_survey_indexed(session: Session, *, site: Site, upload_id: str) -> None:
+    """409 unless the site's survey has been indexed: its structure jobs share the index."""
+    found = jobs.survey_index(session, upload_id=upload_id)
+    if found is None or found[0].state == "succeeded":
+        return
+    job = found[0]
+    if job.state in ("queued", "running"):
+        raise Conflict(f"the survey of site {site.id} (upload {upload_id}) is being indexed by "
+                       f"job {job.id} ({job.state}, {job.progress:.0%}); submit once it has "
+                       "succeeded", code="survey_not_indexed")
+    raise Conflict(f"the survey of site {site.id} (upload {upload_id}) could not be indexed: "
+                   f"job {job.id} {job.state}" + (f": {job.error.rstrip('.')}" if job.error else "")
+                   + "; index another upload for the site, or give upload_id to read this one "
+                   "whole", code="survey_not_indexed")
+
+
+def submit_for_site(session: Session, *, site: Site, request: SiteJobsCreate,
+                    max_attempts: int, retry_after_s: int = 30,
+                    on_create: Callable[[Job], None] | None = None,
+                    send_later: Callable[..., None] | None = None) -> list[Job]:
+    """Create one job per structure (all or none: every input is checked first, the rows
+    commit in one transaction), then send their messages (after the answer with
+    ``send_later``)."""
+    team_id = site.team_id
+    upload_id = request.upload_id or site.survey_upload_id
+    if upload_id is None:
+        raise Invalid(f"site {site.id} has no survey yet: index its upload first (POST /v1/jobs "
+                      f'{{"kind": "index", "site_id": "{site.id}", "upload_id": ...}}) or give '
+                      "upload_id", code="no_survey")
+    upload = session.get(Upload, upload_id)
+    if upload is None or upload.team_id != team_id:
+        raise not_found("upload", upload_id)
+    if upload.state != "committed":
+        raise Conflict(f"upload {upload_id} is {upload.state}, not committed; send its parts "
+                       "and commit it before submitting jobs")
+    if request.upload_id is None:
+        _check_survey_indexed(session, site=site, upload_id=upload_id)
+    rows = _site_structures(session, site=site, ids=request.structure_ids)
+    model_version_id = getattr(request, "model_version_id", None)
+    if model_version_id is not None and models.get(
+            session, team_id=team_id, model_id=model_version_id) is None:
+        raise not_found("model version", model_version_id)
+    if request.kind not in send.JOB_TASKS:
+        raise Invalid(f"jobs of kind {request.kind!r} cannot run on this installation yet")
+    _check_on_survey(session, upload=upload, rows=rows)
+    check_room_for_outputs(session, team_id=team_id)
+    check_jobs(session, team_id=team_id, retry_after_s=retry_after_s, adding=len(rows))
+    params = stored_params(request.params)
+    made = [jobs.new_job(team_id=team_id, kind=request.kind, structure_id=row.id,
+                         upload_id=upload_id, params=params, max_attempts=max_attempts,
+                         model_version_id=model_version_id, task_id=send.new_task_id())
+            for row in rows]
+    session.add_all(made)
+    session.flush()
+    for job in made:
+        if on_create is not None:
+            on_create(job)
+    session.commit()
+    for job in made:
+        if send_later is not None:
+            send_later(send.send_job, job.id, job.kind, task_id=job.task_id)
+        else:
+            send.send_job(job.id, job.kind, task_id=job.task_id)
+    return made

@@ -27,5 +27,8 @@ class SitePublic(BaseModel):
     crs: str
     crs_epsg: int | None
     description: str | None
+    survey_upload_id: str | None = Field(
+        description="the upload that is the site's survey (set by an index job with this "
+                    "site_id): POST /v1/sites/{id}/jobs reads each structure's bounds from it")
     created_at: datetime
     updated_at: datetime

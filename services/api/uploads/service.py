@@ -5,12 +5,13 @@ import mimetypes
 from datetime import timedelta
 from typing import IO
 
+import sqlalchemy as sa
 from sqlalchemy import Select, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from pirqa import faults
-from pirqa.db import Upload, UploadPart, new_id, utcnow
+from pirqa.db import Job, Site, Upload, UploadPart, new_id, utcnow
 from pirqa.storage import ObjectNotFoundError, ObjectStore, PartInfo, preview_key, upload_key
 from services.api.errors import ApiError, Conflict, Invalid, TooLarge
 from services.api.quotas import check_storage
@@ -231,7 +232,8 @@ def _restart(session: Session, *, upload: Upload, store: ObjectStore) -> None:
 
 
 def delete(session: Session, *, upload: Upload, store: ObjectStore) -> None:
-    """Abort the multipart upload or delete the object; the row stays as ``aborted``."""
+    """Abort the multipart upload or delete the object; the row stays as ``aborted``. Its
+    index job goes with it (and the COPC index it stored), and no site keeps it as survey."""
     if upload.state == "created" and upload.multipart_id:
         store.abort_multipart(upload.object_key, upload.multipart_id)
     store.delete(upload.object_key)
@@ -241,7 +243,16 @@ def delete(session: Session, *, upload: Upload, store: ObjectStore) -> None:
     upload.multipart_id = None
     for part in list(upload.parts):
         session.delete(part)
+    index_jobs = list(session.scalars(sa.select(Job.id).where(Job.upload_id == upload.id,
+                                                              Job.kind == "index")))
+    if index_jobs:
+        session.execute(sa.delete(Job).where(Job.id.in_(index_jobs))
+                        .execution_options(synchronize_session=False))
+    session.execute(sa.update(Site).where(Site.survey_upload_id == upload.id)
+                    .values(survey_upload_id=None).execution_options(synchronize_session=False))
     session.commit()
+    for job_id in index_jobs:  # rows first, objects second (retention sweeps what is left)
+        store.delete_prefix(f"teams/{upload.team_id}/jobs/{job_id}/")
 
 
 def preview_due(session: Session, *, upload: Upload, resend_after_s: float) -> bool:

@@ -139,6 +139,10 @@ class Site(Base):
     crs_epsg: Mapped[int | None] = mapped_column(Integer)
     crs_wkt: Mapped[str] = mapped_column(Text)  # normalised by pyproj
     description: Mapped[str | None] = mapped_column(Text)
+    # the committed upload that is the site's survey (set by its ``index`` job): a structure
+    # job submitted for the site reads its bounds from that upload's COPC index
+    survey_upload_id: Mapped[str | None] = mapped_column(
+        String(36), ForeignKey("uploads.id", ondelete="SET NULL"))
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
     updated_at: Mapped[datetime] = mapped_column(default=utcnow, onupdate=utcnow)
 

@@ -280,7 +280,8 @@ def index_copc(source: str | os.PathLike, target: str | os.PathLike, *,
         shutil.rmtree(spill, ignore_errors=True)
         partial.unlink(missing_ok=True)
     return {"points": n, "nodes": nodes, "levels": levels, "tiles": len(all_tiles),
-            "tile_level": tile_level, "point_format": target_format.id}
+            "tile_level": tile_level, "point_format": target_format.id,
+            "bounds": [float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])]}
 
 
 def copclib_errors() -> tuple[type[BaseException], ...]:
@@ -298,21 +299,7 @@ def read_copc(source, bounds: tuple[float, float, float, float] | None = None, *
     fetched and decompressed; the points are then cut to the box exactly. Bounds that miss
     the survey raise a CloudReadError naming both boxes; so does a broken hierarchy.
     """
-    if isinstance(source, str | os.PathLike):
-        name = name or str(source)
-        size = file_size(source)
-        opened = str(source)
-    else:
-        name = name or "<object>"
-        size = source.seek(0, os.SEEK_END)
-        source.seek(0)
-        opened = source
-    try:
-        reader = laspy.CopcReader.open(opened)
-    except _PARSE_ERRORS as exc:
-        raise fail(name, f"not a readable COPC file: its header or hierarchy is broken "
-                         f"({type(exc).__name__}: {exc}); index the survey again with "
-                         f"`pirqa index`") from None
+    reader, size, name = _open(source, name)
     with reader:
         header = reader.header
         _check_hierarchy(name, reader, header, size)
@@ -336,6 +323,38 @@ def read_copc(source, bounds: tuple[float, float, float, float] | None = None, *
         raise fail(name, "no points of the survey fall inside the requested bounds")
     check_point_budget(name, n, max_points, what="the requested bounds hold")
     return _to_cloud(name, points, header, crs)
+
+
+def _open(source, name: str | None) -> tuple[laspy.CopcReader, int, str]:
+    """A CopcReader on a path or a seekable binary file, its size, and its name in errors."""
+    if isinstance(source, str | os.PathLike):
+        name = name or str(source)
+        size = file_size(source)
+        opened = str(source)
+    else:
+        name = name or "<object>"
+        size = source.seek(0, os.SEEK_END)
+        source.seek(0)
+        opened = source
+    try:
+        reader = laspy.CopcReader.open(opened)
+    except _PARSE_ERRORS as exc:
+        raise fail(name, f"not a readable COPC file: its header or hierarchy is broken "
+                         f"({type(exc).__name__}: {exc}); index the survey again with "
+                         f"`pirqa index`") from None
+    return reader, size, name
+
+
+def check_copc(source, *, name: str | None = None) -> dict:
+    """Check a COPC file's header and octree hierarchy (no point is decompressed); return its
+    ``points`` and ``bounds`` (x0, y0, x1, y1). ``source`` as for :func:`read_copc`."""
+    reader, size, name = _open(source, name)
+    with reader:
+        header = reader.header
+        _check_hierarchy(name, reader, header, size)
+        lo, hi = header.mins, header.maxs
+        return {"points": int(header.point_count),
+                "bounds": [float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])]}
 
 
 def _check_hierarchy(path, reader: laspy.CopcReader, header: laspy.LasHeader,
@@ -419,13 +438,12 @@ def check_bounds(path: str | os.PathLike, bounds, *, structure: str | None = Non
 
 
 def _check_box(path, lo, hi, bounds, *, structure: str | None = None) -> None:
-    x0, y0, x1, y1 = (float(v) for v in bounds)
-    if x1 < lo[0] or x0 > hi[0] or y1 < lo[1] or y0 > hi[1]:
+    from pirqa.mcop.footprint import outside_survey
+
+    why = outside_survey(bounds, (lo[0], lo[1], hi[0], hi[1]))
+    if why:
         who = f"structure {structure!r}: " if structure else ""
-        raise fail(path, f"{who}the requested bounds x {x0:.2f}..{x1:.2f}, y {y0:.2f}..{y1:.2f} "
-                         f"lie outside the survey (x {lo[0]:.2f}..{hi[0]:.2f}, y {lo[1]:.2f}.."
-                         f"{hi[1]:.2f}); check that the footprint and the survey use the "
-                         f"same CRS")
+        raise fail(path, f"{who}the requested bounds {why}")
 
 
 def _to_cloud(path, points: laspy.ScaleAwarePointRecord, header: laspy.LasHeader,
@@ -466,4 +484,4 @@ def check_index_target(source: Path, target: Path) -> None:
         raise PirqaInputError("the folder does not exist", source=str(target.parent))
 
 
-__all__ = ["CloudReadError", "index_copc", "is_copc", "read_copc"]
+__all__ = ["CloudReadError", "check_copc", "index_copc", "is_copc", "read_copc"]

@@ -39,7 +39,8 @@ GPU_QUEUES = ("inference", "training")
 # the task that runs each job kind (task names, routed by their queue; no module named)
 JOB_TASKS: dict[str, str] = dict(zip(JOB_KINDS, ("pirqa.projection.project",
                                                  "pirqa.inference.complete",
-                                                 "pirqa.training.train"), strict=True))
+                                                 "pirqa.training.train",
+                                                 "pirqa.projection.index"), strict=True))
 # the projector renders a committed upload's top-down preview (pirqa.worker.preview)
 PREVIEW_TASK = "pirqa.projection.preview"
 RECONCILE_TASK = "pirqa.maintenance.reconcile"
