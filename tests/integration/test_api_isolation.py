@@ -56,6 +56,8 @@ def _bodies(ids) -> dict[tuple[str, str], dict]:
         ("patch", "/v1/sites/{site_id}"): {"json": {"description": "changed"}},
         ("post", "/v1/sites/{site_id}/structures"): {
             "json": {"name": "intruder", "footprint": WALL_FOOTPRINT}},
+        ("post", "/v1/sites/{site_id}/structures/import"): {
+            "json": {"footprints": WALL_FOOTPRINT}},
         ("patch", "/v1/structures/{structure_id}"): {"json": {"notes": "changed"}},
         ("put", "/v1/uploads/{upload_id}/parts/{n}"): {"content": bytes(TEST_PART_SIZE)},
         ("post", "/v1/sites"): {"json": {"name": "v", "crs": "EPSG:4326"}},

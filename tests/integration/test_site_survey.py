@@ -363,3 +363,45 @@ def test_deleting_the_survey_upload_deletes_its_index(stack: Stack, live_api: st
         with pytest.raises(ApiError, match="not committed|does not exist"):
             api.index_survey(row["id"], upload["id"])
 
+
+
+def test_a_footprint_collection_makes_a_site_s_structures_all_or_none(
+        live_api: str, site: dict, survey: dict) -> None:
+    features = []
+    for i, fp in enumerate(survey["footprints"]):
+        feature = json.loads(json.dumps(fp["features"][0]))
+        feature["properties"]["name"] = f"house {i}"
+        features.append(feature)
+    collection = {"type": "FeatureCollection", "features": features}
+    with PirqaClient(live_api, site["key"]) as api:
+        row = api.create_site("from a collection", "EPSG:32718")
+        path = f"/v1/sites/{row['id']}/structures/import"
+        twice = {"type": "FeatureCollection",
+                 "features": [*features, {**features[0], "properties": {"name": "house/3"}}]}
+        r = api.http.post(path, json={"footprints": twice})
+        assert r.status_code == 422, r.text
+        assert r.json()["error"]["message"] == (  # pirqa project --footprint's words
+            "two structures are named 'house 3' and 'house/3', which share the folder "
+            "'house_3'; give each its own name")
+        unnamed = {"type": "FeatureCollection", "features": [
+            *features[:2], {**features[2], "properties": {}}]}
+        r = api.http.post(path, json={"footprints": unnamed})
+        assert r.status_code == 422 and "feature 3 of 3 has no 'name'" in r.text
+        wait_for(lambda: api.http.get(f"/v1/uploads/{site['upload']['id']}/preview")
+                 .json()["state"] == "ready", timeout=60, what="the survey's preview")
+        far = json.loads(json.dumps(features[1]))
+        far["geometry"]["coordinates"] = [[x + 9_000, y] for x, y in
+                                          far["geometry"]["coordinates"]]
+        r = api.http.post(path, json={"footprints": {"type": "FeatureCollection",
+                                                     "features": [features[0], far]},
+                                      "upload_id": site["upload"]["id"]})
+        assert r.status_code == 422 and r.json()["error"]["code"] == "footprint_outside_cloud"
+        assert "structure 'house 1'" in r.json()["error"]["message"]
+        assert api.structures(row["id"]) == []  # none of those made anything
+        r = api.http.post(path, json={"footprints": collection,
+                                      "upload_id": site["upload"]["id"]})
+        assert r.status_code == 201, r.text
+        made = r.json()["items"]
+        assert [s["name"] for s in made] == [f"house {i}" for i in range(N_WALLS)]
+        assert [s["id"] for s in api.structures(row["id"])] == [s["id"] for s in made]
+        assert made[0]["expected_height_m"] == 1.5

@@ -169,6 +169,33 @@ def test_a_broken_hierarchy_is_a_clear_error(indexed, tmp_path, capsys):
     out = tmp_path / "x.npz"
     assert main(["project", str(broken), "--footprint", str(fp), "--out", str(out)]) == 2
     assert "broken" in capsys.readouterr().err and not out.exists()
+    # what the index job checks of a COPC upload, through a file object as from the store
+    with open(broken, "rb") as f, pytest.raises(CloudReadError, match="hierarchy is broken"):
+        copc.check_copc(f, name="broken.copc.laz")
+
+
+def test_check_copc_reads_the_header_and_hierarchy_only(site, indexed):
+    with open(indexed, "rb") as f:
+        summary = copc.check_copc(f)
+    world = site["survey"].world()
+    assert summary["points"] == len(world)
+    np.testing.assert_allclose(summary["bounds"], [*world.min(axis=0)[:2],
+                                                   *world.max(axis=0)[:2]], atol=1e-3)
+
+
+def test_a_collection_from_a_request_needs_a_name_for_each_structure(site):
+    from pirqa.mcop.footprint import split_footprints
+
+    obj = json.loads(site["geojson"].read_text())
+    parts = split_footprints(obj, source="footprints")
+    assert [(name, folder) for name, folder, _ in parts] == [("house 1", "house_1"),
+                                                             ("wall A", "wall_A")]
+    one = {"type": "FeatureCollection", "features": [
+        {**obj["features"][1], "properties": {"expected_height_m": 2.0}}]}
+    with pytest.raises(FootprintError, match="has no 'name' property"):
+        split_footprints(one, source="footprints")
+    [(name, folder, fp)] = split_footprints(one, default_name="from the file")
+    assert (name, folder, fp.expected_height_m) == ("from the file", "from_the_file", 2.0)
 
 
 def test_index_refuses_what_it_cannot_index(site, tmp_path, capsys):

@@ -2,14 +2,19 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Response
 
-from pirqa.db import Structure
+from pirqa.db import Site, Structure, Upload
 from services.api.audit import service as audit
 from services.api.deps import CurrentKey, SessionDep, StoreDep, require_writer
 from services.api.errors import COMMON_ERRORS, error_responses, not_found
 from services.api.pagination import LINK_HEADER, Page, PagingDep
 from services.api.sites import service as sites
 from services.api.structures import service
-from services.api.structures.schemas import StructureCreate, StructurePublic, StructureUpdate
+from services.api.structures.schemas import (
+    StructureCreate,
+    StructurePublic,
+    StructuresImport,
+    StructureUpdate,
+)
 from services.api.uploads import service as uploads
 
 router = APIRouter(tags=["structures"], responses=error_responses(*COMMON_ERRORS, 403, 404))
@@ -22,6 +27,21 @@ def _structure(session, key, structure_id: str) -> Structure:
     return row
 
 
+def _site_and_upload(session, key, site_id: str,
+                     upload_id: str | None) -> tuple[Site, Upload | None]:
+    """The site to add structures to (a writer's) and the upload they were drawn on."""
+    site = sites.get(session, team_id=key.team_id, site_id=site_id)
+    if site is None:
+        raise not_found("site", site_id)
+    require_writer(key)
+    upload = None
+    if upload_id is not None:
+        upload = uploads.get(session, team_id=key.team_id, upload_id=upload_id)
+        if upload is None:
+            raise not_found("upload", upload_id)
+    return site, upload
+
+
 @router.post("/v1/sites/{site_id}/structures", response_model=StructurePublic, status_code=201,
              responses=error_responses(422))
 def create_structure(site_id: str, body: StructureCreate, key: CurrentKey,
@@ -29,19 +49,28 @@ def create_structure(site_id: str, body: StructureCreate, key: CurrentKey,
     """Add a structure to a site; its footprint is validated as the MCOP core needs it.
 
     With ``upload_id``, a footprint off that upload's cloud is a 422."""
-    site = sites.get(session, team_id=key.team_id, site_id=site_id)
-    if site is None:
-        raise not_found("site", site_id)
-    require_writer(key)
-    upload = None
-    if body.upload_id is not None:
-        upload = uploads.get(session, team_id=key.team_id, upload_id=body.upload_id)
-        if upload is None:
-            raise not_found("upload", body.upload_id)
+    site, upload = _site_and_upload(session, key, site_id, body.upload_id)
     row = service.create(session, site=site, body=body, upload=upload)
     audit.record(session, key=key, action="structure.create", target_type="structure",
                  target_id=row.id, details={"site_id": site.id, "name": row.name})
     return row
+
+
+@router.post("/v1/sites/{site_id}/structures/import", response_model=Page[StructurePublic],
+             status_code=201, responses=error_responses(422))
+def import_structures(site_id: str, body: StructuresImport, key: CurrentKey,
+                      session: SessionDep) -> dict:
+    """Add every named structure of a footprint collection to a site, all or none.
+
+    The same rules as ``pirqa project --footprint``: each Feature named, no two names alike."""
+    site, upload = _site_and_upload(session, key, site_id, body.upload_id)
+    rows = service.create_many(session, site=site, body=body, upload=upload)
+    for row in rows:
+        audit.record(session, key=key, action="structure.create", target_type="structure",
+                     target_id=row.id, details={"site_id": site.id, "name": row.name},
+                     commit=False)
+    session.commit()
+    return {"items": rows, "total": len(rows), "next": None}
 
 
 @router.get("/v1/sites/{site_id}/structures", response_model=Page[StructurePublic],

@@ -20,6 +20,19 @@ class StructureCreate(BaseModel):
                     "off its cloud is refused (422 footprint_outside_cloud)")
 
 
+class StructuresImport(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    footprints: dict[str, Any] = Field(
+        description="GeoJSON FeatureCollection of up to 1000 structures, each Feature with a "
+                    "'name' property (names must differ) and optionally expected_height_m, in "
+                    "the site's CRS or one it declares (crs member), as `pirqa project "
+                    "--footprint` reads them")
+    upload_id: str | None = Field(
+        default=None, min_length=1, max_length=64,
+        description="the upload they were drawn on: a footprint off its cloud is refused "
+                    "(422 footprint_outside_cloud)")
+
+
 class StructureUpdate(BaseModel):
     model_config = ConfigDict(extra="forbid")
     name: str | None = Field(default=None, min_length=1, max_length=200)

@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+from datetime import timedelta
 from typing import Any
 
 import sqlalchemy as sa
@@ -9,7 +10,7 @@ from sqlalchemy.orm import Session
 from pirqa.db import Job, Site, Structure, Upload, utcnow
 from pirqa.sanitize import clean_name
 from pirqa.storage import ObjectStore
-from services.api.structures.schemas import StructureCreate, StructureUpdate
+from services.api.structures.schemas import StructureCreate, StructuresImport, StructureUpdate
 
 
 def validate_footprint(obj: dict[str, Any], *, site_crs: str | None
@@ -58,6 +59,41 @@ def create(session: Session, *, site: Site, body: StructureCreate,
     session.add(row)
     session.commit()
     return row
+
+
+MAX_IMPORT = 1000  # structures one import may create
+
+
+def create_many(session: Session, *, site: Site, body: StructuresImport,
+                upload: Upload | None = None) -> list[Structure]:
+    """Add every named structure of a footprint collection, all or none (a duplicate name,
+    a bad footprint or one off ``upload``'s cloud creates nothing)."""
+    from pirqa.mcop.footprint import split_footprints
+    from services.api.errors import Invalid
+    from services.api.uploads.service import check_footprint_on
+
+    features = body.footprints.get("features")
+    if isinstance(features, list) and len(features) > MAX_IMPORT:
+        raise Invalid(f"footprints: {len(features)} features, more than the {MAX_IMPORT} one "
+                      "import may create; split the collection")
+    parts = split_footprints(body.footprints, site.crs, source="footprints")
+    now = utcnow()
+    rows = []
+    for i, (name, _folder, fp) in enumerate(parts):
+        collection = fp.geojson
+        if upload is not None:
+            try:
+                check_footprint_on(upload, collection)
+            except Invalid as exc:
+                raise Invalid(f"structure {name!r}: {exc.message}", code=exc.code) from None
+        rows.append(Structure(team_id=site.team_id, site_id=site.id,
+                              name=clean_name(name, field="name"), footprint=collection,
+                              expected_height_m=fp.expected_height_m,
+                              # a microsecond apart: the site lists them in the file's order
+                              created_at=now + timedelta(microseconds=i), updated_at=now))
+    session.add_all(rows)
+    session.commit()
+    return rows
 
 
 def update(session: Session, *, structure: Structure, body: StructureUpdate) -> Structure:

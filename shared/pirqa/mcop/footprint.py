@@ -242,15 +242,30 @@ def load_footprints(path: str | Path, crs: str | None = None) -> list[tuple[str,
     the cloud has none), before it is checked.
     """
     path = Path(path)
-    obj = _read_json(path)
+    return [(folder, footprint) for _, folder, footprint in
+            split_footprints(_read_json(path), crs, source=str(path), default_name=path.stem)]
+
+
+def split_footprints(obj, crs: str | None = None, *, source: str | None = None,
+                     default_name: str | None = None) -> list[tuple[str, str, Footprint]]:
+    """The structures of a GeoJSON object of one or many: ``[(name, folder, Footprint)]``.
+
+    What :func:`load_footprints` reads from a file, and the API from a request: with one
+    Feature, ``default_name`` stands in for a missing ``name`` property (None: it needs
+    one); with several, each needs a ``name``, and no two may share a folder name.
+    """
     features = obj.get("features") if isinstance(obj, dict) else None
     if not isinstance(features, list) or len(features) <= 1:
         if isinstance(obj, dict):
-            obj = in_crs(obj, crs, source=str(path))
-        footprint = parse_footprint(obj, source=str(path))
-        name = footprint.geojson["features"][0].get("properties", {}) or {}
-        return [(safe_name(str(name.get("name") or path.stem)) or "structure", footprint)]
-    out: list[tuple[str, Footprint]] = []
+            obj = in_crs(obj, crs, source=source)
+        footprint = parse_footprint(obj, source=source)
+        props = footprint.geojson["features"][0].get("properties", {}) or {}
+        name = str(props["name"]) if props.get("name") else default_name
+        if not name:
+            raise FootprintError("the feature has no 'name' property; name each structure",
+                                 source=source)
+        return [(name, safe_name(name) or "structure", footprint)]
+    out: list[tuple[str, str, Footprint]] = []
     seen: dict[str, str] = {}
     for i, feature in enumerate(features):
         props = (feature.get("properties") or {}) if isinstance(feature, dict) else {}
@@ -258,12 +273,12 @@ def load_footprints(path: str | Path, crs: str | None = None) -> list[tuple[str,
         if not isinstance(name, str) or not safe_name(name):
             raise FootprintError(f"feature {i + 1} of {len(features)} has no 'name' property; "
                                  f"a file of several structures names each one",
-                                 source=str(path))
+                                 source=source)
         folder = safe_name(name)
         if folder in seen:
             raise FootprintError(f"two structures are named {seen[folder]!r} and {name!r}, "
                                  f"which share the folder {folder!r}; give each its own name",
-                                 source=str(path))
+                                 source=source)
         seen[folder] = name
         one = {"type": "FeatureCollection", "features": [feature]}
         if "crs" in obj:
@@ -271,8 +286,8 @@ def load_footprints(path: str | Path, crs: str | None = None) -> list[tuple[str,
         try:
             footprint = _parse(in_crs(one, crs))
         except FootprintError as exc:
-            raise FootprintError(f"structure {name!r}: {exc.message}", source=str(path)) from None
-        out.append((folder, footprint))
+            raise FootprintError(f"structure {name!r}: {exc.message}", source=source) from None
+        out.append((name, folder, footprint))
     return out
 
 
