@@ -26,6 +26,7 @@ def project(ctx: JobContext) -> None:
     from pirqa.mcop import crop_to_footprint, parse_footprint, project_cloud, save_mcop
     from pirqa.mcop.footprint import footprint_bounds
     from pirqa.mcop.preview import write_previews
+    from pirqa.mcop.project import DEFAULT_PIXEL_SIZE
     from pirqa.mcop.units import Lengths, cloud_frame, crs_units
 
     params: ProjectParams = parse_params("project", ctx.job.params)
@@ -41,7 +42,7 @@ def project(ctx: JobContext) -> None:
         pixel_size=params.pixel_size, crop_buffer=params.crop_buffer_m,
         camera_distance=params.camera_distance,
         guide=guide_in_metres(params.guide_height, job, footprint.expected_height_m)),
-        source=job.upload_filename)
+        source=job.upload_filename, default_pixel_size=DEFAULT_PIXEL_SIZE)
     footprint, lengths = frame.footprint, frame.lengths
     with ctx.stage("crop", until=0.45):
         cloud = crop_to_footprint(cloud, footprint, buffer_m=lengths.crop_buffer)

@@ -160,9 +160,9 @@ class _Params(BaseModel):
 class ProjectParams(_Params):
     """Params of a ``project`` job: the structure's cloud cut out and projected to MCOP."""
 
-    pixel_size: float = Field(0.02, ge=0.002, le=0.5, allow_inf_nan=False,
-                              description="pixel size in metres (in the cloud's own units "
-                                          "when its CRS is not metric, after conversion)")
+    pixel_size: float | None = Field(None, ge=0.002, le=0.5, allow_inf_nan=False,
+                                     description="metres; default 0.02, coarser where the "
+                                                 "guide needs it")
     height_px: int | None = Field(None, ge=32, le=4096,
                                   description="image height; default: what holds the guide")
     camera_distance: float = Field(0.25, ge=0.01, le=5.0, allow_inf_nan=False)

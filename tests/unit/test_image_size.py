@@ -102,3 +102,29 @@ def test_a_guide_no_image_can_hold_is_refused():
     with pytest.raises(PirqaInputError, match="check the guide"):
         size_image(1e9, pixel_size=0.02, height_px=None, pixel_size_given=False, shape=shape,
                    camera_distance=0.25, top_width=0.8)
+
+
+def test_pirqa_project_chooses_the_pixel_it_was_not_given(tmp_path):
+    """`pirqa project --height-px 256` under a 12 m guide: the pixel it was not given is chosen
+    to hold the guide (its default of 0.02 m counted as set once, and the command failed)."""
+    import json
+
+    from pirqa.cli import main
+    from pirqa.io import write_cloud
+    from pirqa.mcop import load_mcop
+
+    sample = make_structure("wall", seed=5, n_points=40_000, height_m=3.0)
+    write_cloud(tmp_path / "wall.ply", sample.input)
+    (tmp_path / "wall.geojson").write_text(json.dumps(sample.footprint))
+    out = tmp_path / "wall.npz"
+    assert main(["project", str(tmp_path / "wall.ply"), "--footprint",
+                 str(tmp_path / "wall.geojson"), "--out", str(out), "--guide-height", "12",
+                 "--height-px", "256"]) == 0
+    image = load_mcop(out)
+    assert image.height == 256 and image.pixel_size > 0.02
+    assert image.meta["image_size"]["chosen"] == "pixel_size" and turns_at_guide(image)
+    # a pixel the user does give is kept, and one that cannot hold the guide is refused
+    assert main(["project", str(tmp_path / "wall.ply"), "--footprint",
+                 str(tmp_path / "wall.geojson"), "--out", str(tmp_path / "no.npz"),
+                 "--guide-height", "12", "--height-px", "256", "--pixel-size", "0.02"]) == 2
+    assert not (tmp_path / "no.npz").exists()

@@ -29,7 +29,7 @@ def test_kinds_are_defined_once() -> None:
 def test_defaults_of_each_kind() -> None:
     p = parse_params("project", {})
     assert (p.pixel_size, p.height_px, p.camera_distance, p.crop_buffer_m, p.guide_height) == (
-        0.02, None, 0.25, 1.5, None)
+        None, None, 0.25, 1.5, None)  # the image's size: chosen to hold the guide
     c = parse_params("complete", None)
     assert (c.method, c.adapt_minutes, c.min_observed, c.mesh, c.mesh_depth, c.tile) == (
         "model", 3.0, 0.10, True, 9, 1024)

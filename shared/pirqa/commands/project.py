@@ -15,7 +15,8 @@ def register(sub) -> None:
     p.add_argument("--out", required=True,
                    help="output MCOP file (.npz); for several structures a folder that "
                         "gets NAME.npz for each")
-    p.add_argument("--pixel-size", type=float, default=0.02, help="metres per pixel (0.02)")
+    p.add_argument("--pixel-size", type=float, default=None,
+                   help="metres per pixel (default 0.02, coarser if the guide needs it)")
     p.add_argument("--height-px", type=int, default=None,
                    help="image height in pixels (default: 256 or 384, whichever fits)")
     p.add_argument("--guide-height", type=guide, default=None,
@@ -54,7 +55,7 @@ def run(args) -> int:
 
 def _project(args, footprint, cloud, out) -> None:
     from pirqa.mcop import crop_to_footprint, project_cloud, save_mcop
-    from pirqa.mcop.project import parse_guide
+    from pirqa.mcop.project import DEFAULT_PIXEL_SIZE, parse_guide
     from pirqa.mcop.units import Lengths, cloud_frame
     from pirqa.progress import step
 
@@ -64,7 +65,8 @@ def _project(args, footprint, cloud, out) -> None:
         else footprint.expected_height_m
     frame = cloud_frame(cloud.crs, footprint, Lengths(
         pixel_size=args.pixel_size, crop_buffer=args.crop_buffer,
-        camera_distance=args.camera_distance, guide=guide), source=args.cloud)
+        camera_distance=args.camera_distance, guide=guide), source=args.cloud,
+        default_pixel_size=DEFAULT_PIXEL_SIZE)
     footprint, lengths = frame.footprint, frame.lengths
     with step("cropping by the footprint"):
         cloud = crop_to_footprint(cloud, footprint, buffer_m=lengths.crop_buffer)
