@@ -194,6 +194,44 @@ def test_site_jobs_one_per_structure_share_the_index(live_api: str, site: dict) 
             assert "completed.laz" in {a["name"] for a in api.artifacts(j["id"])}
 
 
+def test_site_jobs_with_an_idempotency_key_are_submitted_once(live_api: str, site: dict) -> None:
+    path = f"/v1/sites/{site['site']['id']}/jobs"
+    two = [s["id"] for s in site["structures"][5:7]]
+    body = {"kind": "project", "structure_ids": two, "params": {"pixel_size": 0.05}}
+    with PirqaClient(live_api, site["key"]) as api:
+        indexed(api, site)
+        first = api.http.post(path, json=body, headers={"Idempotency-Key": "batch-1"})
+        assert first.status_code == 202, first.text
+        before = job_count(api)
+        again = api.http.post(path, json=body, headers={"Idempotency-Key": "batch-1"})
+        assert again.status_code == 200
+        assert [j["id"] for j in again.json()["items"]] == \
+            [j["id"] for j in first.json()["items"]]
+        other = api.http.post(path, json={**body, "params": {"pixel_size": 0.04}},
+                              headers={"Idempotency-Key": "batch-1"})
+        assert other.status_code == 409 and "batch-1" in other.json()["error"]["message"]
+        fewer = api.http.post(path, json={**body, "structure_ids": two[:1]},
+                              headers={"Idempotency-Key": "batch-1"})
+        assert fewer.status_code == 409
+        assert job_count(api) == before
+        for j in first.json()["items"]:
+            assert api.wait_job(j["id"], timeout=120, poll=0.3)["state"] == "succeeded"
+        # at once from four clients: one set of jobs, each client answered with it
+        from concurrent.futures import ThreadPoolExecutor
+
+        def post(_):
+            with PirqaClient(live_api, site["key"]) as c:
+                return c.http.post(path, json={**body, "structure_ids": two[::-1]},
+                                   headers={"Idempotency-Key": "batch-2"})
+
+        with ThreadPoolExecutor(4) as pool:
+            answers = list(pool.map(post, range(4)))
+        assert sorted(r.status_code for r in answers) == [200, 200, 200, 202], \
+            [r.text for r in answers]
+        assert len({tuple(j["id"] for j in r.json()["items"]) for r in answers}) == 1
+        assert job_count(api) == before + 2
+
+
 def test_site_jobs_refuse_bad_structures_and_submit_nothing(stack: Stack, live_api: str,
                                                             site: dict) -> None:
     from fixtures_services import admin

@@ -53,14 +53,19 @@ def submit_job(body: JobCreate, key: WriterKey, session: SessionDep, settings: S
 
 
 @router.post("/v1/sites/{site_id}/jobs", response_model=Page[JobPublic], status_code=202,
-             responses=error_responses(409, 413, 422, 429))
+             responses={200: {"description": "the jobs submitted earlier with this "
+                                             "Idempotency-Key", "model": Page[JobPublic]},
+                        **error_responses(409, 413, 422, 429)})
 def submit_site_jobs(site_id: str, body: SiteJobsCreate, key: CurrentKey, session: SessionDep,
-                     settings: SettingsDep, background: BackgroundTasks) -> dict:
+                     settings: SettingsDep, response: Response, background: BackgroundTasks,
+                     idempotency_key: Annotated[str | None, Header(alias="Idempotency-Key")]
+                     = None) -> dict:
     """Submit one project or complete job per listed structure of the site (every structure
     without ``structure_ids``), all with the same params, on the site's survey.
 
     All or nothing: a structure of another team (404), of another site or off the survey
-    (422) submits none. The answer lists the jobs, in the order of ``structure_ids``."""
+    (422) submits none. The answer lists the jobs, in the order of ``structure_ids``;
+    repeating the request with the same Idempotency-Key returns the same jobs (200)."""
     site = sites.get(session, team_id=key.team_id, site_id=site_id)
     if site is None:
         raise not_found("site", site_id)
@@ -71,10 +76,12 @@ def submit_site_jobs(site_id: str, body: SiteJobsCreate, key: CurrentKey, sessio
                      details={"kind": job.kind, "structure_id": job.structure_id,
                               "upload_id": job.upload_id, "site_id": site_id}, commit=False)
 
-    made = service.submit_for_site(session, site=site, request=body,
-                                   max_attempts=settings.job_max_attempts,
-                                   retry_after_s=settings.quota_retry_after_s,
-                                   on_create=audited, send_later=background.add_task)
+    made, created = service.submit_for_site(session, site=site, request=body,
+                                            max_attempts=settings.job_max_attempts,
+                                            retry_after_s=settings.quota_retry_after_s,
+                                            idempotency_key=idempotency_key,
+                                            on_create=audited, send_later=background.add_task)
+    response.status_code = 202 if created else 200
     return {"items": made, "total": len(made), "next": None}
 
 

@@ -5,6 +5,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from sqlalchemy import Select, literal, select
+from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from pirqa import jobs, versions
@@ -146,6 +147,14 @@ def _twin(job: Job, body: _Request, idempotency_key: str | None) -> tuple[Job, b
     return job, False
 
 
+def _clean_key(key: str, *, limit: int) -> str:
+    """An Idempotency-Key header, stripped; 422 unless 1 to ``limit`` printable characters."""
+    key = key.strip()
+    if not 1 <= len(key) <= limit or not key.isprintable():
+        raise Invalid(f"the Idempotency-Key header must be 1 to {limit} printable characters")
+    return key
+
+
 def _same_index(session: Session, job: Job, body: _Request, *, site: Site | None,
                 retry_after_s: int) -> tuple[Job, bool]:
     """A second index job of an upload: the first one answers (a failed or cancelled one is
@@ -178,9 +187,7 @@ def submit(session: Session, *, team_id: str, request: JobCreate, idempotency_ke
     """
     body = _Request.of(request)
     if idempotency_key is not None:
-        idempotency_key = idempotency_key.strip()
-        if not 1 <= len(idempotency_key) <= 255 or not idempotency_key.isprintable():
-            raise Invalid("the Idempotency-Key header must be 1 to 255 printable characters")
+        idempotency_key = _clean_key(idempotency_key, limit=255)
     site = None
     if body.kind == "index":  # one index per upload: the upload's own key, not the client's
         idempotency_key = jobs.index_key(str(body.upload_id))
@@ -332,14 +339,53 @@ def _check_survey_indexed(session: Session, *, site: Site, upload_id: str) -> No
                    "whole", code="survey_not_indexed")
 
 
+def _site_twins(session: Session, *, site: Site, request: SiteJobsCreate,
+                idempotency_key: str) -> tuple[list[str], list[Job] | None]:
+    """The jobs' keys and, when this very request made them before, those jobs; 409 when
+    the key was used for another request.
+
+    Each job's key is the header's, a digest of the request (kind, upload, params, model
+    and the structures) and its structure, so a reuse of the header for anything else
+    (another list, a subset, other params) is told apart from a repeat."""
+    import hashlib
+    import json
+
+    ids = request.structure_ids or list(session.scalars(
+        select(Structure.id).where(Structure.site_id == site.id)
+        .order_by(Structure.created_at, Structure.id)))
+    what = [request.kind, request.upload_id or site.survey_upload_id,
+            getattr(request, "model_version_id", None), stored_params(request.params), ids]
+    digest = hashlib.sha256(json.dumps(what, sort_keys=True).encode()).hexdigest()[:12]
+    keys = [f"{idempotency_key}:{digest}:{i}" for i in ids]
+    found = {j.idempotency_key: j for j in session.scalars(select(Job).where(
+        Job.team_id == site.team_id,
+        Job.idempotency_key.startswith(f"{idempotency_key}:", autoescape=True)))}
+    if not found:
+        return keys, None
+    if set(found) != set(keys):
+        raise Conflict(f"the Idempotency-Key {idempotency_key!r} was used for other jobs "
+                       "(other structures, kind, upload or params); use a new key for new "
+                       "jobs")
+    return keys, [found[k] for k in keys]
+
+
 def submit_for_site(session: Session, *, site: Site, request: SiteJobsCreate,
                     max_attempts: int, retry_after_s: int = 30,
+                    idempotency_key: str | None = None,
                     on_create: Callable[[Job], None] | None = None,
-                    send_later: Callable[..., None] | None = None) -> list[Job]:
+                    send_later: Callable[..., None] | None = None) -> tuple[list[Job], bool]:
     """Create one job per structure (all or none: every input is checked first, the rows
     commit in one transaction), then send their messages (after the answer with
-    ``send_later``)."""
+    ``send_later``); return (jobs, created). With ``idempotency_key``, each job is keyed by
+    it and its structure, and repeating the request returns the same jobs."""
     team_id = site.team_id
+    keys: list[str] | None = None
+    if idempotency_key is not None:
+        idempotency_key = _clean_key(idempotency_key, limit=200)  # + digest + structure
+        keys, twins = _site_twins(session, site=site, request=request,
+                                  idempotency_key=idempotency_key)
+        if twins is not None:
+            return twins, False
     upload_id = request.upload_id or site.survey_upload_id
     if upload_id is None:
         raise Invalid(f"site {site.id} has no survey yet: index its upload first (POST /v1/jobs "
@@ -364,19 +410,34 @@ def submit_for_site(session: Session, *, site: Site, request: SiteJobsCreate,
     check_room_for_outputs(session, team_id=team_id)
     check_jobs(session, team_id=team_id, retry_after_s=retry_after_s, adding=len(rows))
     params = stored_params(request.params)
+    if keys is not None and len(keys) != len(rows):  # a structure came or went meanwhile
+        raise Conflict("the site's structures changed while the jobs were submitted; "
+                       "submit again")
     made = [jobs.new_job(team_id=team_id, kind=request.kind, structure_id=row.id,
                          upload_id=upload_id, params=params, max_attempts=max_attempts,
-                         model_version_id=model_version_id, task_id=send.new_task_id())
-            for row in rows]
+                         model_version_id=model_version_id, task_id=send.new_task_id(),
+                         idempotency_key=keys[i] if keys is not None else None)
+            for i, row in enumerate(rows)]
     session.add_all(made)
-    session.flush()
-    for job in made:
-        if on_create is not None:
-            on_create(job)
-    session.commit()
+    try:
+        session.flush()
+        for job in made:
+            if on_create is not None:
+                on_create(job)
+        session.commit()
+    except IntegrityError:
+        # a concurrent request with the same key made them first: answer its jobs
+        session.rollback()
+        if idempotency_key is None:
+            raise
+        _keys, twins = _site_twins(session, site=site, request=request,
+                                   idempotency_key=idempotency_key)
+        if twins is None:
+            raise
+        return twins, False
     for job in made:
         if send_later is not None:
             send_later(send.send_job, job.id, job.kind, task_id=job.task_id)
         else:
             send.send_job(job.id, job.kind, task_id=job.task_id)
-    return made
+    return made, True
