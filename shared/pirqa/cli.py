@@ -52,6 +52,9 @@ def _named_command(argv: list[str]) -> str | None:
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     parser = build_parser(_named_command(argv))
+    # a command that runs others (warmup) gets this function, so that no command module
+    # imports the command line back (an import cycle)
+    parser.set_defaults(run_command=main)
     args = parser.parse_args(argv)
     try:
         code = args.func(args)

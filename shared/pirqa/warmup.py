@@ -24,6 +24,7 @@ import io
 import os
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -59,10 +60,10 @@ def _dispatchers() -> list[Any]:
             if isinstance(obj, CPUDispatcher)]
 
 
-def compile_kernels() -> dict[str, Any]:
-    """Run the worker's commands on small inputs; how many kernels compiled or loaded."""
-    from pirqa.cli import main
-
+def compile_kernels(main: Callable[[list[str]], int]) -> dict[str, Any]:
+    """Run the worker's commands on small inputs through ``main`` (``pirqa.cli.main``,
+    handed in: the library does not import the command line); how many kernels compiled
+    or loaded."""
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="pirqa-warmup-") as d:
         for line in _COMMANDS:

@@ -16,5 +16,5 @@ def register(sub) -> None:
 def run(args) -> int:
     from pirqa.warmup import compile_kernels, main_report
 
-    print(main_report(compile_kernels()))
+    print(main_report(compile_kernels(args.run_command)))
     return 0

@@ -26,7 +26,6 @@ from typing import Any
 import numpy as np
 
 from pirqa.errors import FootprintError
-from pirqa.mcop.units import METRES, Units
 
 # |x|, |y| beyond this is no map coordinate (Web Mercator stops at 2e7 m); refusing it keeps
 # shapely's buffer and the rasters finite
@@ -386,7 +385,7 @@ def _interp_curve(poly: np.ndarray, cum: np.ndarray, s: np.ndarray) -> np.ndarra
 
 def base_curve(footprint: Footprint, origin_xy: np.ndarray, *, pixel_size: float,
                corner_radius: float = 0.5, end_extension: float = 1.0,
-               units: Units = METRES) -> BaseCurve:
+               units: Any = None) -> BaseCurve:
     """Build the rounded, resampled base curve of a footprint in local coordinates.
 
     Parameters
@@ -400,8 +399,9 @@ def base_curve(footprint: Footprint, origin_xy: np.ndarray, *, pixel_size: float
         Radius of the arcs that replace corners.
     end_extension : float
         How far an open line is extended past each end, so that wall ends are imaged.
-    units : Units
-        The cloud's units, which every length here is in (messages speak metres).
+    units : pirqa.mcop.units.Units, optional
+        The cloud's units, which every length here is in (messages speak metres); None:
+        metres. (Not imported here: the units module reads footprints.)
     """
     pts = np.asarray(footprint.coords, dtype=np.float64) - np.asarray(origin_xy)[:2]
     closed = footprint.closed
@@ -430,8 +430,9 @@ def base_curve(footprint: Footprint, origin_xy: np.ndarray, *, pixel_size: float
     columns = round(length / pixel_size) if closed else math.ceil(length / pixel_size)
     width = max(1, int(columns))
     if width > MAX_COLUMNS:
-        raise FootprintError(f"the footprint is {length * units.horizontal:,.0f} m long: at a "
-                             f"pixel size of {pixel_size * units.horizontal:.4g} m its image "
+        metres = units.horizontal if units is not None else 1.0
+        raise FootprintError(f"the footprint is {length * metres:,.0f} m long: at a "
+                             f"pixel size of {pixel_size * metres:.4g} m its image "
                              f"would have {width:,} columns, more than "
                              f"{MAX_COLUMNS:,}; split the structure into parts or use a larger "
                              "pixel size")

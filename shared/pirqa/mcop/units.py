@@ -37,13 +37,12 @@ class Units:
 
     def guide(self, guide: Any) -> Any:
         """A guide (height, heights, or a profile of distances and heights) in the cloud's units."""
-        from pirqa.mcop.project import GuideProfile
-
         if guide is None or self.metric:
             return guide
-        if isinstance(guide, GuideProfile):
-            return GuideProfile(tuple(d / self.horizontal for d in guide.distances_m),
-                                tuple(h / self.vertical for h in guide.heights_m))
+        if hasattr(guide, "distances_m"):  # a pirqa.mcop.project.GuideProfile (which
+            # imports this module: not imported back)
+            return type(guide)(tuple(d / self.horizontal for d in guide.distances_m),
+                               tuple(h / self.vertical for h in guide.heights_m))
         if isinstance(guide, list | tuple):
             return [float(h) / self.vertical for h in guide]
         return float(guide) / self.vertical
