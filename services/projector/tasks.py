@@ -95,6 +95,8 @@ def index(ctx: JobContext) -> None:
             path = ctx.download(upload.key, "survey.laz")
         except ObjectNotFoundError:
             raise upload_gone(upload.filename) from None
+    budget = points_budget(ctx.settings.max_index_points, upload.team_max_points)
+    _check_index_budget(path, upload.filename, budget)
     target = ctx.workdir / INDEX_ARTIFACT
     with ctx.stage("index", until=0.9) as stage:
         shown = [0.0]
@@ -107,9 +109,7 @@ def index(ctx: JobContext) -> None:
 
         try:
             report = index_copc(path, target, node_points=params.node_points,
-                                max_points=points_budget(ctx.settings.max_job_points,
-                                                         upload.team_max_points),
-                                progress=progress)
+                                max_points=budget, progress=progress)
         except PirqaInputError as exc:  # named by the user's file, not the worker's copy
             raise type(exc)(exc.message, source=upload.filename) from None
         finally:
@@ -120,6 +120,19 @@ def index(ctx: JobContext) -> None:
     record_result(ctx.job.id, {"copc": "artifact", "bytes": target.stat().st_size,
                                **{k: report[k] for k in ("points", "nodes", "levels",
                                                          "bounds")}})
+
+
+def _check_index_budget(path, filename: str, budget: int) -> None:
+    """Refuse a survey whose header declares more points than an index job may write (what
+    the header cannot tell, index_copc reports in its own words)."""
+    from pirqa.io.copc import declared_points
+
+    n = declared_points(path)
+    if n is not None and n > budget:
+        raise PirqaInputError(f"the survey holds {n:,} points, more than the {budget:,} an "
+                              "index job may write; split it into parts, or ask an operator "
+                              "to raise the limit (PIRQA_MAX_INDEX_POINTS, or the team's "
+                              "quota_job_points)", source=filename)
 
 
 @app.task(name=PREVIEW_TASK, bind=True, ignore_result=True, max_retries=6)

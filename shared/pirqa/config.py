@@ -69,6 +69,9 @@ class Settings:
     # the most points one job may read (checked from the file's header before decoding; a
     # team's quota_job_points can lower it): about 24 bytes a point in memory, more with extras
     max_job_points: int = 40_000_000
+    # the most points an index job may write into COPC: its memory stays bounded (a chunk and
+    # a tile), but the survey is spilled to the worker's disk (about 30 bytes a point) first
+    max_index_points: int = 500_000_000
     # a queued job not picked up, or a running job without heartbeat, for this long is lost
     job_lost_after_s: int = 120
     heartbeat_interval_s: int = 15
@@ -137,7 +140,7 @@ class Settings:
         if not self.database_url:
             object.__setattr__(self, "database_url", f"sqlite:///{self.data_dir / 'pirqa.db'}")
         for name in ("max_upload_bytes", "part_size", "presign_ttl_s", "job_max_attempts",
-                     "max_job_points",
+                     "max_job_points", "max_index_points",
                      "visibility_timeout_s", "task_soft_time_limit_s", "task_time_limit_s",
                      "upload_retention_s", "retention_interval_s", "auth_fail_burst",
                      "auth_fail_per_minute", "quota_retry_after_s", "api_workers", "db_pool_size",

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import struct
+import urllib.request
 from pathlib import Path
 
 import numpy as np
@@ -96,8 +97,8 @@ def indexed(api: PirqaClient, site: dict) -> dict:
     return done
 
 
-def test_an_upload_is_indexed_once_and_becomes_the_site_s_survey(live_api: str, site: dict,
-                                                                 survey: dict) -> None:
+def test_an_upload_is_indexed_once_and_becomes_the_site_s_survey(
+        stack: Stack, live_api: str, site: dict, survey: dict) -> None:
     with PirqaClient(live_api, site["key"]) as api:
         first = api.http.post("/v1/jobs", json={"kind": "index", "site_id": site["site"]["id"],
                                                 "upload_id": site["upload"]["id"],
@@ -111,6 +112,14 @@ def test_an_upload_is_indexed_once_and_becomes_the_site_s_survey(live_api: str, 
         assert done["stage"] == "done" and done["progress"] == 1.0
         result = done["result"]
         assert result["copc"] == "artifact" and result["points"] == survey["points"]
+        # its stages, as the projection worker reports them
+        from pirqa.metrics import parse_exposition
+
+        port = stack.metrics_ports["projection"]
+        text = urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=10).read()
+        stages = {lab["stage"] for lab, _ in parse_exposition(text.decode())[
+            "pirqa_job_stage_duration_seconds_count"] if lab["kind"] == "index"}
+        assert stages == {"download", "index", "store"}
         arts = {a["name"]: a for a in api.artifacts(job["id"])}
         assert set(arts) == {"survey.copc.laz"} and arts["survey.copc.laz"]["size_bytes"] == \
             result["bytes"]
@@ -382,6 +391,35 @@ def test_bounds_outside_the_survey_fail_a_job_that_passed_the_door(
         assert "lie outside the survey" in done["error"] and "same CRS" in done["error"]
         assert api.artifacts(job.id) == []
         assert _store_keys(stack, f"teams/{job.team_id}/jobs/{job.id}/") == []
+
+
+def test_a_survey_beyond_the_index_budget_is_refused_before_it_is_spilled(
+        stack: Stack, live_api: str, survey: dict) -> None:
+    from sqlalchemy import update
+
+    from pirqa.db import Team, make_engine
+
+    key = member_key(stack, "survey-small-quota")
+    with PirqaClient(live_api, key) as api:
+        row = api.create_site("too big", "EPSG:32718")
+        team_id = api._json(api.http.get("/v1/me"), 200)["team"]["id"]
+        engine = make_engine(stack.database_url)
+        try:
+            with Session(engine) as session:
+                session.execute(update(Team).where(Team.id == team_id)
+                                .values(quota_job_points=100_000))
+                session.commit()
+        finally:
+            engine.dispose()
+        upload = api.upload_file(survey["path"])
+        job = api.index_survey(row["id"], upload["id"], FAST)
+        done = api.wait_job(job["id"], timeout=120, poll=0.2)
+        assert done["state"] == "failed" and done["stage"] == "download"
+        assert done["error"] == (
+            f"survey.laz: the survey holds {survey['points']:,} points, more than the 100,000 "
+            "an index job may write; split it into parts, or ask an operator to raise the "
+            "limit (PIRQA_MAX_INDEX_POINTS, or the team's quota_job_points).")
+        assert _store_keys(stack, f"teams/{team_id}/jobs/{job['id']}/") == []
 
 
 def test_deleting_the_survey_upload_deletes_its_index(stack: Stack, live_api: str,

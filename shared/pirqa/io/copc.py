@@ -284,6 +284,16 @@ def index_copc(source: str | os.PathLike, target: str | os.PathLike, *,
             "bounds": [float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])]}
 
 
+def declared_points(path: str | os.PathLike) -> int | None:
+    """The point count a LAS/LAZ file's header declares; None if it is not readable as one
+    (:func:`index_copc` then says why)."""
+    try:
+        with laspy.open(str(path)) as reader:
+            return int(reader.header.point_count)
+    except _PARSE_ERRORS:
+        return None
+
+
 def copclib_errors() -> tuple[type[BaseException], ...]:
     """What copclib raises on a write it cannot make (it reports through RuntimeError)."""
     return (RuntimeError,)
