@@ -23,7 +23,7 @@ from sqlalchemy.orm import Session
 import pirqa.queue as q
 from pirqa import versions
 from pirqa.db import Job, make_engine
-from pirqa.jobs import create_job, list_artifacts, mark_enqueued
+from pirqa.jobs import create_job, list_artifacts, mark_enqueued, start_attempt, succeed
 from pirqa.storage import store_from_settings
 
 pytestmark = pytest.mark.integration
@@ -45,6 +45,10 @@ def _version(session: Session, store, team_id: str, data: bytes) -> str:
                                checkpoint_sha256=versions.sha256_bytes(data),
                                checkpoint_bytes=len(data))
     assert versions.settle(session, row.id, read=store.get_bytes).state == versions.ACTIVE
+    # the job ends as its training has (after the version is settled: the beat fails a
+    # training version whose job ended); left queued, the reconciler would send it to run
+    start_attempt(session, job.id, task_id=None)
+    succeed(session, job.id)
     return row.id
 
 

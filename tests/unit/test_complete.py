@@ -97,9 +97,9 @@ def test_target_height_sets_the_restored_height():
     sample = make_structure("wall", seed=9102, n_points=40_000, height_m=2.0)
     fp = parse_footprint(sample.footprint)
     tops = {}
-    for target in (2.0, 2.8):
+    for target in (2.0, 2.8):  # 4 cm pixels: a quarter of the default's to inpaint
         result = complete_structure(sample.input, fp, generator, guide=target, mesh=False,
-                                    tile=256)
+                                    tile=256, pixel_size=0.04)
         assert np.allclose(result.image_out.guide, target)
         assert np.array_equal(result.image_out.rotation, result.image_in.rotation)
         flags = result.cloud.extra["synthesised"].astype(bool)

@@ -31,6 +31,27 @@ def wall():
 
 
 @pytest.fixture(scope="module")
+def fill(wall):
+    """``fill(method)``: the wall completed by a classical method (guide 2 m, no mesh), once
+    per method for the module (PatchMatch takes seconds)."""
+    cloud, fp, _ = wall
+    done: dict = {}
+
+    def get(method: str):
+        if method not in done:
+            done[method] = complete_structure(cloud, fp, None, method=method, mesh=False,
+                                              guide=2.0)
+        return done[method]
+
+    return get
+
+
+# the adaptation tests' image: 128 rows of 4 cm hold the 2 m guide in a quarter of the
+# default image's pixels (what they show does not depend on the pixel)
+SMALL = {"pixel_size": 0.04, "height_px": 128}
+
+
+@pytest.fixture(scope="module")
 def generator():
     torch.manual_seed(0)
     return Generator(GeneratorConfig.named("tiny"))
@@ -47,9 +68,8 @@ def roof_only(cloud, keep_above: float):
 
 
 @pytest.mark.parametrize("method", ["telea", "ns", "patchmatch"])
-def test_classical_methods_give_the_same_artifacts(wall, method, tmp_path):
-    cloud, fp, _ = wall
-    result = complete_structure(cloud, fp, None, method=method, mesh=False, guide=2.0)
+def test_classical_methods_give_the_same_artifacts(fill, method, tmp_path):
+    result = fill(method)
     n = len(result.observed)
     assert np.array_equal(result.cloud.xyz[:n], result.observed.xyz)  # evidence unchanged
     assert result.cloud.extra["synthesised"][n:].all() and len(result.cloud) > n + 1000
@@ -65,13 +85,10 @@ def test_classical_methods_give_the_same_artifacts(wall, method, tmp_path):
             "before_after.png"} <= set(paths)
 
 
-def test_patchmatch_copies_texture_where_telea_smooths(wall):
+def test_patchmatch_copies_texture_where_telea_smooths(fill):
     """The exemplar fill keeps the stones' local spread; Telea's diffusion flattens it."""
-    from pirqa.evaluation.baselines import classical_inpaint
-    from pirqa.mcop import project_cloud
-
-    cloud, fp, _ = wall
-    image = project_cloud(cloud, fp, guide=2.0)
+    image = fill("telea").image_in
+    assert np.array_equal(fill("patchmatch").image_in.mask, image.mask)  # the same image
     holes = ~image.mask
 
     def spread(channels):  # mean |difference| of horizontally adjacent hole pixels
@@ -79,22 +96,20 @@ def test_patchmatch_copies_texture_where_telea_smooths(wall):
         both = holes[:, 1:] & holes[:, :-1]
         return float(np.abs(g[:, 1:] - g[:, :-1])[both].mean())
 
-    telea = spread(classical_inpaint(image.channels, image.mask, "telea"))
-    patch = spread(classical_inpaint(image.channels, image.mask, "patchmatch"))
+    telea = spread(fill("telea").image_out.channels)  # the fills (rotation: the guide's)
+    patch = spread(fill("patchmatch").image_out.channels)
     observed = image.mask[:, 1:] & image.mask[:, :-1]
     g = image.channels[:3].mean(axis=0)
     truth = float(np.abs(g[:, 1:] - g[:, :-1])[observed].mean())
     assert patch > 2 * telea and patch > 0.3 * truth
 
 
-def test_report_tells_a_flat_fill_from_a_textured_one(wall, tmp_path):
+def test_report_tells_a_flat_fill_from_a_textured_one(fill, tmp_path):
     """report.json's texture block: the restored pixels' local spread against the observed
     ones (no truth needed), and their mean colours."""
-    cloud, fp, _ = wall
     texture = {}
     for method in ("telea", "patchmatch"):
-        result = complete_structure(cloud, fp, None, method=method, mesh=False, guide=2.0)
-        paths = write_artifacts(result, tmp_path / method)
+        paths = write_artifacts(fill(method), tmp_path / method)
         texture[method] = json.loads(paths["report.json"].read_text())["texture"]
     flat, copied = texture["telea"], texture["patchmatch"]
     assert flat["restored_pixels"] > 1000 and flat["observed_pixels"] > 1000
@@ -131,9 +146,8 @@ def test_observed_share_counts_faces_not_scan_density():
     assert abs(eroded_sparse - eroded_dense) < 0.1 and eroded_dense < 0.8 * truth_dense
 
 
-def test_observed_share_is_reported(wall):
-    cloud, fp, _ = wall
-    result = complete_structure(cloud, fp, None, method="telea", mesh=False, guide=2.0)
+def test_observed_share_is_reported(fill):
+    result = fill("telea")
     share = result.stats["observed_share"]
     assert share == round(observed_share(result.image_in), 4)
     assert 0.2 < share < 0.95  # an eroded synthetic wall: much seen, much missing
@@ -202,7 +216,7 @@ def test_adaptation_runs_first_and_is_reported(wall, generator, adopted, tmp_pat
     stand_in = StandIn(adopted)
     stages = []
     result = complete_structure(cloud, fp, generator, guide=2.0, mesh=False, tile=256,
-                                adapt_minutes=0.5, adapt=stand_in,
+                                adapt_minutes=0.5, adapt=stand_in, **SMALL,
                                 progress=lambda s, f: stages.append((s, f)))
     assert len(stand_in.calls) == 1
     call = stand_in.calls[0]
@@ -233,10 +247,10 @@ def test_no_adaptation_for_a_zero_budget_or_a_classical_method(wall, generator):
     cloud, fp, _ = wall
     stand_in = StandIn(True)
     done = complete_structure(cloud, fp, generator, guide=2.0, mesh=False, tile=256,
-                              adapt_minutes=0, adapt=stand_in)
+                              adapt_minutes=0, adapt=stand_in, **SMALL)
     assert "adaptation" not in done.stats
     done = complete_structure(cloud, fp, None, method="telea", guide=2.0, mesh=False,
-                              adapt_minutes=3, adapt=stand_in)
+                              adapt_minutes=3, adapt=stand_in, **SMALL)
     assert "adaptation" not in done.stats and not stand_in.calls
 
 

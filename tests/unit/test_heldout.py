@@ -75,10 +75,12 @@ def test_no_usable_crop_is_a_clear_error():
 def test_fid_sees_a_flat_fill_and_is_zero_for_the_truth(images):
     from pirqa.evaluation.metrics import InceptionFeatures
 
+    # 8 cases, 2 windows each: 16 windows per set, three sets through Inception-v3 at
+    # 299 x 299 on one CPU thread (4 each took twice as long for the same verdicts)
     cases = make_cases(images, n=8, width=64, seed=0)
     scores = score_methods(cases, {"truth": _oracle(cases), "mean": mean_fill},
-                           fid=InceptionFeatures(), fid_per_case=4, fid_size=32)
-    assert scores.fid_windows == 32
+                           fid=InceptionFeatures(), fid_per_case=2, fid_size=32)
+    assert scores.fid_windows == 16
     assert scores.fid["truth"] == pytest.approx(0.0, abs=1e-6)
     assert scores.fid["mean"] > 1.0
     assert scores.summary()["mean"]["fid"] == scores.fid["mean"]
