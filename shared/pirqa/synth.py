@@ -824,3 +824,46 @@ def _footprint(plan: _Plan, rot: np.ndarray, offset: np.ndarray, ground_z: float
             "name": f"synthetic {plan.kind} {seed}",
             "crs": {"type": "name", "properties": {"name": "urn:ogc:def:crs:EPSG::32718"}},
             "features": [{"type": "Feature", "geometry": geometry, "properties": props}]}
+
+
+def make_survey(count: int, *, kind: str = "wall", seed: int = 11, spacing: float = 30.0,
+                n_points: int = 40_000, height_m: float | None = 1.5,
+                origin: tuple[float, float, float] = (500_000.0, 8_600_000.0, 3_200.0)
+                ) -> tuple[PointCloud, list[dict]]:
+    """A synthetic drone survey: ``count`` eroded structures (seeds ``seed``, ``seed + 1``,
+    ...) on a square grid ``spacing`` metres apart, each structure's lowest corner at its
+    grid node from ``origin`` (EPSG:32718 coordinates), as one cloud.
+
+    Returns the survey's input cloud and each structure's footprint, moved with it (a
+    FeatureCollection of one Feature with ``expected_height_m`` and ``ground_z``).
+    """
+    import json
+
+    side = max(1, math.ceil(math.sqrt(count)))
+    worlds: list[np.ndarray] = []
+    colors: list[np.ndarray] = []
+    footprints: list[dict] = []
+    for i in range(count):
+        sample = make_structure(kind, seed + i, n_points=n_points, height_m=height_m)
+        world = sample.input.world()
+        assert sample.input.colors is not None  # every synthetic point has a colour
+        shift = (np.asarray(origin) + [spacing * (i % side), spacing * (i // side), 0.0]
+                 - world.min(axis=0))
+        worlds.append(world + shift)
+        colors.append(sample.input.colors)
+        fp = json.loads(json.dumps(sample.footprint, default=float))
+        feature = fp["features"][0]
+        geometry = feature["geometry"]
+        if geometry["type"] == "LineString":
+            geometry["coordinates"] = [[x + shift[0], y + shift[1]]
+                                       for x, y in geometry["coordinates"]]
+        else:
+            geometry["coordinates"] = [[[x + shift[0], y + shift[1]] for x, y in ring]
+                                       for ring in geometry["coordinates"]]
+        props = feature["properties"]
+        feature["properties"] = {"expected_height_m": props["expected_height_m"],
+                                 "ground_z": float(props["ground_z"] + shift[2])}
+        footprints.append(fp)
+    cloud = PointCloud.from_world(np.concatenate(worlds), colors=np.concatenate(colors),
+                                  crs="EPSG:32718")
+    return cloud, footprints

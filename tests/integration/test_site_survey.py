@@ -22,7 +22,6 @@ pytestmark = [pytest.mark.integration]
 
 N_WALLS = 9  # on a 3 x 3 grid, 30 m apart
 SPACING = 30.0
-BASE = np.array([500_000.0, 8_600_000.0, 3_200.0])
 FAST = {"node_points": 1_000}  # small nodes: a structure's bounds meet few of them
 
 
@@ -32,29 +31,14 @@ def survey(tmp_path_factory) -> dict:
     first wall alone in a LAZ file of the survey's own points (same scale and offset)."""
     import laspy
 
-    from pirqa.cloud import PointCloud
     from pirqa.io import write_cloud
     from pirqa.mcop.footprint import footprint_bounds, parse_footprint
-    from pirqa.synth import make_structure
+    from pirqa.synth import make_survey
 
     work = tmp_path_factory.mktemp("site-survey")
-    worlds, colors, footprints = [], [], []
-    for i in range(N_WALLS):
-        sample = make_structure("wall", 11 + i, n_points=40_000, height_m=1.5)
-        world = sample.input.world()
-        shift = BASE + [SPACING * (i % 3), SPACING * (i // 3), 0.0] - world.min(axis=0)
-        worlds.append(world + shift)
-        colors.append(sample.input.colors)
-        fp = json.loads(json.dumps(sample.footprint, default=float))
-        feature = fp["features"][0]
-        feature["geometry"]["coordinates"] = [[x + shift[0], y + shift[1]] for x, y in
-                                              feature["geometry"]["coordinates"]]
-        feature["properties"] = {"expected_height_m": 1.5,
-                                 "ground_z": float(feature["properties"]["ground_z"] + shift[2])}
-        footprints.append(fp)
+    cloud, footprints = make_survey(N_WALLS, spacing=SPACING, n_points=40_000)
     path = work / "survey.laz"
-    write_cloud(path, PointCloud.from_world(np.concatenate(worlds),
-                                            colors=np.concatenate(colors), crs="EPSG:32718"))
+    write_cloud(path, cloud)
     # the first wall alone: the survey's points (same integer grid) inside a box well beyond
     # what a job reads (its footprint's bounds grown by the 1.5 m crop buffer)
     x0, y0, x1, y1 = footprint_bounds(parse_footprint(footprints[0]), 4.0)
@@ -63,8 +47,8 @@ def survey(tmp_path_factory) -> dict:
     las.points = las.points[np.asarray(inside)]
     alone = work / "wall0.laz"
     las.write(alone)
-    return {"path": path, "alone": alone, "footprints": footprints,
-            "points": sum(len(w) for w in worlds), "work": work}
+    return {"path": path, "alone": alone, "footprints": footprints, "points": len(cloud),
+            "work": work}
 
 
 @pytest.fixture(scope="module")

@@ -332,3 +332,22 @@ def test_cli_bad_input_is_one_line_and_exit_2(tmp_path, capsys):
     assert cli.main(["synth", "--kind", "wall", "--seed", "1", "--points", "5",
                      "--out-dir", str(tmp_path / "x")]) == 2
     assert "n_points must be between" in capsys.readouterr().err
+
+
+def test_a_survey_holds_each_structure_at_its_grid_node_with_its_footprint() -> None:
+    from pirqa.mcop.footprint import footprint_bounds, parse_footprint
+    from pirqa.synth import make_survey
+
+    cloud, footprints = make_survey(4, spacing=40.0, n_points=20_000)
+    world = cloud.world()
+    assert cloud.crs == "EPSG:32718" and len(footprints) == 4
+    np.testing.assert_allclose(world.min(axis=0), [500_000.0, 8_600_000.0, 3_200.0])
+    for i, fp in enumerate(footprints):
+        x0, y0, x1, y1 = footprint_bounds(parse_footprint(fp), 1.5)
+        assert x0 >= 500_000.0 + 40.0 * (i % 2) - 1.5 and x1 < 500_000.0 + 40.0 * (i % 2 + 1)
+        assert y0 >= 8_600_000.0 + 40.0 * (i // 2) - 1.5
+        inside = ((world[:, 0] >= x0) & (world[:, 0] <= x1) & (world[:, 1] >= y0)
+                  & (world[:, 1] <= y1))
+        # each box holds its own structure only: a quarter of the survey, give or take
+        assert 0.1 < inside.mean() < 0.5
+        assert fp["features"][0]["properties"]["expected_height_m"] == 1.5
