@@ -30,9 +30,13 @@ STAGES = ("read", "crop", "project", "adapt", "inpaint", "reproject", "mesh", "w
 
 def _timed(argv: list[str], env: dict[str, str]) -> tuple[float, float, int, str]:
     """Wall seconds, peak RSS (MiB), exit code and stderr tail of one fresh process."""
+    # the integration suite's spawn: the command dies with this process, even killed with -9
+    sys.path.insert(0, str(REPO / "tests" / "integration"))
+    from fixtures_services import spawn
+
     t = time.perf_counter()
     with tempfile.TemporaryFile() as err:
-        proc = subprocess.Popen(argv, env=env, stdout=subprocess.DEVNULL, stderr=err)
+        proc = spawn(argv, env=env, stdout=subprocess.DEVNULL, stderr=err)
         _, status, usage = os.wait4(proc.pid, 0)
         proc.returncode = os.waitstatus_to_exitcode(status)
         err.seek(0)
