@@ -80,12 +80,13 @@ def compile_kernels(main: Callable[[list[str]], int]) -> dict[str, Any]:
 
     # the check a cloud with NaN or infinite coordinates meets (the commands above have none)
     _kernels.count_nonfinite(np.zeros((4, 3), dtype=np.float32))
+    dispatchers = _dispatchers()
     compiled = loaded = 0
-    for dispatcher in _dispatchers():
+    for dispatcher in dispatchers:
         compiled += sum(dispatcher.stats.cache_misses.values())
         loaded += sum(dispatcher.stats.cache_hits.values())
     return {"seconds": time.perf_counter() - t0, "compiled": compiled, "loaded": loaded,
-            "kernels": len(_dispatchers()), "cache": cache_dir(),
+            "kernels": len(dispatchers), "cache": cache_dir(),
             "cpu": os.environ.get("NUMBA_CPU_NAME") or "host"}
 
 
