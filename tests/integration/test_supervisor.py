@@ -246,19 +246,24 @@ def test_an_inference_child_killed_mid_job_is_replaced_and_the_job_runs_once(
     settings = _settings(tmp_path).replace(job_lost_after_s=4)
     init_db(settings.database_url)
     q.configure(settings)
-    ids = _seed(settings, tmp_path, "inferred", length=4.0, height=1.0, step=0.04)
+    # big enough that the completion is still running when the kill comes on an idle machine
+    # (CI, 2026-12-21: with a 4 m wall the job had finished 2 s after its model stage)
+    ids = _seed(settings, tmp_path, "inferred", length=12.0, height=1.5, step=0.02)
     workers = q.start_embedded_workers(settings, apps=WORKER_APPS)
     engine = make_engine(settings.database_url)
     try:
         index = next(i for i, p in enumerate(workers.procs) if "inference" in " ".join(p.args))
         job_id = _submit(engine, *ids, kind="complete",
-                         params={"guide_height": 1.0, "mesh": False, "tile": 256})
-        wait_for(lambda: _state(engine, job_id) == "running" and _progress(engine, job_id) > 0.05,
-                 timeout=300, interval=0.1, what="the complete job to be under way")
-        time.sleep(2)
+                         params={"guide_height": 1.5, "mesh": False, "tile": 256,
+                                 "adapt_minutes": 0})
+        # killed in the completion itself (past the model and the cloud's reading)
+        wait_for(lambda: _state(engine, job_id) == "running" and _progress(engine, job_id) > 0.2,
+                 timeout=300, interval=0.05, what="the complete job to be under way")
         child = children(workers.procs[index].pid)
         assert len(child) == 1, child
         os.kill(child.pop(), signal.SIGKILL)
+        # the kill must have landed inside the first attempt, or this tests nothing
+        assert _state(engine, job_id) == "running", "the job ended before its child was killed"
         state, attempts, error = wait_for(lambda: _finished(engine, job_id), timeout=400,
                                           interval=0.5, what="the job after its child died")
         assert (state, attempts) == ("succeeded", 2), error

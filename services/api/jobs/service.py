@@ -3,6 +3,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 from sqlalchemy import Select, literal, select
 from sqlalchemy.exc import IntegrityError
@@ -17,7 +18,7 @@ from services.api.errors import Conflict, Invalid, NotFound, not_found
 from services.api.jobs.schemas import MAX_SITE_JOBS, JobCreate, SiteJobsCreate
 from services.api.models import service as models
 from services.api.quotas import check_jobs, check_room_for_outputs
-from services.api.uploads.service import check_footprint_on
+from services.api.uploads.service import PREVIEW_READY, check_footprint_on, check_footprint_within
 
 log = logging.getLogger("pirqa.api.jobs")
 
@@ -69,6 +70,9 @@ class _Preflight:
     upload_state: str | None  # None: no such upload of the team
     quota_queued_jobs: int | None
     quota_storage_bytes: int | None
+    footprint: dict | None = None  # the structure's, when the job names an upload too
+    cloud_bounds: Any = None  # the upload's preview bounds, once its preview is ready
+    upload_filename: str | None = None
 
 
 def _preflight(session: Session, *, team_id: str, body: _Request,
@@ -77,6 +81,7 @@ def _preflight(session: Session, *, team_id: str, body: _Request,
         return stmt.limit(1).scalar_subquery()
 
     none = literal(None)
+    both = body.structure_id is not None and body.upload_id is not None
     row = session.execute(select(
         sub(select(Job.id).where(Job.team_id == team_id,
                                  Job.idempotency_key == idempotency_key))
@@ -89,10 +94,21 @@ def _preflight(session: Session, *, team_id: str, body: _Request,
         if body.upload_id is not None else none,
         sub(select(Team.quota_queued_jobs).where(Team.id == team_id)),
         sub(select(Team.quota_storage_bytes).where(Team.id == team_id)),
+        # what the footprint-on-the-cloud check needs, in the same round trip
+        *((sub(select(Structure.footprint).where(Structure.id == body.structure_id,
+                                                 Structure.team_id == team_id)),
+           sub(select(Upload.preview).where(Upload.id == body.upload_id,
+                                            Upload.team_id == team_id,
+                                            Upload.preview_state == PREVIEW_READY)),
+           sub(select(Upload.filename).where(Upload.id == body.upload_id,
+                                             Upload.team_id == team_id)))
+          if both else (none, none, none)),
     )).one()
+    preview = row[6] if isinstance(row[6], dict) else {}
     return _Preflight(existing_id=row[0], structure_found=row[1] is not None,
                       upload_state=row[2], quota_queued_jobs=row[3],
-                      quota_storage_bytes=row[4])
+                      quota_storage_bytes=row[4], footprint=row[5],
+                      cloud_bounds=preview.get("cloud_bounds"), upload_filename=row[7])
 
 
 def _check_inputs(session: Session, *, team_id: str, body: _Request, pre: _Preflight) -> None:
@@ -104,12 +120,10 @@ def _check_inputs(session: Session, *, team_id: str, body: _Request, pre: _Prefl
         if pre.upload_state != "committed":
             raise Conflict(f"upload {body.upload_id} is {pre.upload_state}, not committed; "
                            "send its parts and commit it before submitting a job")
-    if body.structure_id is not None and body.upload_id is not None:
+    if pre.footprint is not None and pre.cloud_bounds:
         # a footprint off the cloud would fail in the worker: say so at the door
-        structure, upload = session.get(Structure, body.structure_id), \
-            session.get(Upload, body.upload_id)
-        if structure is not None and upload is not None:
-            check_footprint_on(upload, structure.footprint)
+        check_footprint_within(pre.footprint, pre.cloud_bounds,
+                               filename=pre.upload_filename or "")
     if body.model_version_id is not None and models.get(
             session, team_id=team_id, model_id=body.model_version_id) is None:
         raise not_found("model version", body.model_version_id)

@@ -3,7 +3,7 @@ from __future__ import annotations
 import math
 import mimetypes
 from datetime import timedelta
-from typing import IO
+from typing import IO, Any
 
 import sqlalchemy as sa
 from sqlalchemy import Select, select
@@ -293,13 +293,18 @@ def preview_image(*, upload: Upload, store: ObjectStore) -> bytes:
 def check_footprint_on(upload: Upload, footprint: dict) -> None:
     """422 (``footprint_outside_cloud``) if the footprint lies off the upload's cloud, as its
     preview's bounds tell; nothing to check while the preview is not ready."""
+    if upload.preview_state != PREVIEW_READY or not (upload.preview or {}).get("cloud_bounds"):
+        return
+    check_footprint_within(footprint, upload.preview["cloud_bounds"], filename=upload.filename)
+
+
+def check_footprint_within(footprint: dict, cloud_bounds: Any, *, filename: str) -> None:
+    """:func:`check_footprint_on` with the upload's preview bounds already read."""
     from pirqa.errors import FootprintError
     from pirqa.mcop.footprint import check_within, parse_footprint
 
-    if upload.preview_state != PREVIEW_READY or not (upload.preview or {}).get("cloud_bounds"):
-        return
     try:
-        check_within(parse_footprint(footprint, source="footprint"),
-                     upload.preview["cloud_bounds"], what=f"the cloud of {upload.filename}")
+        check_within(parse_footprint(footprint, source="footprint"), cloud_bounds,
+                     what=f"the cloud of {filename}")
     except FootprintError as exc:
         raise Invalid(exc.message, code="footprint_outside_cloud") from None
