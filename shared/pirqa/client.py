@@ -130,8 +130,9 @@ class PirqaClient:
             "params": params or {}}), 200, 202)
 
     def index_survey(self, site_id: str, upload_id: str, params: dict | None = None) -> dict:
-        """Index the committed upload into COPC once and make it the site's survey; return
-        the upload's index job (the same one when it was indexed before)."""
+        """Index the committed upload into COPC once, to be the site's survey when the job
+        succeeds; return the upload's index job (the same one when it was indexed before, run
+        again when it had failed)."""
         return self._json(self.http.post("/v1/jobs", json={
             "kind": "index", "site_id": site_id, "upload_id": upload_id,
             "params": params or {}}), 200, 202)

@@ -27,7 +27,7 @@ from sqlalchemy import CursorResult, and_, func, or_, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from pirqa.db.models import JOB_FINISHED, Artifact, Job, Team, utcnow
+from pirqa.db.models import JOB_FINISHED, Artifact, Job, Site, Team, utcnow
 from pirqa.errors import PirqaInputError
 from pirqa.params import JOB_KINDS
 
@@ -234,11 +234,31 @@ def heartbeat(session: Session, job_id: str, *, now: datetime | None = None) -> 
 
 
 def succeed(session: Session, job_id: str, *, now: datetime | None = None) -> bool:
-    """Finish a running job successfully (progress 1); False if it was cancelled meanwhile."""
+    """Finish a running job successfully (progress 1); False if it was cancelled meanwhile.
+
+    An ``index`` job's upload becomes the survey of the sites waiting for it
+    (``sites.pending_survey_upload_id``) in the same transaction: a site's survey is always
+    an indexed upload. (The job's row is locked by the UPDATE until the commit; the API
+    locks it too before it marks a site as waiting, so neither misses the other.)"""
     now = now or utcnow()
-    return _transition(session, job_id, Job.state == "running", {
-        "state": "succeeded", "progress": 1.0, "stage": "done", "finished_at": now,
-        "heartbeat_at": now, "error": None})
+    result = session.execute(
+        update(Job).where(Job.id == job_id, Job.state == "running").values(
+            state="succeeded", progress=1.0, stage="done", finished_at=now, heartbeat_at=now,
+            error=None).returning(Job.kind, Job.upload_id)
+        .execution_options(synchronize_session=False))
+    row = result.first()
+    if row is not None and row.kind == "index" and row.upload_id is not None:
+        promote_survey(session, upload_id=row.upload_id)
+    session.commit()
+    return row is not None
+
+
+def promote_survey(session: Session, *, upload_id: str) -> None:
+    """Make ``upload_id`` the survey of the sites waiting for its index (no commit)."""
+    session.execute(update(Site).where(Site.pending_survey_upload_id == upload_id)
+                    .values(survey_upload_id=upload_id, pending_survey_upload_id=None,
+                            updated_at=utcnow())
+                    .execution_options(synchronize_session=False))
 
 
 def fail(session: Session, job_id: str, *, error: str, now: datetime | None = None) -> bool:

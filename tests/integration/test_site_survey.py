@@ -90,9 +90,14 @@ def test_an_upload_is_indexed_once_and_becomes_the_site_s_survey(
         assert first.status_code in (200, 202), first.text  # 200: another test indexed first
         job = first.json()
         assert job["kind"] == "index" and job["upload_id"] == site["upload"]["id"]
-        assert api.site(site["site"]["id"])["survey_upload_id"] == site["upload"]["id"]
+        row = api.site(site["site"]["id"])  # its survey once indexed, not before
+        assert (row["survey_upload_id"], row["pending_survey_upload_id"]) in (
+            (None, site["upload"]["id"]), (site["upload"]["id"], None)), row
         done = api.wait_job(job["id"], timeout=120, poll=0.2)
         assert done["state"] == "succeeded", done["error"]
+        row = api.site(site["site"]["id"])
+        assert row["survey_upload_id"] == site["upload"]["id"]
+        assert row["pending_survey_upload_id"] is None
         assert done["stage"] == "done" and done["progress"] == 1.0
         result = done["result"]
         assert result["copc"] == "artifact" and result["points"] == survey["points"]
@@ -306,12 +311,95 @@ def test_an_index_of_a_file_that_is_not_las_fails_and_leaves_nothing(
                                  "to LAZ and upload it again.")
         assert api.artifacts(job["id"]) == []
         assert _store_keys(stack, f"teams/{job['team_id']}/jobs/{job['id']}/") == []
-        # the index job made it the site's survey: site jobs are refused with its reason
-        r = api.http.post(f"/v1/sites/{site['site']['id']}/jobs", json={"kind": "project"})
-        assert r.status_code == 409 and r.json()["error"]["code"] == "survey_not_indexed"
-        says = r.json()["error"]["message"]
-        assert job["id"] in says and "does not start with 'LASF'" in says
-        indexed(api, site)  # the survey back for the next tests
+        # the failed index changed no survey: the site waits for it, its survey is the one
+        # it had
+        row = api.site(site["site"]["id"])
+        assert row["survey_upload_id"] == site["upload"]["id"]
+        assert row["pending_survey_upload_id"] == upload["id"]
+        indexed(api, site)  # asked for again: the site waits for nothing
+        assert api.site(site["site"]["id"])["pending_survey_upload_id"] is None
+
+
+def test_a_failed_index_changes_no_survey_and_runs_again_when_submitted_again(
+        stack: Stack, live_api: str, survey: dict, tmp_path: Path) -> None:
+    """A site's survey is an upload whose index succeeded: a failed index leaves the site as
+    it was (no survey: site jobs answer 409 with the job's reason; a survey: site jobs go on
+    reading it), and submitting the index again runs the same job again."""
+    from sqlalchemy import update
+
+    from pirqa.db import Team, make_engine
+
+    key = member_key(stack, "survey-retry")
+    notes = tmp_path / "notes.xyz"
+    notes.write_text("1 2 3\n4 5 6\n")
+
+    def quota(points: int | None) -> None:
+        engine = make_engine(stack.database_url)
+        try:
+            with Session(engine) as session:
+                session.execute(update(Team).where(Team.id == team_id)
+                                .values(quota_job_points=points))
+                session.commit()
+        finally:
+            engine.dispose()
+
+    with PirqaClient(live_api, key) as api:
+        team_id = api._json(api.http.get("/v1/me"), 200)["team"]["id"]
+        row = api.create_site("retried", "EPSG:32718")
+        wall = api.create_structure(row["id"], "wall 0", survey["footprints"][0])
+        site_jobs = f"/v1/sites/{row['id']}/jobs"
+
+        def refused(*words: str) -> None:
+            r = api.http.post(site_jobs, json={"kind": "project"})
+            assert r.status_code == 409 and r.json()["error"]["code"] == "survey_not_indexed", \
+                r.text
+            says = r.json()["error"]["message"]
+            for word in (*words, "submit its index again"):
+                assert word in says, says
+
+        bad = api.upload_file(notes)
+        job = api.index_survey(row["id"], bad["id"])
+        bad_end = api.wait_job(job["id"], timeout=120, poll=0.2)
+        assert bad_end["state"] == "failed"
+        got = api.site(row["id"])
+        assert (got["survey_upload_id"], got["pending_survey_upload_id"]) == (None, bad["id"])
+        refused(job["id"], "does not start with 'LASF'")
+        # a survey over the team's points quota fails too; once the quota is raised, the
+        # same index submitted again runs again (202, one job) and makes the survey
+        quota(100_000)
+        good = api.upload_file(survey["path"])
+        first = api.index_survey(row["id"], good["id"], FAST)
+        done = api.wait_job(first["id"], timeout=120, poll=0.2)
+        assert done["state"] == "failed" and "more than the 100,000" in done["error"]
+        got = api.site(row["id"])
+        assert (got["survey_upload_id"], got["pending_survey_upload_id"]) == (None, good["id"])
+        refused(first["id"], "more than the 100,000")
+        quota(None)
+        again = api.http.post("/v1/jobs", json={"kind": "index", "site_id": row["id"],
+                                                "upload_id": good["id"], "params": FAST})
+        assert again.status_code == 202 and again.json()["id"] == first["id"], again.text
+        done = api.wait_job(first["id"], timeout=120, poll=0.2)
+        assert done["state"] == "succeeded" and done["attempts"] == 1, done  # reset by a retry
+        got = api.site(row["id"])
+        assert (got["survey_upload_id"], got["pending_survey_upload_id"]) == (good["id"], None)
+        [ok] = api.submit_site_jobs(row["id"], "project", {"pixel_size": 0.05})
+        assert ok["upload_id"] == good["id"] and ok["structure_id"] == wall["id"]
+        # the bad file asked for as the survey again: it fails again, and loses nothing
+        retried = api.index_survey(row["id"], bad["id"])
+        assert retried["id"] == job["id"]
+        done = api.wait_job(job["id"], timeout=120, poll=0.2)
+        assert done["state"] == "failed" and done["attempts"] == 1
+        assert done["finished_at"] > bad_end["finished_at"] and "'LASF'" in done["error"]
+        got = api.site(row["id"])
+        assert (got["survey_upload_id"], got["pending_survey_upload_id"]) == (good["id"], bad["id"])
+        [ok2] = api.submit_site_jobs(row["id"], "project", {"pixel_size": 0.04})
+        assert ok2["upload_id"] == good["id"]
+        for j in (ok, ok2):
+            end = api.wait_job(j["id"], timeout=120, poll=0.2)
+            assert end["state"] == "succeeded", end["error"]
+            assert end["result"]["input"]["read"] == "copc index"
+        assert api.artifacts(job["id"]) == []
+        assert _store_keys(stack, f"teams/{team_id}/jobs/{job['id']}/") == []
 
 
 def test_a_copc_upload_with_a_broken_hierarchy_fails_its_index_and_its_jobs(

@@ -172,17 +172,31 @@ def _clean_key(key: str, *, limit: int) -> str:
 def _same_index(session: Session, job: Job, body: _Request, *, site: Site | None,
                 retry_after_s: int) -> tuple[Job, bool]:
     """A second index job of an upload: the first one answers (a failed or cancelled one is
-    run again), and the upload becomes ``site``'s survey."""
+    run again), and the upload becomes ``site``'s survey once that job has succeeded (at
+    once when it has already)."""
     if (job.params or {}) != body.params:
         raise Conflict(f"upload {body.upload_id} is indexed by job {job.id} with params "
                        f"{job.params or {}}; an upload has one index: submit without params "
                        "or with the same ones", code="index_exists")
-    if site is not None and site.survey_upload_id != job.upload_id:
-        site.survey_upload_id = job.upload_id
-        session.commit()
+    if site is not None:
+        _wait_for_index(session, site=site, job_id=job.id)
     if job.state in ("failed", "cancelled"):
         return retry(session, job=job, retry_after_s=retry_after_s), True
     return job, False
+
+
+def _wait_for_index(session: Session, *, site: Site, job_id: str) -> None:
+    """Mark ``site`` as waiting for the index job ``job_id`` of an upload, or make that upload
+    its survey if the job has succeeded already (committed). The job's row is locked first,
+    so a worker marking it succeeded meanwhile either sees the mark or is seen to have
+    succeeded (:func:`pirqa.jobs.succeed` promotes in its own transaction)."""
+    state, upload_id = session.execute(select(Job.state, Job.upload_id).where(
+        Job.id == job_id).with_for_update()).one()
+    if state == "succeeded":
+        site.survey_upload_id, site.pending_survey_upload_id = upload_id, None
+    else:
+        site.pending_survey_upload_id = upload_id
+    session.commit()
 
 
 def submit(session: Session, *, team_id: str, request: JobCreate, idempotency_key: str | None,
@@ -232,8 +246,8 @@ def submit(session: Session, *, team_id: str, request: JobCreate, idempotency_ke
 
     def created(job: Job) -> None:
         ours.append(job.id)
-        if site is not None:  # the site's survey changes with the job, or not at all
-            site.survey_upload_id = job.upload_id
+        if site is not None:  # the survey once the job has succeeded (jobs.succeed)
+            site.pending_survey_upload_id = job.upload_id
         if on_create is not None:
             on_create(job)
 
@@ -349,8 +363,8 @@ def _check_survey_indexed(session: Session, *, site: Site, upload_id: str) -> No
                        "succeeded", code="survey_not_indexed")
     raise Conflict(f"the survey of site {site.id} (upload {upload_id}) could not be indexed: "
                    f"job {job.id} {job.state}" + (f": {job.error.rstrip('.')}" if job.error else "")
-                   + "; index another upload for the site, or give upload_id to read this one "
-                   "whole", code="survey_not_indexed")
+                   + "; submit its index again to retry it, index another upload for the site, "
+                   "or give upload_id to read this one whole", code="survey_not_indexed")
 
 
 def _site_twins(session: Session, *, site: Site, request: SiteJobsCreate,
@@ -401,6 +415,12 @@ def submit_for_site(session: Session, *, site: Site, request: SiteJobsCreate,
         if twins is not None:
             return twins, False
     upload_id = request.upload_id or site.survey_upload_id
+    pending = site.pending_survey_upload_id
+    if upload_id is None and pending is not None \
+            and jobs.survey_index(session, upload_id=pending) is not None:
+        # no survey yet, one being indexed (or whose index failed): 409 saying which
+        _check_survey_indexed(session, site=site, upload_id=pending)
+        upload_id = pending  # its index has succeeded (jobs.succeed promotes it: a race)
     if upload_id is None:
         raise Invalid(f"site {site.id} has no survey yet: index its upload first (POST /v1/jobs "
                       f'{{"kind": "index", "site_id": "{site.id}", "upload_id": ...}}) or give '

@@ -28,7 +28,14 @@ class SitePublic(BaseModel):
     crs_epsg: int | None
     description: str | None
     survey_upload_id: str | None = Field(
-        description="the upload that is the site's survey (set by an index job with this "
-                    "site_id): POST /v1/sites/{id}/jobs reads each structure's bounds from it")
+        description="the upload that is the site's survey (set when an index job submitted "
+                    "with this site_id succeeds): POST /v1/sites/{id}/jobs reads each "
+                    "structure's bounds from it")
+    pending_survey_upload_id: str | None = Field(
+        default=None,
+        description="an upload whose index job was submitted for this site and has not "
+                    "succeeded: it becomes survey_upload_id when that job succeeds; after a "
+                    "failed index it stays here (and the survey as it was) until the index "
+                    "is submitted again (which retries it) or another upload is indexed")
     created_at: datetime
     updated_at: datetime

@@ -233,7 +233,8 @@ def _restart(session: Session, *, upload: Upload, store: ObjectStore) -> None:
 
 def delete(session: Session, *, upload: Upload, store: ObjectStore) -> None:
     """Abort the multipart upload or delete the object; the row stays as ``aborted``. Its
-    index job goes with it (and the COPC index it stored), and no site keeps it as survey."""
+    index job goes with it (and the COPC index it stored), and no site keeps it as survey
+    (nor waits for it to become one)."""
     if upload.state == "created" and upload.multipart_id:
         store.abort_multipart(upload.object_key, upload.multipart_id)
     store.delete(upload.object_key)
@@ -248,8 +249,9 @@ def delete(session: Session, *, upload: Upload, store: ObjectStore) -> None:
     if index_jobs:
         session.execute(sa.delete(Job).where(Job.id.in_(index_jobs))
                         .execution_options(synchronize_session=False))
-    session.execute(sa.update(Site).where(Site.survey_upload_id == upload.id)
-                    .values(survey_upload_id=None).execution_options(synchronize_session=False))
+    for column in (Site.survey_upload_id, Site.pending_survey_upload_id):
+        session.execute(sa.update(Site).where(column == upload.id).values({column: None})
+                        .execution_options(synchronize_session=False))
     session.commit()
     for job_id in index_jobs:  # rows first, objects second (retention sweeps what is left)
         store.delete_prefix(f"teams/{upload.team_id}/jobs/{job_id}/")

@@ -139,9 +139,14 @@ class Site(Base):
     crs_epsg: Mapped[int | None] = mapped_column(Integer)
     crs_wkt: Mapped[str] = mapped_column(Text)  # normalised by pyproj
     description: Mapped[str | None] = mapped_column(Text)
-    # the committed upload that is the site's survey (set by its ``index`` job): a structure
-    # job submitted for the site reads its bounds from that upload's COPC index
+    # the committed upload that is the site's survey (set when its ``index`` job succeeds): a
+    # structure job submitted for the site reads its bounds from that upload's COPC index
     survey_upload_id: Mapped[str | None] = mapped_column(
+        String(36), ForeignKey("uploads.id", ondelete="SET NULL"))
+    # an upload whose index job was submitted for the site and has not succeeded (yet): it
+    # becomes the survey in the transaction that marks that job succeeded; a failed index
+    # leaves it here (and the survey as it was) until it is submitted again
+    pending_survey_upload_id: Mapped[str | None] = mapped_column(
         String(36), ForeignKey("uploads.id", ondelete="SET NULL"))
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
     updated_at: Mapped[datetime] = mapped_column(default=utcnow, onupdate=utcnow)
