@@ -5,7 +5,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from sqlalchemy import Select, literal, select
+from sqlalchemy import Select, String, bindparam, literal, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -75,35 +75,52 @@ class _Preflight:
     upload_filename: str | None = None
 
 
-def _preflight(session: Session, *, team_id: str, body: _Request,
-               idempotency_key: str | None) -> _Preflight:
+_PREFLIGHTS: dict[tuple[bool, bool, bool], Any] = {}
+
+
+def _preflight_statement(*, by_key: bool, structure: bool, upload: bool) -> Any:
+    """The preflight's SELECT for one shape of request, built once: its parameters are bound
+    at execution (building the expression and its cache key on every submission cost about
+    as much CPU as the rest of the request's SQL)."""
+    shape = (by_key, structure, upload)
+    stmt = _PREFLIGHTS.get(shape)
+    if stmt is not None:
+        return stmt
+
     def sub(stmt):
         return stmt.limit(1).scalar_subquery()
 
     none = literal(None)
-    both = body.structure_id is not None and body.upload_id is not None
-    row = session.execute(select(
-        sub(select(Job.id).where(Job.team_id == team_id,
-                                 Job.idempotency_key == idempotency_key))
-        if idempotency_key is not None else none,
-        sub(select(Structure.id).where(Structure.id == body.structure_id,
-                                       Structure.team_id == team_id))
-        if body.structure_id is not None else none,
-        sub(select(Upload.state).where(Upload.id == body.upload_id,
-                                       Upload.team_id == team_id))
-        if body.upload_id is not None else none,
+    team_id, key = bindparam("team_id", type_=String), bindparam("key", type_=String)
+    sid, uid = bindparam("structure_id", type_=String), bindparam("upload_id", type_=String)
+    stmt = select(
+        sub(select(Job.id).where(Job.team_id == team_id, Job.idempotency_key == key))
+        if by_key else none,
+        sub(select(Structure.id).where(Structure.id == sid, Structure.team_id == team_id))
+        if structure else none,
+        sub(select(Upload.state).where(Upload.id == uid, Upload.team_id == team_id))
+        if upload else none,
         sub(select(Team.quota_queued_jobs).where(Team.id == team_id)),
         sub(select(Team.quota_storage_bytes).where(Team.id == team_id)),
         # what the footprint-on-the-cloud check needs, in the same round trip
-        *((sub(select(Structure.footprint).where(Structure.id == body.structure_id,
+        *((sub(select(Structure.footprint).where(Structure.id == sid,
                                                  Structure.team_id == team_id)),
-           sub(select(Upload.preview).where(Upload.id == body.upload_id,
-                                            Upload.team_id == team_id,
+           sub(select(Upload.preview).where(Upload.id == uid, Upload.team_id == team_id,
                                             Upload.preview_state == PREVIEW_READY)),
-           sub(select(Upload.filename).where(Upload.id == body.upload_id,
-                                             Upload.team_id == team_id)))
-          if both else (none, none, none)),
-    )).one()
+           sub(select(Upload.filename).where(Upload.id == uid, Upload.team_id == team_id)))
+          if structure and upload else (none, none, none)),
+    )
+    return _PREFLIGHTS.setdefault(shape, stmt)
+
+
+def _preflight(session: Session, *, team_id: str, body: _Request,
+               idempotency_key: str | None) -> _Preflight:
+    stmt = _preflight_statement(by_key=idempotency_key is not None,
+                                structure=body.structure_id is not None,
+                                upload=body.upload_id is not None)
+    row = session.execute(stmt, {"team_id": team_id, "key": idempotency_key,
+                                 "structure_id": body.structure_id,
+                                 "upload_id": body.upload_id}).one()
     preview = row[6] if isinstance(row[6], dict) else {}
     return _Preflight(existing_id=row[0], structure_found=row[1] is not None,
                       upload_state=row[2], quota_queued_jobs=row[3],
