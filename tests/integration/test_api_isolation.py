@@ -84,6 +84,8 @@ def _operations(client):
 def _call(client, method, path, ids, headers, bodies):
     url = PARAM.sub(lambda m: ids[m.group(1)], path)
     kwargs = bodies.get((method, path), {})
+    if path == "/v1/jobs/events":  # a stream: end it at once (it would last events_max_s, 300 s)
+        kwargs = {**kwargs, "params": {"max_s": 0.5}}
     return client.request(method.upper(), url, headers=headers, follow_redirects=False,
                           **kwargs)
 
