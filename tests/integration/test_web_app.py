@@ -24,7 +24,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
-from fixtures_services import REPO, Stack, member_key
+from fixtures_services import REPO, Stack, member_key, wait_for
 from receivers import start_receiver
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
@@ -543,3 +543,84 @@ def test_the_viewer_opens_millions_of_points(browser, make_team, pg_url, million
     finally:
         if page is not None:  # its millions of points leave the browser with it
             page.context.close()
+
+
+def test_a_team_indexes_the_site_s_survey_from_its_page(browser, stack: Stack, live_api: str,
+                                                        tmp_path: Path) -> None:
+    """The site page's survey card: a committed LAS/LAZ upload indexed as the site's survey
+    (an index job, its progress live); a failed index shown with its reason, the survey kept,
+    and retried from the page."""
+    from pirqa.client import PirqaClient
+    from pirqa.io import write_cloud
+    from pirqa.synth import make_survey
+
+    key = member_key(stack, f"web-survey-{tmp_path.name[-8:]}")
+    cloud, footprints = make_survey(4, n_points=20_000)
+    good = tmp_path / "survey.laz"
+    write_cloud(good, cloud)
+    bad = tmp_path / "notes.laz"
+    bad.write_text("field notes, not a cloud\n")
+    with PirqaClient(live_api, key) as api:
+        site = api.create_site("Mawchu Llacta", "EPSG:32718")
+        for i, fp in enumerate(footprints):
+            api.create_structure(site["id"], f"wall {i}", fp)
+        notes = api.upload_file(bad)
+        survey = api.upload_file(good)
+
+    errors: list[str] = []
+    page = new_page(browser, errors)
+    page.goto(live_api + f"/sites/{site['id']}")
+    sign_in(page, key)
+    card = page.locator("#survey-card")
+    expect(card.locator("#survey-current")).to_contain_text("No survey yet")
+    # both LAS/LAZ uploads are offered, the newest first
+    assert page.eval_on_selector_all("#survey-upload option", "os => os.map(o => o.value)") == \
+        [survey["id"], notes["id"]]
+    # every state the card shows, with its progress bar (the job may be quick)
+    page.evaluate("""() => { window.seen = [];
+      new MutationObserver(() => { const j = document.querySelector('#survey-job');
+        if (j) window.seen.push([j.dataset.state, !!j.querySelector('progress')]); })
+        .observe(document.querySelector('#survey-card'), { childList: true, subtree: true }); }""")
+    page.click("#index-survey")
+    job = page.locator("#survey-job")
+    expect(card.locator("#survey-current")).to_contain_text(
+        f"Survey: survey.laz, indexed: {len(cloud):,} points", timeout=120_000)
+    expect(job).to_have_count(0)  # done: no job shown
+    seen = page.evaluate("window.seen")
+    assert seen and seen[0][0] in ("queued", "running") and all(bar for _, bar in seen), seen
+    with PirqaClient(live_api, key) as api:
+        row = api.site(site["id"])
+        assert (row["survey_upload_id"], row["pending_survey_upload_id"]) == (survey["id"], None)
+        [index] = api.jobs(kind="index")
+        assert index["upload_id"] == survey["id"] and index["state"] == "succeeded"
+    shot(page, "survey-indexed")
+
+    # a file that is no LAS: its index fails, the page says why, the survey stays
+    page.select_option("#survey-upload", notes["id"])
+    page.click("#index-survey")
+    expect(card.locator("#survey-error")).to_contain_text("does not start with 'LASF'",
+                                                         timeout=120_000)
+    expect(job).to_have_attribute("data-state", "failed")
+    expect(card).to_contain_text("The site keeps its survey")
+    expect(card.locator("#survey-current")).to_contain_text("Survey: survey.laz")
+    failed_id = job.get_attribute("data-job")
+    with PirqaClient(live_api, key) as api:
+        first = api.job(failed_id)
+        row = api.site(site["id"])
+        assert (row["survey_upload_id"], row["pending_survey_upload_id"]) == \
+            (survey["id"], notes["id"])
+    shot(page, "survey-index-failed")
+    # shown again on a fresh load of the page, and retried from it: the same job runs again
+    page.reload()
+    expect(card.locator("#survey-error")).to_contain_text("does not start with 'LASF'")
+    page.click("#survey-retry")
+    with PirqaClient(live_api, key) as api:
+        wait_for(lambda: (api.job(failed_id)["finished_at"] or "") > first["finished_at"],
+                 timeout=120, what="the retried index to end")
+        again = api.job(failed_id)
+        assert again["state"] == "failed" and "'LASF'" in again["error"]
+        expect(job).to_have_attribute("data-state", "failed")
+        expect(card.locator("#survey-error")).to_contain_text("does not start with 'LASF'")
+        assert [j["id"] for j in api.jobs(kind="index")].count(failed_id) == 1
+        assert api.site(site["id"])["survey_upload_id"] == survey["id"]
+    assert errors == [], errors

@@ -7,7 +7,7 @@ import { resultView } from "./result.js";
 
 const FINISHED = ["succeeded", "failed", "cancelled"];
 
-function stateCell(job) {
+export function stateCell(job) {
   return h("span", { class: `state ${job.state}`, dataset: { state: job.state } }, job.state);
 }
 
@@ -26,7 +26,7 @@ function actions(job, after) {
   return out;
 }
 
-function progressCell(job) {
+export function progressCell(job) {
   return h("div", {}, h("progress", { max: 1, value: job.progress }),
     h("span", { class: "muted" }, `${Math.round(job.progress * 100)} % ${job.stage ?? ""}`));
 }

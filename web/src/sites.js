@@ -1,9 +1,10 @@
 // Sites and their structures; a structure's footprint is drawn on a top-down view of the
 // cloud (the preview the projector renders when an upload is committed, or one made in the
 // browser from a PLY/XYZ file) or dropped in as a GeoJSON file.
-import { all, api, del, get, post } from "./api.js";
+import { all, api, del, events, get, post } from "./api.js";
 import { CloudError, readCloudFile, topDown } from "./cloud.js";
 import { flash, guarded, h, when } from "./dom.js";
+import { progressCell, stateCell } from "./jobs.js";
 import { navigate } from "./main.js";
 
 // the cloud last read in this tab (the uploads page leaves it here too)
@@ -193,6 +194,76 @@ export async function waitPreview(upload, { still = () => true, timeoutMs = 300_
   }
 }
 
+// --- the site's survey: one upload indexed once (COPC) for all its structures --------------
+
+const isLas = (u) => /\.(las|laz)$/i.test(u.filename);
+
+// The card that shows the site's survey and indexes a committed LAS/LAZ upload as it (an
+// `index` job, its progress live as on the jobs page). The upload becomes the survey when
+// its index succeeds; a failed index leaves the survey as it was and can be retried.
+async function surveyCard(site, uploads) {
+  const card = h("div", { class: "card", id: "survey-card" });
+  const las = uploads.filter(isLas);
+  const filename = (id) => uploads.find((u) => u.id === id)?.filename ?? id;
+  const indexJob = async (uploadId) =>
+    (await get(`/v1/jobs?kind=index&upload_id=${encodeURIComponent(uploadId)}&limit=1`)).items[0] ?? null;
+  let survey = site.survey_upload_id ? await indexJob(site.survey_upload_id) : null;
+  let job = site.pending_survey_upload_id ? await indexJob(site.pending_survey_upload_id) : null;
+  const pick = h("select", { id: "survey-upload" },
+    las.length ? las.slice().reverse().map((u) => h("option", { value: u.id }, `${u.filename} (${when(u.committed_at)})`))
+      : h("option", { value: "" }, "— no LAS/LAZ uploads yet —"));
+  const index = (uploadId) => guarded(async () => {
+    if (!uploadId) throw new Error("Upload the site's survey (a LAS or LAZ file) on the Uploads page first, then index it here.");
+    job = await post("/v1/jobs", { kind: "index", site_id: site.id, upload_id: uploadId });
+    await settle();
+  });
+  async function settle() { // the job ended or was answered: the site says what the survey is
+    site = await get(`/v1/sites/${site.id}`);
+    if (site.survey_upload_id && site.survey_upload_id === job?.upload_id) {
+      survey = job;
+      if (job.state === "succeeded") job = null;
+    }
+    draw();
+  }
+  function draw() {
+    const parts = [h("h2", {}, "Survey")];
+    if (site.survey_upload_id) {
+      const r = survey?.result ?? {};
+      parts.push(h("p", { id: "survey-current" }, "Survey: ", h("strong", {}, filename(site.survey_upload_id)),
+        r.points ? `, indexed: ${r.points.toLocaleString()} points in ${r.nodes ?? "?"} octree node${r.nodes === 1 ? "" : "s"}. ` : ", indexed. ",
+        "Each structure's job reads only its bounds from it."));
+    } else {
+      parts.push(h("p", { class: "muted", id: "survey-current" },
+        "No survey yet: index a committed LAS/LAZ upload of the whole site, once; every structure's job then reads only its bounds from it."));
+    }
+    if (job) {
+      parts.push(h("div", { id: "survey-job", dataset: { job: job.id, state: job.state } },
+        h("p", {}, `Indexing ${filename(job.upload_id)}: `, stateCell(job), " ",
+          h("a", { href: `/jobs/${job.id}`, "data-link": true, class: "mono" }, job.id.slice(0, 8))),
+        progressCell(job)));
+      if (job.state === "failed" || job.state === "cancelled") {
+        parts.push(h("p", { class: "error-text", id: "survey-error" }, job.error ?? `The index job was ${job.state}.`),
+          h("p", { class: "muted" }, site.survey_upload_id
+            ? "The site keeps its survey: its structures' jobs still read it."
+            : "The site has no survey until an index succeeds."),
+          h("button", { id: "survey-retry", onclick: () => index(job.upload_id) }, "Retry the index"));
+      }
+    }
+    parts.push(h("div", { class: "toolbar" }, h("label", {}, "Upload (LAS/LAZ)", pick),
+      h("button", { class: "primary", id: "index-survey", type: "button", onclick: () => index(pick.value) },
+        "Index as the site's survey")));
+    card.replaceChildren(...parts);
+  }
+  draw();
+  const stop = events("/v1/jobs/events", (name, j) => {
+    if (name !== "job" || j.id !== job?.id) return;
+    job = j;
+    if (["succeeded", "failed", "cancelled"].includes(j.state)) guarded(settle);
+    else draw();
+  }, { onError: (err) => flash(`Live updates paused: ${err.message}`) });
+  return { card, stop };
+}
+
 export async function sitePage(view, siteId) {
   const site = await get(`/v1/sites/${siteId}`);
   const structures = await all(`/v1/sites/${siteId}/structures`);
@@ -281,7 +352,9 @@ export async function sitePage(view, siteId) {
       await del(`/v1/structures/${s.id}`);
       navigate(`/sites/${siteId}`, true);
     }) }, "Delete"))));
+  const surveyPart = await surveyCard(site, uploads);
   view.append(h("h1", {}, site.name, " ", h("span", { class: "muted" }, site.crs)),
+    surveyPart.card,
     h("h2", {}, "Structures"),
     structures.length ? h("table", { id: "structures" }, h("tr", {}, h("th", {}, "Name"), h("th", {}, "Kind"),
       h("th", {}, "Height (m)"), h("th", {}, "Id"), h("th", {})), rows)
@@ -300,4 +373,5 @@ export async function sitePage(view, siteId) {
       guarded(() => showUpload(newest.id));
     }
   }
+  return surveyPart.stop;
 }
