@@ -91,6 +91,36 @@ def test_tiled_index_splits_the_survey_and_keeps_every_point(site, tmp_path, mon
                                _world_rows(site["survey"]), atol=1e-9)
 
 
+def test_a_dense_tile_is_spilled_into_its_children_and_memory_stays_bounded(
+        site, tmp_path, monkeypatch):
+    """The house holds most of the survey: with small tiles its tiles are too big to split in
+    memory, so each keeps its own node and is spilled again into its eight children; no
+    array split in memory is bigger than two tiles, and every point is kept."""
+    monkeypatch.setattr(copc, "TILE_POINTS", 3_000)
+    sizes: list[int] = []
+    split = copc._split
+
+    def recording(records, *args, **kwargs):
+        sizes.append(len(records))
+        return split(records, *args, **kwargs)
+
+    monkeypatch.setattr(copc, "_split", recording)
+    target = tmp_path / "dense.copc.laz"
+    report = copc.index_copc(site["laz"], target, node_points=500, chunk_points=7_000)
+    assert report["spilled_tiles"] > 0 and len(sizes) > report["tiles"]
+    assert max(sizes) <= 2 * 3_000, max(sizes)
+    assert not list(tmp_path.glob(".pirqa-index-*"))
+    with laspy.CopcReader.open(str(target)) as reader:
+        assert len(reader.query()) == len(site["survey"])  # no node cut off from the root
+        assert 0 < len(reader.query(level=0)) <= 500
+        nodes = laspy.copc.load_octree_for_query(reader.source, reader.copc_info,
+                                                 reader.root_page, query_bounds=None)
+    assert len(nodes) == report["nodes"]
+    assert all(0 < n.point_count <= 500 for n in nodes if n.key.level < copc.MAX_LEVEL)
+    np.testing.assert_allclose(_world_rows(copc.read_copc(target)),
+                               _world_rows(site["survey"]), atol=1e-9)
+
+
 def test_a_structure_read_by_its_bounds_is_the_structure_cut_from_the_whole(site, indexed):
     for name, fp in load_footprints(site["geojson"]):
         box = footprint_bounds(fp, 1.5)

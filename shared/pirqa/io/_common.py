@@ -112,6 +112,25 @@ def choose_origin(lo: np.ndarray) -> np.ndarray:
     return np.floor(np.asarray(lo, dtype=np.float64))
 
 
+def ints_to_local(path, ints: np.ndarray, scale: np.ndarray, offset: np.ndarray, *,
+                  chunk_points: int = 2_000_000) -> tuple[np.ndarray, np.ndarray]:
+    """LAS integer coordinates (N, 3) int32 -> (float32 local xyz, float64 origin), the xyz
+    written in place over ``ints`` block by block (no (N, 3) float64 copy); the world
+    coordinates are checked first."""
+    lo = ints.min(axis=0) * scale + offset
+    hi = ints.max(axis=0) * scale + offset
+    check_coordinates(path, 0, len(ints), lo, hi)
+    origin = choose_origin(lo)
+    shift = offset - origin
+    xyz = ints.view(np.float32)
+    for a in range(0, len(ints), chunk_points):
+        block = ints[a:a + chunk_points].astype(np.float64)  # a copy: safe to overwrite below
+        block *= scale
+        block += shift
+        xyz[a:a + chunk_points] = block
+    return xyz, origin
+
+
 def finish(path, world: np.ndarray, *, colors: np.ndarray | None = None,
            extra: dict[str, np.ndarray] | None = None, crs: str | None = None,
            scale: np.ndarray | None = None, las_offset: np.ndarray | None = None) -> PointCloud:

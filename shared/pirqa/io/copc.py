@@ -31,7 +31,13 @@ import numpy as np
 from pirqa.cloud import PointCloud
 from pirqa.errors import CloudReadError, PirqaInputError
 
-from ._common import check_coordinates, check_point_budget, choose_origin, fail, file_size
+from ._common import (
+    check_coordinates,
+    check_point_budget,
+    fail,
+    file_size,
+    ints_to_local,
+)
 from .las import LAZ_BACKEND
 
 NODE_POINTS = 50_000  # points a node keeps before its children take the rest
@@ -143,16 +149,100 @@ def _split(records: np.ndarray, cube: _Cube, level: int, node_points: int,
         level += 1
 
 
+class _Tiler:
+    """The nodes of one tile (a cell and all below it) from its points on disk, in bounded
+    memory: a tile of up to ``2 * TILE_POINTS`` points is split in memory; a bigger one (a
+    dense structure in a sparse survey) keeps its own node, a random draw of its points,
+    and is spilled into its eight children, read and written a chunk at a time, and each
+    child is a tile in turn."""
+
+    def __init__(self, cube: _Cube, spill: Path, dtype: np.dtype, node_points: int,
+                 rng: np.random.Generator, chunk_points: int):
+        self.cube, self.spill, self.dtype = cube, spill, dtype
+        self.node_points, self.rng, self.chunk = node_points, rng, max(chunk_points, 1)
+        self.spilled = 0  # tiles spilled into their children (too big for memory)
+
+    def _count(self, path: Path | None) -> int:
+        return 0 if path is None else path.stat().st_size // self.dtype.itemsize
+
+    def _chunks(self, path: Path, start: int = 0):
+        n, size = self._count(path), self.dtype.itemsize
+        for first in range(start, n, self.chunk):
+            yield np.fromfile(path, dtype=self.dtype, count=min(self.chunk, n - first),
+                              offset=first * size)
+
+    def nodes(self, records: np.ndarray, path: Path | None, level: int, skip: int = 0):
+        """Yield ``(level, cx, cy, cz, records)`` of the tile at ``level`` holding
+        ``records`` and those in ``path`` past its first ``skip`` (deleted once read)."""
+        total = len(records) + self._count(path) - skip
+        if total <= 2 * TILE_POINTS or level >= MAX_LEVEL:
+            parts = [records]
+            if path is not None:
+                parts.append(np.fromfile(path, dtype=self.dtype,
+                                         offset=skip * self.dtype.itemsize))
+                path.unlink()
+            yield from _split(np.concatenate(parts), self.cube, level, self.node_points,
+                              self.rng)
+            return
+        self.spilled += 1
+        share = min(1.0, 2 * self.node_points / total)
+        pool: list[np.ndarray] = []
+        files: dict[tuple[int, int, int], BinaryIO] = {}
+        names: dict[tuple[int, int, int], Path] = {}
+
+        def spill(part: np.ndarray) -> None:
+            drawn = self.rng.random(len(part)) < share
+            drawn[:1] = not pool  # the tile's own node is never empty
+            pool.append(part[drawn])
+            rest = part[~drawn]
+            cells = self.cube.cells(rest, level + 1)
+            key = (cells[:, 0] << 42) | (cells[:, 1] << 21) | cells[:, 2]
+            order = np.argsort(key, kind="stable")
+            key, rest, cells = key[order], rest[order], cells[order]
+            first = np.flatnonzero(np.r_[True, key[1:] != key[:-1]]) if len(key) \
+                else np.empty(0, dtype=np.int64)
+            for a, b in zip(first, np.r_[first[1:], len(key)], strict=True):
+                child = (int(cells[a, 0]), int(cells[a, 1]), int(cells[a, 2]))
+                if child not in files:
+                    names[child] = self.spill / "{}-{}-{}-{}.bin".format(level + 1, *child)
+                    files[child] = open(names[child], "wb")  # noqa: SIM115
+                files[child].write(rest[a:b].tobytes())
+
+        try:
+            if len(records):
+                spill(records)
+            if path is not None:
+                for part in self._chunks(path, start=skip):
+                    spill(part)
+                path.unlink()
+        finally:
+            for f in files.values():
+                f.close()
+        leftover = np.empty(0, dtype=self.dtype)
+        for lv, cx, cy, cz, node in _split(np.concatenate(pool), self.cube, level,
+                                           self.node_points, self.rng, stop_level=level):
+            if lv is None:
+                leftover = node
+            else:
+                yield lv, cx, cy, cz, node
+        cells = self.cube.cells(leftover, level + 1)
+        children = sorted(set(names) | {(int(a), int(b), int(c)) for a, b, c in cells})
+        for child in children:
+            mine = np.all(cells == child, axis=1)
+            yield from self.nodes(leftover[mine], names.get(child), level + 1)
+
+
 def index_copc(source: str | os.PathLike, target: str | os.PathLike, *,
                chunk_points: int = 2_000_000, node_points: int = NODE_POINTS,
                max_points: int | None = None, seed: int = 0,
                progress: Callable[[str, float], None] | None = None) -> dict:
     """Index the LAS/LAZ survey ``source`` into the COPC file ``target``.
 
-    Memory stays bounded by one chunk of the source plus one tile (about
-    ``TILE_POINTS`` points for an even survey); the points go through a spill folder beside
-    ``target``. ``target`` appears only when complete (written under another name, then
-    renamed). Returns counts: points, nodes, levels, tiles.
+    Memory stays bounded by one chunk of the source plus one tile of at most
+    ``2 * TILE_POINTS`` points, whatever the survey's size and density (a denser tile is
+    spilled again into its children, see :class:`_Tiler`); the points go through a spill
+    folder beside ``target``. ``target`` appears only when complete (written under another
+    name, then renamed). Returns counts: points, nodes, levels, tiles, spilled_tiles.
     """
     import copclib
 
@@ -187,7 +277,10 @@ def index_copc(source: str | os.PathLike, target: str | os.PathLike, *,
             # tiles: level-`tile_level` cells, few enough to keep open, small enough to split
             tile_level = min(4, max(0, math.ceil(math.log(max(n / TILE_POINTS, 1), 4))))
             n_upper = sum(8 ** d for d in range(tile_level))
-            pool_share = min(1.0, 2 * node_points * n_upper / n) if tile_level else 0.0
+            # the pool: points drawn at random for the levels above the tiles, at most one
+            # tile's worth (a sparse upper node keeps fewer points, the tiles the rest)
+            pool_share = min(1.0, 2 * node_points * n_upper / n, TILE_POINTS / n) \
+                if tile_level else 0.0
             counts: dict[int, int] = {}
             pool = []
             done = 0
@@ -250,22 +343,26 @@ def index_copc(source: str | os.PathLike, target: str | os.PathLike, *,
         left_tiles = cube.cells(leftover, tile_level)
         left_key = (left_tiles[:, 0] << 8 | left_tiles[:, 1]) << 8 | left_tiles[:, 2]
         all_tiles = sorted(set(counts) | {int(t) for t in np.unique(left_key)})
+        tiler = _Tiler(cube, spill, dtype, node_points, rng, int(chunk_points))
         for i, t in enumerate(all_tiles):
-            parts = [leftover[left_key == t]]
-            if t in counts:
-                parts.append(np.fromfile(spill / f"{t}.bin", dtype=dtype))
-                (spill / f"{t}.bin").unlink()
-            records = np.concatenate(parts)
+            records = leftover[left_key == t]
             tx, ty, tz = t >> 16, (t >> 8) & 0xFF, t & 0xFF
+            path = spill / f"{t}.bin" if t in counts else None
+            skip = 0  # records of the tile's file taken by the nodes above it
             # a node above this tile with no point yet takes one of the tile's (readers walk
             # down from the root through every level)
             for d in range(tile_level):
                 shift = tile_level - d
                 key = (d, tx >> shift, ty >> shift, tz >> shift)
-                if key not in upper and len(records):
-                    upper[key] = [records[:1]]
-                    records = records[1:]
-            for level, cx, cy, cz, node in _split(records, cube, tile_level, node_points, rng):
+                if key not in upper:
+                    if len(records):
+                        upper[key] = [records[:1]]
+                        records = records[1:]
+                    elif path is not None and skip < counts[t]:
+                        upper[key] = [np.fromfile(path, dtype=dtype, count=1,
+                                                  offset=skip * dtype.itemsize)]
+                        skip += 1
+            for level, cx, cy, cz, node in tiler.nodes(records, path, tile_level, skip):
                 add(level, cx, cy, cz, node)
             report("octree", (i + 1) / len(all_tiles))
         for (level, cx, cy, cz), parts in upper.items():
@@ -280,7 +377,8 @@ def index_copc(source: str | os.PathLike, target: str | os.PathLike, *,
         shutil.rmtree(spill, ignore_errors=True)
         partial.unlink(missing_ok=True)
     return {"points": n, "nodes": nodes, "levels": levels, "tiles": len(all_tiles),
-            "tile_level": tile_level, "point_format": target_format.id,
+            "tile_level": tile_level, "spilled_tiles": tiler.spilled,
+            "point_format": target_format.id,
             "bounds": [float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])]}
 
 
@@ -319,7 +417,7 @@ def read_copc(source, bounds: tuple[float, float, float, float] | None = None, *
             x0, y0, x1, y1 = (float(v) for v in bounds)
             query = laspy.copc.Bounds(mins=np.array([x0, y0]), maxs=np.array([x1, y1]))
         try:
-            points = reader.query(bounds=query)
+            points = _query(reader, query)
         except _PARSE_ERRORS as exc:
             raise fail(name, f"the COPC hierarchy or a node is broken ({type(exc).__name__}: "
                              f"{exc}); index the survey again with `pirqa index`") from None
@@ -333,6 +431,20 @@ def read_copc(source, bounds: tuple[float, float, float, float] | None = None, *
         raise fail(name, "no points of the survey fall inside the requested bounds")
     check_point_budget(name, n, max_points, what="the requested bounds hold")
     return _to_cloud(name, points, header, crs)
+
+
+def _query(reader: laspy.CopcReader, bounds: laspy.copc.Bounds | None
+           ) -> laspy.ScaleAwarePointRecord:
+    """The points of the octree nodes that meet ``bounds``, not cut to them: the caller cuts
+    once, exactly (``CopcReader.query`` cuts them too, a mask and a copy of every record:
+    a third of a structure's read)."""
+    fetch = getattr(reader, "_fetch_and_decompress_points_of_nodes", None)
+    if fetch is None or bounds is None:  # another laspy: its own query
+        return reader.query(bounds=bounds)
+    nodes = laspy.copc.load_octree_for_query(
+        reader.source, reader.copc_info, reader.root_page,
+        query_bounds=bounds.ensure_3d(reader.header.mins, reader.header.maxs))
+    return fetch(nodes)
 
 
 def _open(source, name: str | None) -> tuple[laspy.CopcReader, int, str]:
@@ -460,11 +572,10 @@ def _to_cloud(path, points: laspy.ScaleAwarePointRecord, header: laspy.LasHeader
               crs: str | None) -> PointCloud:
     scale = np.asarray(header.scales, dtype=np.float64)
     offset = np.asarray(header.offsets, dtype=np.float64)
-    ints = np.stack([np.asarray(points[c], dtype=np.float64) for c in ("X", "Y", "Z")], axis=1)
-    world = ints * scale + offset
-    lo = world.min(axis=0)
-    check_coordinates(path, 0, len(world), lo, world.max(axis=0))
-    origin = choose_origin(lo)
+    ints = np.empty((len(points), 3), dtype=np.int32)
+    for k, c in enumerate("XYZ"):
+        ints[:, k] = points.array[c]
+    xyz, origin = ints_to_local(path, ints, scale, offset)
     dims = list(points.point_format.dimension_names)
     colors = None
     if all(c in dims for c in ("red", "green", "blue")):
@@ -479,7 +590,7 @@ def _to_cloud(path, points: laspy.ScaleAwarePointRecord, header: laspy.LasHeader
         extra[name] = np.array(points[name])
     from ._common import restore_flags
 
-    return PointCloud(xyz=world - origin, origin=origin, colors=colors, crs=crs, scale=scale,
+    return PointCloud(xyz=xyz, origin=origin, colors=colors, crs=crs, scale=scale,
                       las_offset=offset, extra=restore_flags(extra))
 
 

@@ -31,12 +31,11 @@ from pirqa.cloud import PointCloud
 from pirqa.errors import CloudReadError, PirqaInputError
 
 from ._common import (
-    check_coordinates,
     check_fits_memory,
     check_point_budget,
-    choose_origin,
     fail,
     file_size,
+    ints_to_local,
     restore_flags,
 )
 
@@ -199,17 +198,7 @@ def _read(path, reader: laspy.LasReader, size: int, chunk_points: int,
     if done < n or ints is None:
         raise fail(path, f"truncated: header declares {n:,} points but the file holds {done:,}")
 
-    lo = ints.min(axis=0) * scale + offset
-    hi = ints.max(axis=0) * scale + offset
-    check_coordinates(path, 0, n, lo, hi)
-    origin = choose_origin(lo)
-    shift = offset - origin
-    xyz = ints.view(np.float32)
-    for a in range(0, n, chunk_points):
-        block = ints[a:a + chunk_points].astype(np.float64)  # a copy: safe to overwrite below
-        block *= scale
-        block += shift
-        xyz[a:a + chunk_points] = block
+    xyz, origin = ints_to_local(path, ints, scale, offset, chunk_points=chunk_points)
     if colors is not None:
         top = float(colors.max())
         colors /= np.float32(255.0 if top <= 255.0 else 65535.0)
