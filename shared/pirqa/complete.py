@@ -30,7 +30,7 @@ from pirqa.errors import PirqaInputError
 from pirqa.mcop import McopImage, crop_to_footprint, project_cloud, save_mcop
 from pirqa.mcop.footprint import Footprint
 from pirqa.mcop.image import DEPTH, ROT
-from pirqa.mcop.preview import preview_arrays, write_previews
+from pirqa.mcop.preview import PNG_LEVEL, preview_arrays, write_previews
 from pirqa.mcop.project import parse_guide
 from pirqa.mcop.reproject import camera_positions, reproject_arrays
 from pirqa.mcop.units import METRES, Units
@@ -397,14 +397,27 @@ def synthesised_points(image_in: McopImage, image_out: McopImage, observed: Poin
         keep &= ~np.isfinite(dist)
     xyz, rows, cols = xyz[keep], rows[keep], cols[keep]
     # merge synthesised points closer than a pixel (both paths may restore the same top)
-    voxel = np.floor(xyz / p).astype(np.int64)
-    _, first = np.unique(voxel, axis=0, return_index=True)
+    _, first = np.unique(voxel_keys(xyz, p), return_index=True)
     first.sort()
     xyz, rows, cols = xyz[first], rows[first], cols[first]
     rgb = np.clip(image_out.channels[0:3][:, rows, cols].T, 0, 1)
     cams = camera_positions(image_out, rows, cols)
     stats = {"pixels_filled": int((~image_in.mask).sum()), "points_synthesised": int(len(xyz))}
     return xyz, rgb.astype(np.float32), cams, stats
+
+
+def voxel_keys(xyz: np.ndarray, size: float) -> np.ndarray:
+    """One int64 per point naming its cubic voxel of side ``size`` (a 1-D key: ``np.unique``
+    on it is several times faster than on the (N, 3) voxel indices with ``axis=0``)."""
+    if not len(xyz):
+        return np.zeros(0, np.int64)
+    voxel = np.floor(xyz / size).astype(np.int64)
+    voxel -= voxel.min(axis=0)
+    span = voxel.max(axis=0) + 1
+    if float(span[0]) * float(span[1]) * float(span[2]) >= 2.0**62:
+        raise PirqaInputError(f"the restored points span {span.tolist()} voxels of {size} m; "
+                              "too many to merge (is the pixel size far too small?)")
+    return (voxel[:, 0] * span[1] + voxel[:, 1]) * span[2] + voxel[:, 2]
 
 
 # per-point fields of synthetic data sets (pirqa.synth's ground truth), never in outputs
@@ -527,7 +540,7 @@ def write_artifacts(result: Completion, out_dir: str | Path, *, model: str = "",
         for path in write_previews(image, out / "previews", prefix=f"{name}_"):
             paths[f"previews/{path.name}"] = path
     Image.fromarray(before_after_picture(result.image_in, result.image_out)).save(
-        out / "before_after.png")
+        out / "before_after.png", compress_level=PNG_LEVEL)
     paths["before_after.png"] = out / "before_after.png"
     method = result.stats.get("method", "model")
     learned = method == "model"

@@ -43,8 +43,9 @@ class Mesh:
         if not len(self.faces):
             return False
         edges = np.sort(np.concatenate([self.faces[:, [0, 1]], self.faces[:, [1, 2]],
-                                        self.faces[:, [2, 0]]]), axis=1)
-        _, counts = np.unique(edges, axis=0, return_counts=True)
+                                        self.faces[:, [2, 0]]]), axis=1).astype(np.int64)
+        # each edge as one int64 (two vertex indices): a 1-D unique, not one over rows
+        _, counts = np.unique((edges[:, 0] << 32) | edges[:, 1], return_counts=True)
         return bool(np.all(counts == 2))
 
 
