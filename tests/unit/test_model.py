@@ -245,6 +245,32 @@ def test_untrained_generator_returns_the_classical_fill():
     assert float(fill[0, 3][~torch.from_numpy(mask)].std()) > 0  # not a constant fill
 
 
+def _jacobi_with_pad(u, v_k, m_k, iterations):
+    """The relaxation as first written (a padded copy per step): the reference."""
+    import torch.nn.functional as F
+
+    for _ in range(iterations):
+        p = F.pad(u, (1, 1, 1, 1), mode="replicate")
+        avg = 0.25 * (p[..., :-2, 1:-1] + p[..., 2:, 1:-1] + p[..., 1:-1, :-2] + p[..., 1:-1, 2:])
+        u = torch.where(m_k > 0, v_k, avg)
+    return u
+
+
+@pytest.mark.parametrize("shape", [(2, 4, 64, 96), (1, 4, 37, 91), (1, 1, 3, 3)])
+def test_smooth_fill_relaxes_exactly_like_the_padded_reference(shape):
+    # the generator was trained on this fill: a faster relaxation must give the same bits
+    g = torch.Generator().manual_seed(sum(shape))
+    x = torch.rand(*shape, generator=g)
+    known = (torch.rand(shape[0], 1, *shape[2:], generator=g) > 0.7).float()
+    v = x * known
+    u = torch.full_like(v, 0.5)
+    expected = _jacobi_with_pad(torch.where(known > 0, v, u), v, known, 6)
+    from pirqa import model
+
+    got = model._relax(torch.where(known > 0, v, u), v, known, 6)
+    assert torch.equal(got, expected)
+
+
 def test_smooth_fill_is_harmonic_and_keeps_known_pixels():
     # a linear ramp is harmonic: filling a hole in it must give the ramp back (nearly), and
     # known pixels are returned exactly
