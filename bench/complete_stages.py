@@ -85,12 +85,14 @@ def main(argv: list[str] | None = None) -> dict:
                     row["error"] = tail
                 runs.append(row)
                 print(json.dumps(row), flush=True)
-    head = "| points | adaptation | whole | start | " + " | ".join(STAGES) + " | peak RSS |"
-    lines = [head, "|" + "---:|" * (len(STAGES) + 5)]
+    head = ("| points | observed | adaptation | whole | start | " + " | ".join(STAGES)
+            + " | peak RSS |")
+    lines = [head, "|" + "---:|" * (len(STAGES) + 6)]
     for r in runs:
         st = r.get("stages", {})
         cells = " | ".join(f"{st[k]:.1f}" if k in st else "-" for k in STAGES)
-        lines.append(f"| {r['points']:,} | {r['adapt']} | {r['wall_s']:.0f} s | "
+        lines.append(f"| {r['points']:,} | {r.get('points_observed', 0):,} | {r['adapt']} | "
+                     f"{r['wall_s']:.0f} s | "
                      f"{r.get('start_s', float('nan')):.1f} | {cells} | "
                      f"{r['peak_rss_mib'] / 1024:.2f} GiB |")
     text = "\n".join(lines)

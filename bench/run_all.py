@@ -36,6 +36,10 @@ BENCHES = {
               lambda out: [sys.executable, str(HERE / "whole_commands.py"), "--json", str(out)]),
     "copc": ("One survey, many structures: pirqa index and a structure's bounds from COPC",
              lambda out: [sys.executable, str(HERE / "copc_bench.py"), "--json", str(out)]),
+    "complete": ("pirqa complete per stage, with peak memory, up to 15 M observed points",
+                 lambda out: [sys.executable, str(HERE / "complete_stages.py"), "--points",
+                              "2000000", "5500000", "43000000", "--adapt", "2000000",
+                              "--json", str(out)]),
     "model": ("Completion network: training speed, tiled inference, learning check",
               lambda out: [sys.executable, str(HERE / "model_bench.py"), "--json", str(out)]),
     "api": ("API load: 50 concurrent clients submitting and polling", lambda out:
