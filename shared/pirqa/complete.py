@@ -246,6 +246,9 @@ def adapt_generator(generator, image: McopImage, *, budget_s: float, adapt: Call
     report = {"budget_s": budget_s, "adopted": bool(result.adopted), "steps": int(result.steps),
               "seconds": round(float(result.seconds), 3), "score_before": before,
               "score_after": after, "gain": gain, "reason": str(result.reason)}
+    if getattr(result, "curve", None):  # the held-out score of each snapshot, and the one kept
+        report["best_step"] = int(getattr(result, "best_step", 0))
+        report["curve"] = [[int(k), float(v)] for k, v in result.curve]
     if alternatives:
         report["start"] = str(getattr(result, "start", "given"))
         report["start_scores"] = _plain(getattr(result, "start_scores", {}))

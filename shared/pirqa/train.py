@@ -53,7 +53,7 @@ import math
 import os
 import tempfile
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, Protocol
@@ -545,7 +545,8 @@ def train(config: TrainConfig, images: Iterable[Any], *,
           checkpoint_io: CheckpointIO | None = None, resume: bool = True,
           log: Callable[[dict[str, Any]], None] | None = None,
           eval_images: Iterable[Any] | None = None, bank: PatchBank | None = None,
-          init_from: str | os.PathLike | bytes | None = None) -> TrainResult:
+          init_from: str | os.PathLike | bytes | None = None,
+          on_step: Callable[[int, Generator], bool | None] | None = None) -> TrainResult:
     """Train the completer on ``images`` (MCOP images of one height) with no ground truth.
 
     Parameters
@@ -567,6 +568,10 @@ def train(config: TrainConfig, images: Iterable[Any], *,
         built here otherwise.
     init_from : path or bytes, optional
         A generator checkpoint to fine-tune from (ignored when resuming).
+    on_step : callable, optional
+        Called after every step of a single-process run (not under DDP) with ``(step,
+        generator)``; a true return value stops the run there. Its time counts against
+        ``time_budget_s``. The site adaptation scores snapshots with it.
     """
     # --- setup ---------------------------------------------------------------------------
     t_start = time.perf_counter()  # a time budget covers the set-up too
@@ -799,8 +804,14 @@ def train(config: TrainConfig, images: Iterable[Any], *,
             generator.train()
 
         # --- checkpoint --------------------------------------------------------------------
-        if step % config.checkpoint_every == 0 or at_end:
+        stop = False
+        if on_step is not None and world == 1:
+            stop = bool(on_step(step, generator))
+            generator.train()
+        if step % config.checkpoint_every == 0 or at_end or stop:
             save_checkpoint()
+        if stop:
+            break
     result.step = step
     result.generator = generator.eval()
     if own_group:
@@ -865,6 +876,29 @@ def evaluate(generator: Generator, images: Iterable[Any], *, n_windows: int = 16
 ADAPT_BLOCK = 128  # columns per block; every HELD_OUT_EVERY-th block is held out for scoring
 HELD_OUT_EVERY = 4
 MIN_TRAIN_S = 5.0
+ADAPT_STEPS = 150  # the default adaptation's steps (fewer when its time budget runs out)
+ADAPT_SNAPSHOT_EVERY = 25  # the held-out blocks score the fine-tune every so many steps
+# The adoption score (lower is better) on the held-out blocks: geometry (depth error in units
+# of each crop's depth spread), the mean-colour error (bias, 0..1) and the distance of the
+# local colour spread from the truth's, ADAPT_TEXTURE_WEIGHT * |log(spread ratio)| (a fill at
+# half the truth's texture costs 0.035, about what a 9/255 colour bias costs). Per-pixel
+# colour MAE is left out: it is lowest for a flat fill, so it turned down every fine-tune
+# that gave the restoration texture (tower 9303: spread 0.34 -> 0.65 on the held-out blocks,
+# geometry level, colour MAE 0.065 -> 0.10). A snapshot whose geometry is more than
+# ADAPT_GEOMETRY_SLACK times the start's is never adopted: texture does not pay for geometry.
+ADAPT_TEXTURE_WEIGHT = 0.05
+ADAPT_GEOMETRY_SLACK = 1.01
+
+
+def adaptation_score(held_out: Mapping[str, float]) -> float:
+    """The adoption score of held-out metrics (``score_methods(...).summary()[method]``)."""
+    return (geometry_score(held_out) + float(held_out["color_bias"]) / 255.0
+            + ADAPT_TEXTURE_WEIGHT * abs(math.log(max(float(held_out["spread_ratio"]), 1e-3))))
+
+
+def geometry_score(held_out: Mapping[str, float]) -> float:
+    """The depth part of the held-out score (mean depth error / crop depth spread)."""
+    return float(held_out["score"]) - float(held_out["rgb_mae"])
 
 
 @dataclass
@@ -881,6 +915,9 @@ class AdaptResult:
     n_windows: int = 0
     start: str = "given"  # which starting model the adaptation began from (``alternatives``)
     start_scores: dict[str, float] = field(default_factory=dict)
+    best_step: int = 0  # the snapshot kept (0: the start; adopted only when > 0)
+    curve: list[tuple[int, float]] = field(default_factory=list)  # adoption score by step
+    held_out: dict[int, dict[str, float]] = field(default_factory=dict)  # metrics by step
 
     def to_dict(self) -> dict[str, Any]:
         gain = (self.score_before - self.score_after
@@ -888,7 +925,11 @@ class AdaptResult:
         return {"adopted": self.adopted, "steps": self.steps, "seconds": round(self.seconds, 2),
                 "score_before": self.score_before, "score_after": self.score_after,
                 "gain": gain, "n_windows": self.n_windows, "reason": self.reason,
-                "start": self.start, "start_scores": dict(self.start_scores)}
+                "start": self.start, "start_scores": dict(self.start_scores),
+                "best_step": self.best_step,
+                "curve": [[int(k), float(v)] for k, v in self.curve],
+                "held_out": {str(k): {m: float(v) for m, v in d.items()}
+                             for k, d in self.held_out.items()}}
 
 
 def _named_config(generator: Generator) -> str:
@@ -903,14 +944,22 @@ def _named_config(generator: Generator) -> str:
 def adapt(generator: Generator, image: Any, *, budget_s: float,
           progress: Callable[[float], None] | None = None, seed: int = 0,
           config: TrainConfig | None = None,
-          alternatives: Sequence[tuple[str, Generator]] = ()) -> AdaptResult:
+          alternatives: Sequence[tuple[str, Generator]] = (),
+          max_steps: int = ADAPT_STEPS, snapshot_every: int = ADAPT_SNAPSHOT_EVERY,
+          on_snapshot: Callable[[int, dict[str, float], Generator], None] | None = None
+          ) -> AdaptResult:
     """Fine-tune ``generator`` on one structure's own observed pixels within ``budget_s``.
 
     The image's columns are cut into blocks of ``ADAPT_BLOCK``; every ``HELD_OUT_EVERY``-th
-    block is held out (never trained on) and scored with stamp-shaped holes before and after
-    (:func:`evaluate`'s ``score``: lower is better); the rest is the training data (the
-    reconstruction recipe: hidden known pixels, stamp holes, the local-spread term). The
-    fine-tuned generator is adopted only if it scores better on the held-out blocks.
+    block is held out (never trained on) and scored with stamp-shaped holes
+    (:func:`adaptation_score`: geometry, colour bias and texture; lower is better); the rest
+    is the training data (the reconstruction recipe: hidden known pixels, stamp holes, the
+    local-spread term). The held-out blocks score the start and the fine-tune every
+    ``snapshot_every`` steps and at its end (early stopping on held-out columns); the
+    best-scoring snapshot whose geometry is within ``ADAPT_GEOMETRY_SLACK`` of the start's is
+    kept, and it is adopted only if it scores better than the start. The training never sees the
+    held-out blocks; choosing the best of a few snapshots on them is the usual early-stopping
+    choice on a validation set (its score is the minimum of a few, so slightly optimistic).
     The budget covers the scoring as well as the training.
 
     Parameters
@@ -924,23 +973,33 @@ def adapt(generator: Generator, image: Any, *, budget_s: float,
         allows), and the adaptation starts from whichever scores best (``start``;
         ``"given"`` for ``generator``). The result's generator is the best start when the
         fine-tune does not beat it.
+    max_steps : training steps at most (``ADAPT_STEPS``; fewer when the budget runs out
+        first). With a budget the machine cannot exhaust, the adaptation is deterministic.
+    snapshot_every : steps between held-out scorings (0: only at the end).
+    on_snapshot : called with ``(step, held-out metrics, generator)`` at each scoring after
+        the start (for benches: the generator is the live one; copy what you keep).
 
     Returns
     -------
     AdaptResult
     """
+    import copy
+
     from pirqa.evaluation.heldout import make_cases, model_method, score_methods
 
     t0 = time.perf_counter()
     if budget_s < 0:
         raise PirqaInputError(f"the adaptation budget must be >= 0 minutes, got {budget_s}",
                               source="adapt_minutes")
+    if max_steps < 0 or snapshot_every < 0:
+        raise PirqaInputError(f"adaptation steps must be >= 0, got {max_steps} "
+                              f"(snapshots every {snapshot_every})", source="adapt_steps")
 
     def skipped(reason: str, before: float | None = None, n: int = 0) -> AdaptResult:
         return AdaptResult(generator, False, 0, time.perf_counter() - t0, before, None,
                            reason, n)
 
-    if budget_s == 0:
+    if budget_s == 0 or max_steps == 0:
         return skipped("disabled")
     _, channels, mask = _unpack_image(image)
     channels, mask = check_channels_mask(channels, mask)
@@ -963,29 +1022,39 @@ def adapt(generator: Generator, image: Any, *, budget_s: float,
     except PirqaInputError:
         return skipped("no held-out column block has enough observed pixels to score")
 
-    def score(g: Generator) -> float:
-        return float(score_methods(cases, {"m": model_method(g)}).mean("m", "score"))
+    def metrics(g: Generator) -> dict[str, float]:
+        was_training = g.training
+        g.eval()
+        with torch.no_grad():
+            summary = score_methods(cases, {"m": model_method(g)}).summary()["m"]
+        g.train(was_training)
+        return summary
 
     t_score = time.perf_counter()
     starts = {"given": generator, **dict(alternatives)}
-    start_scores = {"given": score(generator)}
+    start_metrics = {"given": metrics(generator)}
     t_score = time.perf_counter() - t_score
     for name, alternative in alternatives:  # as many as the budget can score
         if budget_s - (time.perf_counter() - t0) < 1.2 * t_score:
             break
-        start_scores[name] = score(alternative)
+        start_metrics[name] = metrics(alternative)
+    start_scores = {k: adaptation_score(v) for k, v in start_metrics.items()}
     start = min(start_scores, key=lambda k: (start_scores[k], k != "given"))
     generator, before = starts[start], start_scores[start]
+    held_out_by_step = {0: start_metrics[start]}
+    geometry_limit = ADAPT_GEOMETRY_SLACK * geometry_score(start_metrics[start])
     # the scoring after training costs what one before did; steps stop before the limit
     remaining = budget_s - (time.perf_counter() - t0) - 1.3 * t_score - 2.0
     if remaining < MIN_TRAIN_S:
         out = skipped(f"budget too small: scoring alone takes {t_score:.0f} s", before,
                       len(cases))
-        return replace(out, start=start, start_scores=start_scores)
+        return replace(out, start=start, start_scores=start_scores,
+                       held_out=held_out_by_step)
     base = config or replace(CPU_RECIPE, lambda_adv=0.0, use_sim=False, batch_size=2,
                              lr=1e-4, max_steps=10**9, checkpoint_every=10**9, log_every=5,
                              seed=seed)
     cfg = replace(base, generator=_named_config(generator), time_budget_s=remaining,
+                  max_steps=min(base.max_steps, max_steps),
                   crop_width=min(base.crop_width, min(s[2].shape[1] for s in segments)))
     t_train = time.perf_counter()
 
@@ -993,18 +1062,46 @@ def adapt(generator: Generator, image: Any, *, budget_s: float,
         if progress is not None:
             progress(min((time.perf_counter() - t0) / budget_s, 1.0))
 
-    result = train(cfg, segments, log=log, init_from=save_generator(generator))
+    curve: list[tuple[int, float]] = []
+    best: dict[str, Any] = {"step": 0, "score": before, "state": None}
+
+    def snapshot(step: int, g: Generator) -> None:
+        held_out = metrics(g)
+        value = adaptation_score(held_out)
+        curve.append((step, value))
+        held_out_by_step[step] = held_out
+        if on_snapshot is not None:
+            on_snapshot(step, held_out, g)
+        if value < best["score"] and geometry_score(held_out) <= geometry_limit:
+            best.update(step=step, score=value, state=copy.deepcopy(g.state_dict()))
+
+    def on_step(step: int, g: Generator) -> bool:
+        # a snapshot is scored only when the scoring of the end still fits after it
+        fits = time.perf_counter() - t0 + 2.3 * t_score < budget_s
+        if snapshot_every and step % snapshot_every == 0 and step < cfg.max_steps and fits:
+            snapshot(step, g)
+        return False
+
+    result = train(cfg, segments, log=log, init_from=save_generator(generator),
+                   on_step=on_step)
     assert result.generator is not None  # train() always returns its generator
-    tuned = result.generator.eval()
-    after = score(tuned)
+    tuned = result.generator
+    if not curve or curve[-1][0] != result.step:
+        snapshot(result.step, tuned)
+    tuned.eval()
     seconds = time.perf_counter() - t0
-    log_.info("adaptation: %d steps in %.0f s of training, held-out score %.4f -> %.4f",
-              result.step, time.perf_counter() - t_train, before, after)
-    adopted = after < before
+    adopted = best["state"] is not None
+    if adopted:
+        tuned.load_state_dict(best["state"])
+    after = curve[-1][1] if not adopted else best["score"]
+    log_.info("adaptation: %d steps in %.0f s of training, held-out score %.4f -> %.4f "
+              "(best at step %d of %s)", result.step, time.perf_counter() - t_train, before,
+              after, best["step"], [round(v, 4) for _, v in curve])
     return AdaptResult(tuned if adopted else generator, adopted, result.step, seconds, before,
-                       after, "better on the held-out columns" if adopted
-                       else "not better on the held-out columns: kept the starting model",
-                       len(cases), start=start, start_scores=start_scores)
+                       after, f"better on the held-out columns at step {best['step']}"
+                       if adopted else "no snapshot better on the held-out columns: kept the "
+                       "starting model", len(cases), start=start, start_scores=start_scores,
+                       best_step=int(best["step"]), curve=curve, held_out=held_out_by_step)
 
 
 def read_checkpoint(data: bytes) -> dict[str, Any]:
@@ -1016,5 +1113,6 @@ def read_checkpoint(data: bytes) -> dict[str, Any]:
 
 
 __all__ = ["CPU_RECIPE", "METHODS", "AdaptResult", "CheckpointIO", "DirectoryCheckpoints",
-           "TrainConfig", "TrainResult", "TrainingData", "adapt", "evaluate", "hole_masks",
+           "TrainConfig", "TrainResult", "TrainingData", "adapt", "adaptation_score", "evaluate",
+           "geometry_score", "hole_masks",
            "read_checkpoint", "stamp_holes", "train"]

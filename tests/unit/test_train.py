@@ -253,3 +253,51 @@ def test_stamps_hide_pixels_of_a_mostly_missing_image():
     a = stamp_holes(np.random.default_rng(2), half, 4, 128, 0.3)
     b = stamp_holes(np.random.default_rng(2), half, 4, 128, 0.3)
     assert torch.equal(a, b) and all(a[i].any() for i in range(4))
+
+
+def test_adaptation_keeps_its_best_held_out_snapshot():
+    """Early stopping on the held-out columns: the fine-tune is scored every few steps and the
+    best snapshot (if better than the start and no worse on geometry) is what is returned, not
+    the last step; with a step count the budget cannot cut short, a rerun is the same run.
+    Two starts: the untrained generator (the classical fill: 6 steps do not beat it, it is
+    kept) and one with noise in its weights (6 steps repair some of it: adopted)."""
+    import copy
+
+    from pirqa.train import ADAPT_GEOMETRY_SLACK, adapt, adaptation_score, geometry_score
+
+    channels, mask = wall_image(64, 512, seed=7)
+    plain = Generator(GeneratorConfig.named("tiny")).eval()
+    torch.manual_seed(3)
+    noisy = Generator(GeneratorConfig.named("tiny")).eval()
+    with torch.no_grad():
+        for p in noisy.parameters():
+            p.add_(torch.randn_like(p) * 0.02)
+    adopted = []
+    for start in (plain, noisy):
+        seen: dict[int, dict] = {}
+
+        def keep(step, held_out, g, seen=seen):
+            seen[step] = copy.deepcopy(g.state_dict())
+
+        res = adapt(start, (channels, mask), budget_s=600.0, max_steps=6, snapshot_every=2,
+                    on_snapshot=keep)
+        assert res.steps == 6 and [s for s, _ in res.curve] == [2, 4, 6]
+        assert sorted(seen) == [2, 4, 6] and set(res.held_out) == {0, 2, 4, 6}
+        assert res.score_before == pytest.approx(adaptation_score(res.held_out[0]))
+        for step, value in res.curve:
+            assert value == pytest.approx(adaptation_score(res.held_out[step]))
+        limit = ADAPT_GEOMETRY_SLACK * geometry_score(res.held_out[0])
+        admissible = [(v, s) for s, v in res.curve if geometry_score(res.held_out[s]) <= limit]
+        best_value, best_step = min(admissible, default=(np.inf, 0))
+        if best_value < res.score_before:
+            assert res.adopted and res.best_step == best_step
+            assert res.score_after == pytest.approx(best_value)
+            for name, value in res.generator.state_dict().items():
+                torch.testing.assert_close(value, seen[best_step][name], msg=name)
+        else:
+            assert not res.adopted and res.best_step == 0 and res.generator is start
+        adopted.append(res.adopted)
+        assert res.to_dict()["curve"] == [[s, v] for s, v in res.curve]
+    assert adopted == [False, True]
+    again = adapt(noisy, (channels, mask), budget_s=600.0, max_steps=6, snapshot_every=2)
+    assert again.curve == res.curve and again.best_step == res.best_step
