@@ -402,6 +402,51 @@ def test_a_failed_index_changes_no_survey_and_runs_again_when_submitted_again(
         assert _store_keys(stack, f"teams/{team_id}/jobs/{job['id']}/") == []
 
 
+def test_the_migration_leaves_a_survey_only_where_its_index_succeeded() -> None:
+    """Sites made a survey of an upload at the index job's submission before 0007: one whose
+    index has not succeeded (failed, or still running) is only waiting for it after the
+    migration; one whose index succeeded keeps it."""
+    from alembic import command
+    from fixtures_services import create_database, drop_database
+    from sqlalchemy import text
+
+    from pirqa.db import alembic_config, make_engine
+
+    url = create_database("pirqa_survey_pending")
+    try:
+        command.upgrade(alembic_config(url), "0006")
+        engine = make_engine(url)
+        with engine.begin() as conn:
+            conn.execute(text("INSERT INTO teams (id, name, created_at) VALUES ('t', 't', "
+                              "now())"))
+            for name, state in [("ok", "succeeded"), ("bad", "failed"), ("busy", "running")]:
+                conn.execute(text(
+                    "INSERT INTO uploads (id, team_id, filename, size_bytes, sha256, part_size, "
+                    "state, object_key, created_at) VALUES (:u, 't', 'survey.laz', 1, 'x', 1, "
+                    "'committed', :u, now())"), {"u": f"u-{name}"})
+                conn.execute(text(
+                    "INSERT INTO jobs (id, team_id, kind, state, progress, attempts, "
+                    "max_attempts, params, created_at, upload_id) VALUES (:j, 't', 'index', "
+                    ":state, 0, 1, 3, '{}', now(), :u)"),
+                    {"j": f"j-{name}", "state": state, "u": f"u-{name}"})
+                conn.execute(text(
+                    "INSERT INTO sites (id, team_id, name, crs, crs_wkt, created_at, "
+                    "updated_at, survey_upload_id) VALUES (:s, 't', :s, 'EPSG:32718', '', "
+                    "now(), now(), :u)"), {"s": f"s-{name}", "u": f"u-{name}"})
+            conn.execute(text("INSERT INTO sites (id, team_id, name, crs, crs_wkt, created_at, "
+                              "updated_at) VALUES ('s-none', 't', 'none', 'EPSG:32718', '', "
+                              "now(), now())"))
+        command.upgrade(alembic_config(url), "head")
+        with engine.connect() as conn:
+            rows = {r[0]: (r[1], r[2]) for r in conn.execute(text(
+                "SELECT id, survey_upload_id, pending_survey_upload_id FROM sites"))}
+        engine.dispose()
+        assert rows == {"s-ok": ("u-ok", None), "s-bad": (None, "u-bad"),
+                        "s-busy": (None, "u-busy"), "s-none": (None, None)}
+    finally:
+        drop_database(url)
+
+
 def test_a_copc_upload_with_a_broken_hierarchy_fails_its_index_and_its_jobs(
         stack: Stack, live_api: str, site: dict, survey: dict, tmp_path: Path) -> None:
     from pirqa.io.copc import index_copc
