@@ -310,6 +310,26 @@ def drop_database(url: str) -> None:
         conn.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
 
 
+@contextlib.contextmanager
+def migrating(prefix: str, revision: str) -> Iterator[tuple[Callable[[], None], Any]]:
+    """A fresh database migrated to ``revision``: yields (upgrade to head, an engine on it);
+    both are gone afterwards. A migration's test writes the old rows, upgrades, reads."""
+    from alembic import command
+
+    from pirqa.db import alembic_config, make_engine
+
+    url = create_database(prefix)
+    engine = None
+    try:
+        command.upgrade(alembic_config(url), revision)
+        engine = make_engine(url)
+        yield (lambda: command.upgrade(alembic_config(url), "head")), engine
+    finally:
+        if engine is not None:
+            engine.dispose()
+        drop_database(url)
+
+
 # ------------------------------------------------------------------------------------ Redis
 
 

@@ -159,16 +159,10 @@ def test_revoking_a_successor_leaves_its_predecessors_overlap_alone(client, make
 
 def test_the_lineage_migration_links_existing_rotation_chains() -> None:
     """Keys rotated before the lineage column existed get their chain's first key."""
-    from alembic import command
-    from fixtures_services import create_database, drop_database
+    from fixtures_services import migrating
     from sqlalchemy import text
 
-    from pirqa.db import alembic_config, make_engine
-
-    url = create_database("pirqa_lineage")
-    try:
-        command.upgrade(alembic_config(url), "0001")
-        engine = make_engine(url)
+    with migrating("pirqa_lineage", "0001") as (upgrade, engine):
         with engine.begin() as conn:
             conn.execute(text("INSERT INTO teams (id, name, created_at) "
                               "VALUES ('t', 't', now())"))
@@ -177,13 +171,10 @@ def test_the_lineage_migration_links_existing_rotation_chains() -> None:
                     "INSERT INTO api_keys (id, team_id, prefix, key_hash, role, created_at, "
                     "rotated_from_id) VALUES (:id, 't', :id, :id, 'member', now(), :p)"),
                     {"id": kid, "p": parent})
-        command.upgrade(alembic_config(url), "head")
+        upgrade()
         with engine.connect() as conn:
             lineage = dict(conn.execute(text("SELECT id, lineage_id FROM api_keys")).all())
-        engine.dispose()
-        assert lineage == {"a": "a", "b": "a", "c": "a", "z": "z"}
-    finally:
-        drop_database(url)
+    assert lineage == {"a": "a", "b": "a", "c": "a", "z": "z"}
 
 
 # ------------------------------------------ 4. NUL and NaN: 500s on PostgreSQL, now one 422

@@ -406,16 +406,10 @@ def test_the_migration_leaves_a_survey_only_where_its_index_succeeded() -> None:
     """Sites made a survey of an upload at the index job's submission before 0007: one whose
     index has not succeeded (failed, or still running) is only waiting for it after the
     migration; one whose index succeeded keeps it."""
-    from alembic import command
-    from fixtures_services import create_database, drop_database
+    from fixtures_services import migrating
     from sqlalchemy import text
 
-    from pirqa.db import alembic_config, make_engine
-
-    url = create_database("pirqa_survey_pending")
-    try:
-        command.upgrade(alembic_config(url), "0006")
-        engine = make_engine(url)
+    with migrating("pirqa_survey_pending", "0006") as (upgrade, engine):
         with engine.begin() as conn:
             conn.execute(text("INSERT INTO teams (id, name, created_at) VALUES ('t', 't', "
                               "now())"))
@@ -436,15 +430,12 @@ def test_the_migration_leaves_a_survey_only_where_its_index_succeeded() -> None:
             conn.execute(text("INSERT INTO sites (id, team_id, name, crs, crs_wkt, created_at, "
                               "updated_at) VALUES ('s-none', 't', 'none', 'EPSG:32718', '', "
                               "now(), now())"))
-        command.upgrade(alembic_config(url), "head")
+        upgrade()
         with engine.connect() as conn:
             rows = {r[0]: (r[1], r[2]) for r in conn.execute(text(
                 "SELECT id, survey_upload_id, pending_survey_upload_id FROM sites"))}
-        engine.dispose()
-        assert rows == {"s-ok": ("u-ok", None), "s-bad": (None, "u-bad"),
-                        "s-busy": (None, "u-busy"), "s-none": (None, None)}
-    finally:
-        drop_database(url)
+    assert rows == {"s-ok": ("u-ok", None), "s-bad": (None, "u-bad"),
+                    "s-busy": (None, "u-busy"), "s-none": (None, None)}
 
 
 def test_a_copc_upload_with_a_broken_hierarchy_fails_its_index_and_its_jobs(
