@@ -340,6 +340,7 @@ def test_a_footprint_is_drawn_on_a_laz_surveys_preview(browser, stack: Stack, li
         preview = api.http.get(f"/v1/uploads/{upload['id']}/preview").json()
     assert page.eval_on_selector("#draw", "c => [c.width, c.height]") == [preview["width"],
                                                                           preview["height"]]
+    page.locator("#draw").scroll_into_view_if_needed()  # the clicks land in the viewport
     canvas = page.locator("#draw").bounding_box()
     scale = canvas["width"] / preview["width"]
     x0, y1, cell = preview["extent"][0], preview["extent"][3], preview["cell_size"]
