@@ -82,3 +82,15 @@ class PointCloud:
             crs=self.crs, scale=self.scale, las_offset=self.las_offset,
             extra={k: v[index] for k, v in self.extra.items()},
         )
+
+
+def outside_survey(box, survey) -> str | None:
+    """Why ``box`` misses ``survey`` (both x0, y0, x1, y1), or None when they meet: the same
+    words for ``pirqa project|complete``, a failed job and the API's 422."""
+    x0, y0, x1, y1 = (float(v) for v in box)
+    sx0, sy0, sx1, sy1 = (float(v) for v in survey)
+    if x1 >= sx0 and x0 <= sx1 and y1 >= sy0 and y0 <= sy1:
+        return None
+    return (f"x {x0:.2f}..{x1:.2f}, y {y0:.2f}..{y1:.2f} lie outside the survey (x "
+            f"{sx0:.2f}..{sx1:.2f}, y {sy0:.2f}..{sy1:.2f}); check that the footprint and the "
+            "survey use the same CRS")

@@ -350,7 +350,8 @@ def _site_structures(session: Session, *, site: Site, ids: list[str] | None) -> 
 def _check_on_survey(session: Session, *, upload: Upload, rows: list[Structure]) -> None:
     """422 ``footprint_outside_cloud`` naming the first structure off the survey: the index's
     bounds when the upload is indexed, else its preview's."""
-    from pirqa.mcop.footprint import footprint_bounds, outside_survey, parse_footprint
+    from pirqa.cloud import outside_survey
+    from pirqa.mcop.footprint import footprint_bounds, parse_footprint
 
     found = jobs.survey_index(session, upload_id=upload.id)
     bounds = (found[0].result or {}).get("bounds") if found and found[0].state == "succeeded" \

@@ -560,7 +560,7 @@ def check_bounds(path: str | os.PathLike, bounds, *, structure: str | None = Non
 
 
 def _check_box(path, lo, hi, bounds, *, structure: str | None = None) -> None:
-    from pirqa.mcop.footprint import outside_survey
+    from pirqa.cloud import outside_survey
 
     why = outside_survey(bounds, (lo[0], lo[1], hi[0], hi[1]))
     if why:
