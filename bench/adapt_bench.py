@@ -162,9 +162,9 @@ def main(argv: list[str] | None = None) -> int:
         row["seconds"] = time.perf_counter() - t0
         rows.append(row)
         print(json.dumps({k: v for k, v in row.items() if k != "adapt"}), flush=True)
-        print(f"  {sid}: steps {res.steps}, before {res.score_before:.4f}, curve "
-              f"{[(s, round(v, 4)) for s, v in res.curve]}, best step {res.best_step}",
-              flush=True)
+        print(f"  {sid}: steps {res.steps}, before {res.score_before}, curve "
+              f"{[(s, round(v, 4)) for s, v in res.curve]}, best step {res.best_step} "
+              f"({res.reason})", flush=True)
         if args.png:
             strips.append((sid, full, image, telea_ch, chans))
 

@@ -13,7 +13,8 @@ active`` does for a team with no model of its own) and judged by
 ``tests/integration/test_first_candidate.py`` runs one of these (48 steps, 48 cases, seed 0)
 over the API.
 
-Usage: OMP_NUM_THREADS=1 python bench/first_candidate_bench.py [--steps 24,48] [--seeds 3]
+Usage: OMP_NUM_THREADS=1 python bench/first_candidate_bench.py [--steps 24,48] [--seeds 3] \
+    [--method ours_cpu]
 """
 
 from __future__ import annotations
@@ -46,7 +47,7 @@ def images(folder: Path) -> list:
     return out
 
 
-def run(steps: list[int], seeds: int) -> list[dict]:
+def run(steps: list[int], seeds: int, method: str = "ours_cpu") -> list[dict]:
     import torch
 
     from pirqa.complete import default_model_path
@@ -68,7 +69,7 @@ def run(steps: list[int], seeds: int) -> list[dict]:
     runs = []
     for seed in range(seeds):
         for n_steps in steps:
-            config = TrainConfig.for_method("ours_cpu", generator="tiny", crop_width=128,
+            config = TrainConfig.for_method(method, generator="tiny", crop_width=128,
                                             batch_size=4, seed=seed, device="cpu",
                                             max_steps=n_steps, log_every=10**6,
                                             checkpoint_every=10**6)
@@ -80,7 +81,8 @@ def run(steps: list[int], seeds: int) -> list[dict]:
                     eval_items, gate.gate_methods(candidate, {"shipped": shipped}, tile=128),
                     n_cases=n_cases, width=128, seed=seed)
                 decision = gate.judge(scores, seed=seed)
-                runs.append({"seed": seed, "steps": n_steps, "train_s": round(train_s, 1),
+                runs.append({"seed": seed, "steps": n_steps, "method": method,
+                             "train_s": round(train_s, 1),
                              **decision.as_dict()})
                 print(json.dumps({k: runs[-1][k] for k in ("seed", "steps", "train_s",
                                                            "n_windows", "promote", "reason")}),
@@ -103,9 +105,10 @@ def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--steps", default="24,48")
     ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--method", default="ours_cpu", help="the train job's recipe")
     ap.add_argument("--json")
     args = ap.parse_args()
-    runs = run([int(s) for s in args.steps.split(",")], args.seeds)
+    runs = run([int(s) for s in args.steps.split(",")], args.seeds, args.method)
     if args.json:
         Path(args.json).write_text(json.dumps(runs, indent=2))
     print(markdown(runs))

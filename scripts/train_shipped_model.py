@@ -10,6 +10,10 @@
    re-running resumes).
 3. The generator of the last checkpoint is written to ``shared/pirqa/models/pirqa-tiny-synth.pt``.
 
+The model shipped since 2026-12-21 is step 800 of this script (``--steps 800 --adv-start 800``)
+continued for 500 steps with ``pirqa train --method ours_cpu_warmup --init-from ...`` on the
+same images (``training-state/README.md``).
+
 Seeds from 9000 up are never used for training: the demo and the held-out tests use them.
 """
 

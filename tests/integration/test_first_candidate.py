@@ -5,16 +5,19 @@ training and inference workers): a team uploads two synthetic towers it surveyed
 synth`` seeds 9500 and 9501, never used for the shipped model), projects them into 256-row
 MCOP images and submits a ``train`` job with the default ``init_from: active``. The team has
 no model of its own, so the job fine-tunes what its completions use now, the shipped model,
-on the first three quarters of each image's columns (recipe ``ours_cpu``, 48 steps of batch
-4). The gate judges the candidate on 48 held-out cases of the last quarter against the shipped
-model and OpenCV Telea and promotes it only because it wins against both (paired bootstrap
-interval above zero); the decision and its numbers are on the version. A ``complete`` job
-submitted afterwards, without naming a model, runs with it and names it.
+on the first three quarters of each image's columns (recipe ``ours_cpu_warmup``, the one the
+shipped model's last 500 steps were trained with, 96 steps of batch 4). The gate judges the
+candidate on 48 held-out cases of the last quarter against the shipped model and OpenCV Telea
+and promotes it only because it wins against both (paired bootstrap interval above zero); the
+decision and its numbers are on the version. A ``complete`` job submitted afterwards, without
+naming a model, runs with it and names it.
 
 Measured first (``bench/first_candidate_bench.py``, the same images and settings by direct
-calls; BENCHMARKS.md): with 48 steps the candidate wins against both references for each of
-3 training seeds, on 16 and on 48 cases; the 48-case interval against the shipped model starts
-at +0.009 or more, the 16-case one at +0.001 to +0.016. 24 steps are not enough for seed 0.
+calls; BENCHMARKS.md), for the model shipped since 2026-12-21 (step 1300): seed 0 with 96
+steps wins against the shipped model by +0.018 [+0.010, +0.027] on 48 cases (+0.016 [+0.004,
++0.028] on 16); with 48 steps by +0.011 [+0.005, +0.018] (48 cases; not on 16). The default
+recipe ``ours_cpu`` with 48 steps, which won against the step-800 model, no longer does:
++0.002 [-0.004, +0.009].
 """
 
 from __future__ import annotations
@@ -35,7 +38,8 @@ pytestmark = pytest.mark.integration
 TOWERS = {9500: 0.021, 9501: 0.023}
 # 48 held-out cases rather than the minimum 16: the same gain, measured with the margin that
 # a change of recipe or protocol should not erase (see the module docstring)
-TRAIN = {"steps": 48, "batch_size": 4, "checkpoint_every": 24, "seed": 0, "eval_windows": 48}
+TRAIN = {"method": "ours_cpu_warmup", "steps": 96, "batch_size": 4, "checkpoint_every": 48,
+         "seed": 0, "eval_windows": 48}
 
 
 def _write_tower(path: Path, seed: int) -> dict:

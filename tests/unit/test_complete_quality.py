@@ -1,15 +1,19 @@
 """Restoration quality on held-out synthetic structures (seeds never trained on), scored on the
-pixels erosion removed, against OpenCV Telea, an untrained generator and a mean fill on the
-same camera and the same pixels.
+pixels erosion removed, against OpenCV Telea, an untrained generator and a mean fill on the same
+camera and the same pixels.
 
-The bar (issue 11): geometry (depth MAE and Chamfer CD) no more than 2 % worse than Telea;
-colours within 10/255 of the removed truth's mean; a local colour spread 0.6-1.4x the truth's.
-The shipped model (step 800 of the CPU recipe) meets all of it on the wall (spread 0.66) but
-not the spread on the tower (0.42; its geometry and colour pass): the test asserts the spread
-from 0.4, which is what it reaches, and the model card and BENCHMARKS.md say so. The toys are
-scored by the same rule and must fail it: Telea (spread 0.10-0.14) and the untrained
-generator (which returns Telea's depth and a smooth colour fill, 0.05-0.07) are flat fills, a
-mean fill is flatter still.
+The bar (issue 11): geometry (depth MAE and Chamfer CD) no more than 2 % worse than Telea, and a
+smaller depth error than Telea's far from the observed pixels; colours within 10/255 of the
+removed truth's mean; a local colour spread 0.6-1.4x the truth's. It is asserted for what a user
+gets: the shipped model after the default site adaptation of ``pirqa complete``
+(``pirqa.train.adapt`` with its defaults: ``ADAPT_STEPS`` steps on the structure's own observed
+columns, snapshots scored on held-out column blocks, the best kept if it beats the start), run
+here with a budget the machine cannot exhaust, so it is the product's adaptation with every step
+it is allowed and the same run each time. Measured before shipping (bench/adapt_bench.py,
+BENCHMARKS.md): wall 9301 passes with a colour bias of 9.9/255 (the closest margin of the bar),
+tower 9303 with spread 0.83. The toys are scored by the same rule and must fail it: Telea
+(spread 0.10-0.14) and the untrained generator (Telea's depth and a smooth colour fill,
+0.05-0.07) are flat fills, a mean fill is flatter still.
 """
 
 import numpy as np
@@ -33,12 +37,13 @@ def _in_frame(cloud: PointCloud, origin: np.ndarray) -> PointCloud:
                       colors=cloud.colors, crs=cloud.crs)
 
 
-SPREAD = (0.4, 1.4)  # the issue asks 0.6-1.4; see the module docstring
+SPREAD = (0.6, 1.4)  # the issue's band
 
 
 def passes(row: dict, name: str, spread: tuple[float, float] = SPREAD) -> bool:
     """The bar for one method on one structure."""
     return (row[f"{name}_depth_mae"] <= 1.02 * row["telea_depth_mae"]
+            and row[f"{name}_depth_far"] < row["telea_depth_far"]
             and row[f"{name}_cd"] <= 1.02 * row["telea_cd"]
             and row[f"{name}_color_bias"] <= 10.0
             and spread[0] <= row[f"{name}_spread_ratio"] <= spread[1])
@@ -49,10 +54,13 @@ def scores():
     import torch
 
     from pirqa.model import Generator
+    from pirqa.train import ADAPT_STEPS, adapt
 
     generator = load_generator(default_model_path())
     torch.manual_seed(0)
     untrained = Generator(generator.config).eval()
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as the bench measured it: the same arithmetic, the same run
     rows = []
     for kind, seed in HELD_OUT:
         sample = make_structure(kind, seed=seed, n_points=80_000, height_m=2.2)
@@ -66,8 +74,11 @@ def scores():
         row = {"kind": kind, "seed": seed, "pixels": int(region.sum())}
         row["input_cd"] = chamfer(observed.world(), truth.world())["CD"]
         case = Case(f"{kind}{seed}", 0, full.channels, image.mask, region)
+        adapted = adapt(generator, image, budget_s=3600.0)  # the product's default, every step
+        row["adaptation"] = adapted.to_dict()
+        assert adapted.steps == ADAPT_STEPS, row["adaptation"]  # not cut short by the budget
         for name, channels in (
-                ("ours", inpaint(generator, image.channels, image.mask, tile=512)),
+                ("ours", inpaint(adapted.generator, image.channels, image.mask, tile=512)),
                 ("untrained", inpaint(untrained, image.channels, image.mask, tile=512)),
                 ("telea", opencv_inpaint(image.channels, image.mask)),
                 ("mean", mean_fill(image.channels, image.mask))):
@@ -79,6 +90,7 @@ def scores():
             completed = merge(observed, xyz, rgb)
             row[f"{name}_cd"] = chamfer(completed.world(), truth.world())["CD"]
         rows.append(row)
+    torch.set_num_threads(threads)
     return rows
 
 
@@ -91,8 +103,6 @@ def test_completion_is_closer_to_the_truth_than_the_eroded_input(scores):
 def test_shipped_model_meets_the_bar_on_every_held_out_structure(scores):
     for row in scores:
         assert passes(row, "ours"), row
-    # and the issue's full bar on the wall
-    assert passes(next(r for r in scores if r["kind"] == "wall"), "ours", (0.6, 1.4))
 
 
 def test_the_bar_fails_for_the_toys(scores):
