@@ -16,8 +16,9 @@ it cannot exhaust, so the run is deterministic), its held-out blocks scoring a s
   and its geometry within 1 % of the start's).
 
 Each is scored on the pixels erosion removed against the intact truth, with the test's bar:
-depth MAE and Chamfer CD within 2 % of OpenCV Telea's, colour bias <= 10/255, local spread
-ratio 0.6-1.4 (the issue's band).
+depth MAE and Chamfer CD within 2 % of OpenCV Telea's, depth far from the evidence better than
+Telea's, colour bias <= 10/255, local spread ratio 0.6-1.4 (the issue's band).
+``--fid-per-case N`` adds FID over N windows per structure around the pixels erosion removed.
 """
 
 from __future__ import annotations
@@ -69,8 +70,15 @@ def score(image, full, observed, truth, channels) -> dict:
     return row, done.channels
 
 
+def completed(image, channels):
+    from pirqa.complete import completed_image
+
+    return completed_image(image, channels).channels
+
+
 def passes(row: dict, telea: dict, spread=(0.6, 1.4)) -> bool:
     return (row["depth_mae"] <= 1.02 * telea["depth_mae"] and row["cd"] <= 1.02 * telea["cd"]
+            and row["depth_far"] < telea["depth_far"]
             and row["color_bias"] <= 10.0
             and spread[0] <= row["spread_ratio"] <= spread[1])
 
@@ -87,6 +95,11 @@ def main(argv: list[str] | None = None) -> int:
                     help="score every snapshot on the whole structure too")
     ap.add_argument("--json")
     ap.add_argument("--png", help="a strip per structure: truth, Telea, start, final, best")
+    ap.add_argument("--fid-per-case", type=int, default=0,
+                    help="also FID over this many 64-pixel windows per structure, centred on "
+                         "pixels erosion removed (the completion pasted into the truth, "
+                         "against the truth's same windows): Telea, NS, PatchMatch, the start, "
+                         "both rules")
     args = ap.parse_args(argv)
 
     import torch
@@ -103,7 +116,7 @@ def main(argv: list[str] | None = None) -> int:
 
         config = replace(CPU_RECIPE, lambda_adv=0.0, use_sim=False, batch_size=2, lr=args.lr,
                          max_steps=10**9, checkpoint_every=10**9, log_every=5, seed=0)
-    rows, strips = [], []
+    rows, strips, fid_cases, fid_outputs = [], [], [], {}
     only = {s for s in args.only.split(",") if s}
     for sid, observed, truth, image, full in structures():
         if only and sid not in only:
@@ -167,6 +180,15 @@ def main(argv: list[str] | None = None) -> int:
               f"({res.reason})", flush=True)
         if args.png:
             strips.append((sid, full, image, telea_ch, chans))
+        if args.fid_per_case:
+            from pirqa.evaluation.heldout import Case, classical_methods
+
+            fid_cases.append(Case(sid, 0, full.channels, image.mask, ~image.mask & full.mask))
+            for name, method in classical_methods(["telea", "ns", "patchmatch"]).items():
+                fid_outputs.setdefault(name, []).append(
+                    completed(image, method(image.channels, image.mask)))
+            for name in ("start", "final", "best"):
+                fid_outputs.setdefault(name, []).append(chans[name])
 
     def fmt(r):
         return (f"{r['depth_mae'] * 100:.2f} | {r['cd'] * 100:.2f} | {r['color_bias']:.1f} | "
@@ -182,11 +204,27 @@ def main(argv: list[str] | None = None) -> int:
                          ("best", f"best snapshot (step {a['best_step']})")):
             lines.append(f"| | {label} | {fmt(r[k])} | {'pass' if r[f'{k}_passes'] else 'FAIL'} |")
     text = "\n".join(lines)
+    fid_scores = {}
+    if fid_cases:
+        from pirqa.evaluation.heldout import score_methods
+        from pirqa.evaluation.metrics import InceptionFeatures
+
+        def replay(outputs):
+            it = iter(outputs)
+            return lambda channels, mask: next(it)
+
+        scored = score_methods(fid_cases, {k: replay(v) for k, v in fid_outputs.items()},
+                               fid=InceptionFeatures(), fid_per_case=args.fid_per_case)
+        fid_scores = {"windows": scored.fid_windows, **scored.fid}
+        text += (f"\n\nFID over {scored.fid_windows} windows of 64 pixels around the pixels "
+                 "erosion removed:\n\n| method | FID |\n|---|---|\n"
+                 + "\n".join(f"| {k} | {v:.1f} |" for k, v in scored.fid.items()))
     print(text)
     if args.json:
         Path(args.json).write_text(json.dumps({"model": args.model, "steps": args.steps,
                                                "every": args.every, "lr": args.lr,
-                                               "rows": rows, "markdown": text}, indent=1))
+                                               "rows": rows, "fid": fid_scores,
+                                               "markdown": text}, indent=1))
     if args.png and strips:
         write_png(args.png, strips)
     return 0
