@@ -26,6 +26,9 @@ on colour) as an extra input and predicts a residual on top of it (the head star
 so an untrained generator returns the fill), with U-Net skips from the encoder so detail next to the
 observed pixels can be copied at full resolution, while the FFC blocks at the bottleneck keep
 the image-wide reach. GroupNorm everywhere: the same statistics in training and in eval.
+The ``tiny-patchmatch`` configuration refines an exemplar fill instead (PatchMatch on colour:
+patches of the site's own observed texture; Telea on depth); :func:`inpaint` computes it
+once for the whole image and gives each tile its slice.
 
 Rotation
 --------
@@ -132,7 +135,8 @@ class GeneratorConfig:
     norm: str = "group"  # group (same in train and eval) | batch (the first models)
     skips: bool = True  # U-Net skips: full-resolution detail next to the observed pixels
     fill: str = "telea_depth"  # classical fill given as input, the network adds a residual:
-    # telea_depth (OpenCV Telea on depth, smooth_fill on colour) | smooth | none
+    # telea_depth (OpenCV Telea on depth, smooth_fill on colour) | patchmatch (PatchMatch on
+    # colour, Telea on depth; pypatchmatch, on the CPU) | smooth | none
 
     @classmethod
     def named(cls, name: str) -> GeneratorConfig:
@@ -160,10 +164,13 @@ class GeneratorConfig:
                                   source="config")
 
 
-FILLS = ("telea_depth", "smooth", "none")
+FILLS = ("telea_depth", "patchmatch", "smooth", "none")
 
 GENERATOR_CONFIGS = {
     "tiny": GeneratorConfig(ngf=16, n_downsampling=3, n_blocks=3),
+    # the tiny network refining an exemplar fill: PatchMatch colour (the site's own texture),
+    # Telea depth (not shipped: BENCHMARKS.md "An exemplar fill as the base")
+    "tiny-patchmatch": GeneratorConfig(ngf=16, n_downsampling=3, n_blocks=3, fill="patchmatch"),
     "base": GeneratorConfig(ngf=64, n_downsampling=3, n_blocks=9),
 }
 
@@ -379,6 +386,30 @@ def telea_fill(values: torch.Tensor, mask: torch.Tensor, radius: float = 3.0) ->
     return torch.from_numpy(out).to(device=values.device, dtype=values.dtype)
 
 
+@torch.no_grad()
+def patchmatch_fill(rgb: torch.Tensor, mask: torch.Tensor, *, patch_size: int = 3,
+                    seed: int = 0) -> torch.Tensor:
+    """PatchMatch (``pypatchmatch``) on each sample's colour: the holes take patches copied
+    from the observed pixels of the same crop (the site's own texture), quantised to 1/255.
+
+    rgb : (B, 3, H, W) in 0..1; mask : (B, 1, H, W), 1 where known. Returns (B, 3, H, W).
+    """
+    from patchmatch import patch_match
+
+    v = rgb.detach().float().clamp(0.0, 1.0).cpu().numpy()
+    known = (mask[:, 0] > 0).cpu().numpy()
+    out = v.copy()
+    for b in range(v.shape[0]):
+        if known[b].all() or not known[b].any():
+            continue
+        patch_match.set_random_seed(seed)
+        src = np.where(known[b][None], np.rint(v[b] * 255.0), 0.0).astype(np.uint8)
+        filled = patch_match.inpaint(np.ascontiguousarray(src.transpose(1, 2, 0)),
+                                     (~known[b]).astype(np.uint8), patch_size=patch_size)
+        out[b] = np.where(known[b][None], v[b], filled.transpose(2, 0, 1) / 255.0)
+    return torch.from_numpy(out).to(device=rgb.device, dtype=rgb.dtype)
+
+
 def classical_fill(x: torch.Tensor, mask: torch.Tensor, kind: str) -> torch.Tensor:
     """The fill a generator refines: (B, 4, H, W) colour and depth of ``x`` filled.
 
@@ -386,6 +417,9 @@ def classical_fill(x: torch.Tensor, mask: torch.Tensor, kind: str) -> torch.Tens
     :func:`smooth_fill` on colour (cheap; the network supplies the texture). ``smooth``:
     :func:`smooth_fill` on both (no OpenCV; fast on a GPU).
     """
+    if kind == "patchmatch":
+        return torch.cat([patchmatch_fill(x[:, :DEPTH], mask),
+                          telea_fill(x[:, DEPTH:DEPTH + 1], mask)], dim=1)
     fill = smooth_fill(x[:, :DEPTH + 1], mask)
     if kind == "telea_depth":
         fill = torch.cat([fill[:, :DEPTH], telea_fill(x[:, DEPTH:DEPTH + 1], mask)], dim=1)
@@ -445,7 +479,8 @@ class Generator(nn.Module):
         """Inputs are padded to a multiple of this in both directions."""
         return 2 ** self.config.n_downsampling
 
-    def predict(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    def predict(self, x: torch.Tensor, mask: torch.Tensor,
+                fill: torch.Tensor | None = None) -> torch.Tensor:
         """Raw prediction for every pixel.
 
         Parameters
@@ -453,15 +488,20 @@ class Generator(nn.Module):
         x : (B, 5, H, W) network-space channels (missing pixels may hold anything; they are
             zeroed here, except rotation).
         mask : (B, 1, H, W) or (B, H, W), True/1 where observed.
+        fill : (B, 4, H, W), optional: the classical fill of ``x`` (:func:`classical_fill`
+            with the config's kind), when the caller computed it over a larger image than
+            ``x`` (:func:`inpaint`'s tiles share one PatchMatch fill of the whole image).
         """
         mask = _as_mask(mask, x)
         b, c, h, w = x.shape
         if c != N_CHANNELS:
             raise ValueError(f"expected 5 channels, got {c}")
         known = torch.cat([x[:, :ROT] * mask, x[:, ROT:], mask], dim=1)  # (B, 6, H, W)
-        fill = None
-        if self.config.fill != "none":
-            fill = classical_fill(x, mask, self.config.fill)  # (B, 4, H, W)
+        if self.config.fill == "none":
+            fill = None
+        else:
+            if fill is None:
+                fill = classical_fill(x, mask, self.config.fill)  # (B, 4, H, W)
             known = torch.cat([known, fill], dim=1)  # (B, 10, H, W)
         m = self.multiple  # pad to the stride grid, and to 2 cells so reflect padding works
         pad_h, pad_w = max((-h) % m, 2 * m - h), max((-w) % m, 2 * m - w)
@@ -493,9 +533,10 @@ class Generator(nn.Module):
         rot = x[:, ROT:] + (y[:, ROT:] if self.config.predict_rotation else 0.0)
         return torch.cat([rgb, depth, rot], dim=1)
 
-    def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, mask: torch.Tensor,
+                fill: torch.Tensor | None = None) -> torch.Tensor:
         """Composite ``(B, 5, H, W)``: known pixels exactly as in ``x``, the rest predicted."""
-        return composite(self.predict(x, mask), x, mask)
+        return composite(self.predict(x, mask, fill), x, mask)
 
 
 def composite(pred: torch.Tensor, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -588,12 +629,19 @@ def inpaint(generator: Generator, channels: np.ndarray, mask: np.ndarray, *,
     device = torch.device(device) if device is not None else next(generator.parameters()).device
     generator.eval()
     m = generator.multiple
+    whole_fill = None
+    if generator.config.fill == "patchmatch" and tile is not None and tile < width:
+        # one exemplar fill of the whole image, sliced per tile: every tile's holes draw on
+        # the whole structure's texture, and the overlaps blend equal fills, not two searches
+        whole_fill = classical_fill(torch.from_numpy(x)[None], torch.from_numpy(mask)[None, None],
+                                    "patchmatch")
 
     def run(lo: int, hi: int) -> np.ndarray:
         xt = torch.from_numpy(np.ascontiguousarray(x[:, :, lo:hi]))[None].to(device)
         mt = torch.from_numpy(np.ascontiguousarray(mask[:, lo:hi]))[None, None].to(device)
+        ft = None if whole_fill is None else whole_fill[:, :, :, lo:hi].to(device)
         with torch.inference_mode():
-            return generator(xt, mt)[0].float().cpu().numpy()
+            return generator(xt, mt, ft)[0].float().cpu().numpy()
 
     if tile is None or tile >= width:
         out = run(0, width)

@@ -30,6 +30,7 @@ from pirqa.model import (
     inpaint,
     load_generator,
     normalise_channels,
+    patchmatch_fill,
     save_generator,
     smooth_fill,
     tile_spans,
@@ -243,6 +244,43 @@ def test_untrained_generator_returns_the_classical_fill():
     torch.testing.assert_close(pred[:, 3], fill[:, 3])
     torch.testing.assert_close(pred[:, :3], fill[:, :3].clamp(0, 1))
     assert float(fill[0, 3][~torch.from_numpy(mask)].std()) > 0  # not a constant fill
+
+
+def test_patchmatch_fill_copies_the_texture_a_smooth_fill_loses():
+    # an exemplar fill: a hole in a checkerboard is filled with checkerboard-like contrast
+    # (patches copied from the observed pixels), where the harmonic fill goes flat grey
+    h, w = 64, 96
+    yy, xx = np.mgrid[0:h, 0:w]
+    board = (((yy // 4) + (xx // 4)) % 2).astype(np.float32)
+    rgb = torch.from_numpy(np.stack([board, 0.5 * board, 1.0 - board]))[None]
+    known = np.ones((h, w), bool)
+    known[20:44, 30:66] = False
+    mt = torch.from_numpy(known)[None, None].float()
+    pm = patchmatch_fill(rgb * mt, mt)
+    flat = smooth_fill(rgb * mt, mt)
+    hole = torch.from_numpy(~known)
+    assert torch.equal(pm[0][:, torch.from_numpy(known)], rgb[0][:, torch.from_numpy(known)])
+    assert float(pm[0, 0][hole].std()) > 0.3  # the board's contrast (std 0.5)
+    assert float(flat[0, 0][hole].std()) < 0.15
+    assert torch.equal(patchmatch_fill(rgb * mt, mt), pm)  # seeded: equal inputs, equal fills
+
+
+def test_patchmatch_generator_tiles_share_one_fill():
+    # the exemplar config's untrained generator is its fill (PatchMatch colour, Telea depth);
+    # tiled inference slices one whole-image fill, so tiles neither see only their own columns'
+    # texture nor blend two different searches: it equals whole-image inference
+    config = GeneratorConfig.named("tiny-patchmatch")
+    assert config.fill == "patchmatch" and config.ngf == GeneratorConfig.named("tiny").ngf
+    g = Generator(config).eval()
+    ch, mask = synthetic_image(32, 600)
+    whole = inpaint(g, ch, mask)
+    tiled = inpaint(g, ch, mask, tile=256, overlap=64)
+    np.testing.assert_allclose(tiled, whole, atol=1e-5)
+    x, _ = normalise_channels(ch, mask)
+    xt, mt = torch.from_numpy(x)[None], torch.from_numpy(mask)[None, None].float()
+    fill = classical_fill(xt, mt, "patchmatch")
+    torch.testing.assert_close(fill[:, :3], patchmatch_fill(xt[:, :3], mt))
+    torch.testing.assert_close(fill[:, 3:], classical_fill(xt, mt, "telea_depth")[:, 3:])
 
 
 def _jacobi_with_pad(u, v_k, m_k, iterations):
