@@ -137,6 +137,8 @@ class GeneratorConfig:
     fill: str = "telea_depth"  # classical fill given as input, the network adds a residual:
     # telea_depth (OpenCV Telea on depth, smooth_fill on colour) | patchmatch (PatchMatch on
     # colour, Telea on depth; pypatchmatch, on the CPU) | smooth | none
+    colour_lowpass: int = 0  # > 0: the colour residual is averaged over cells of this many
+    # pixels and upsampled bilinearly: it shifts the fill's local colour, never adds texture
 
     @classmethod
     def named(cls, name: str) -> GeneratorConfig:
@@ -159,6 +161,9 @@ class GeneratorConfig:
         if self.norm not in ("group", "batch"):
             raise PirqaInputError(f"unknown norm {self.norm!r}; choose group or batch",
                                   source="config")
+        if self.colour_lowpass < 0:
+            raise PirqaInputError(f"colour_lowpass must be >= 0, got {self.colour_lowpass}",
+                                  source="config")
         if self.fill not in FILLS:
             raise PirqaInputError(f"unknown fill {self.fill!r}; choose one of {FILLS}",
                                   source="config")
@@ -170,7 +175,8 @@ GENERATOR_CONFIGS = {
     "tiny": GeneratorConfig(ngf=16, n_downsampling=3, n_blocks=3),
     # the tiny network refining an exemplar fill: PatchMatch colour (the site's own texture),
     # Telea depth (not shipped: BENCHMARKS.md "An exemplar fill as the base")
-    "tiny-patchmatch": GeneratorConfig(ngf=16, n_downsampling=3, n_blocks=3, fill="patchmatch"),
+    "tiny-patchmatch": GeneratorConfig(ngf=16, n_downsampling=3, n_blocks=3, fill="patchmatch",
+                                       colour_lowpass=16),
     "base": GeneratorConfig(ngf=64, n_downsampling=3, n_blocks=9),
 }
 
@@ -525,7 +531,12 @@ class Generator(nn.Module):
                 y = self.fuse[k](torch.cat([y, skips[-1 - k]], dim=1))
         y = self.head(y)[:, :, :h, :w]  # (B, 5, H, W)
         if fill is not None:  # a residual on the fill
-            rgb = (fill[:, :3] + y[:, :3]).clamp(0.0, 1.0)
+            colour = y[:, :3]
+            if self.config.colour_lowpass:  # a local colour shift: the texture is the fill's
+                colour = F.interpolate(
+                    F.avg_pool2d(colour, self.config.colour_lowpass, ceil_mode=True),
+                    size=colour.shape[-2:], mode="bilinear", align_corners=False)
+            rgb = (fill[:, :3] + colour).clamp(0.0, 1.0)
             depth = fill[:, DEPTH:DEPTH + 1] + y[:, DEPTH:DEPTH + 1]
         else:
             rgb = torch.sigmoid(y[:, :3])

@@ -283,6 +283,37 @@ def test_patchmatch_generator_tiles_share_one_fill():
     torch.testing.assert_close(fill[:, 3:], classical_fill(xt, mt, "telea_depth")[:, 3:])
 
 
+def test_a_low_pass_colour_residual_shifts_colour_but_adds_no_texture():
+    # tiny-patchmatch's colour residual is averaged over 16-pixel cells: trained, it may move
+    # the exemplar fill's local colour (its bias), but cannot stripe it; with the same weights
+    # and the full-resolution residual, the residual itself has pixel-scale texture
+    from dataclasses import replace
+
+    low = Generator(GeneratorConfig.named("tiny-patchmatch")).eval()
+    with torch.no_grad():
+        torch.nn.init.normal_(low.head.weight, std=0.05)
+    full = Generator(replace(low.config, colour_lowpass=0)).eval()
+    full.load_state_dict(low.state_dict())
+    ch, mask = synthetic_image(64, 128)
+    ch[:3] = 0.5  # colour away from 0 and 1: no clamping
+    ch[3][~mask] = np.inf
+    x, _ = normalise_channels(ch, mask)
+    xt, mt = torch.from_numpy(x)[None], torch.from_numpy(mask)[None, None].float()
+    fill = classical_fill(xt, mt, "patchmatch")
+    with torch.no_grad():
+        r_low = low.predict(xt, mt, fill)[0, :3] - fill[0, :3]
+        r_full = full.predict(xt, mt, fill)[0, :3] - fill[0, :3]
+
+    def roughness(r):  # mean absolute difference between horizontal and vertical neighbours
+        return float((r[:, 1:] - r[:, :-1]).abs().mean()
+                     + (r[:, :, 1:] - r[:, :, :-1]).abs().mean())
+
+    assert float(r_low.abs().mean()) > 1e-3  # it does shift the colour
+    assert roughness(r_low) < 0.2 * roughness(r_full)
+    with pytest.raises(PirqaInputError, match="colour_lowpass"):
+        GeneratorConfig(colour_lowpass=-1)
+
+
 def _jacobi_with_pad(u, v_k, m_k, iterations):
     """The relaxation as first written (a padded copy per step): the reference."""
     import torch.nn.functional as F
