@@ -393,26 +393,18 @@ def telea_fill(values: torch.Tensor, mask: torch.Tensor, radius: float = 3.0) ->
 
 
 @torch.no_grad()
-def patchmatch_fill(rgb: torch.Tensor, mask: torch.Tensor, *, patch_size: int = 3,
-                    seed: int = 0) -> torch.Tensor:
-    """PatchMatch (``pypatchmatch``) on each sample's colour: the holes take patches copied
-    from the observed pixels of the same crop (the site's own texture), quantised to 1/255.
+def patchmatch_fill(rgb: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """PatchMatch on each sample's colour (:func:`pirqa.evaluation.baselines.patchmatch_colour`):
+    the holes take patches copied from the observed pixels of the same crop (the site's own
+    texture), quantised to 1/255.
 
     rgb : (B, 3, H, W) in 0..1; mask : (B, 1, H, W), 1 where known. Returns (B, 3, H, W).
     """
-    from patchmatch import patch_match
+    from pirqa.evaluation.baselines import patchmatch_colour
 
     v = rgb.detach().float().clamp(0.0, 1.0).cpu().numpy()
     known = (mask[:, 0] > 0).cpu().numpy()
-    out = v.copy()
-    for b in range(v.shape[0]):
-        if known[b].all() or not known[b].any():
-            continue
-        patch_match.set_random_seed(seed)
-        src = np.where(known[b][None], np.rint(v[b] * 255.0), 0.0).astype(np.uint8)
-        filled = patch_match.inpaint(np.ascontiguousarray(src.transpose(1, 2, 0)),
-                                     (~known[b]).astype(np.uint8), patch_size=patch_size)
-        out[b] = np.where(known[b][None], v[b], filled.transpose(2, 0, 1) / 255.0)
+    out = np.stack([patchmatch_colour(v[b], known[b]) for b in range(v.shape[0])])
     return torch.from_numpy(out).to(device=rgb.device, dtype=rgb.dtype)
 
 

@@ -117,6 +117,43 @@ def opencv_inpaint(channels: np.ndarray, mask: np.ndarray, *, method: str = "tel
 # ---------------------------------------------------------------------------------------------
 
 
+def _patch_match():
+    """pypatchmatch's module, or a clear error naming the fix."""
+    try:
+        from patchmatch import patch_match
+    except ImportError as exc:  # pragma: no cover - depends on the machine
+        raise PirqaInputError(f"the PatchMatch method needs pypatchmatch ({exc})",
+                              source="method") from None
+    if not patch_match.patchmatch_available:  # pragma: no cover - a broken install
+        raise PirqaInputError("pypatchmatch is installed but its native library does not "
+                              "load; reinstall it (pip install --force-reinstall pypatchmatch)",
+                              source="method")
+    return patch_match
+
+
+def patchmatch_colour(rgb: np.ndarray, known: np.ndarray, *, patch_size: int = 3,
+                      seed: int = 0) -> np.ndarray:
+    """PatchMatch on colour alone: the pixels where ``known`` is False take patches copied
+    from the known ones, as one 8-bit RGB image (quantised to 1/255).
+
+    rgb : (3, H, W) float in 0..1 (NaN or anything where not known); known : (H, W) bool.
+    Returns (3, H, W) float32: ``rgb`` bit for bit where known. Seeded: equal inputs give
+    equal fills. The exemplar baseline's colour and the ``patchmatch`` fill a generator
+    refines (:func:`pirqa.model.patchmatch_fill`).
+    """
+    rgb = np.asarray(rgb, dtype=np.float32)
+    known = np.asarray(known, dtype=bool)
+    if known.all() or not known.any():
+        return rgb.copy()
+    patch_match = _patch_match()
+    patch_match.set_random_seed(seed)
+    src = np.rint(np.clip(np.nan_to_num(rgb), 0, 1) * 255).astype(np.uint8)
+    src = np.where(known[None], src, 0).transpose(1, 2, 0)
+    filled = patch_match.inpaint(np.ascontiguousarray(src), (~known).astype(np.uint8),
+                                 patch_size=patch_size)
+    return np.where(known[None], rgb, filled.transpose(2, 0, 1).astype(np.float32) / 255.0)
+
+
 def patchmatch_inpaint(channels: np.ndarray, mask: np.ndarray, *, patch_size: int = 3,
                        seed: int = 0) -> np.ndarray:
     """Fill every unobserved pixel with PatchMatch (Barnes et al. 2009; ``pypatchmatch``).
@@ -143,15 +180,7 @@ def patchmatch_inpaint(channels: np.ndarray, mask: np.ndarray, *, patch_size: in
         Observed pixels bit for bit; R, G, B in 0..1 and depth >= 0 elsewhere; rotation
         unchanged.
     """
-    try:
-        from patchmatch import patch_match
-    except ImportError as exc:  # pragma: no cover - depends on the machine
-        raise PirqaInputError(f"the PatchMatch method needs pypatchmatch ({exc})",
-                              source="method") from None
-    if not patch_match.patchmatch_available:  # pragma: no cover - a broken install
-        raise PirqaInputError("pypatchmatch is installed but its native library does not "
-                              "load; reinstall it (pip install --force-reinstall pypatchmatch)",
-                              source="method")
+    patch_match = _patch_match()
     channels = np.asarray(channels, dtype=np.float32)
     mask = np.asarray(mask, dtype=bool)
     known = mask & np.isfinite(channels[DEPTH])
@@ -160,12 +189,8 @@ def patchmatch_inpaint(channels: np.ndarray, mask: np.ndarray, *, patch_size: in
     holes = (~known).astype(np.uint8)
     out = channels.copy()
     if holes.any():
-        patch_match.set_random_seed(seed)
-        rgb = np.rint(np.clip(np.nan_to_num(channels[:DEPTH]), 0, 1) * 255).astype(np.uint8)
-        rgb = np.where(known[None], rgb, 0).transpose(1, 2, 0)
-        filled = patch_match.inpaint(np.ascontiguousarray(rgb), holes, patch_size=patch_size)
-        out[:DEPTH] = np.where(known[None], channels[:DEPTH],
-                               filled.transpose(2, 0, 1).astype(np.float32) / 255.0)
+        out[:DEPTH] = patchmatch_colour(channels[:DEPTH], known, patch_size=patch_size,
+                                        seed=seed)
         lo, hi = (float(q) for q in np.quantile(channels[DEPTH][known], [0.005, 0.995]))
         scale = 255.0 / max(hi - lo, 1e-6)
         depth = np.where(known, np.rint((np.clip(channels[DEPTH], lo, hi) - lo) * scale), 0)
@@ -319,5 +344,5 @@ def sample_mesh(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray, *,
 
 
 __all__ = ["CLASSICAL", "EXEMPLAR", "LABELS", "LEARNED", "METHODS", "NOT_RUN", "OPENCV", "POINT",
-           "ROW_ORDER", "classical_inpaint", "patchmatch_inpaint",
+           "ROW_ORDER", "classical_inpaint", "patchmatch_colour", "patchmatch_inpaint",
            "PoissonBaseline", "image_camera", "opencv_inpaint", "project_into", "sample_mesh"]
