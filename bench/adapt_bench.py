@@ -98,8 +98,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--fid-per-case", type=int, default=0,
                     help="also FID over this many 64-pixel windows per structure, centred on "
                          "pixels erosion removed (the completion pasted into the truth, "
-                         "against the truth's same windows): Telea, NS, PatchMatch, the start, "
-                         "both rules")
+                         "against the truth's same windows): Telea, NS, PatchMatch, course "
+                         "quilting, the start, both rules")
     args = ap.parse_args(argv)
 
     import torch
@@ -184,7 +184,8 @@ def main(argv: list[str] | None = None) -> int:
             from pirqa.evaluation.heldout import Case, classical_methods
 
             fid_cases.append(Case(sid, 0, full.channels, image.mask, ~image.mask & full.mask))
-            for name, method in classical_methods(["telea", "ns", "patchmatch"]).items():
+            for name, method in classical_methods(["telea", "ns", "patchmatch",
+                                                   "quilt"]).items():
                 fid_outputs.setdefault(name, []).append(
                     completed(image, method(image.channels, image.mask)))
             for name in ("start", "final", "best"):

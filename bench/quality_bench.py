@@ -91,7 +91,7 @@ def main(argv: list[str] | None = None) -> int:
     # the eroded images are 70-80 % unobserved: crops need only a fifth of their pixels seen
     cases = make_cases([(i, img) for i, img, _, _ in images], n=args.cases, seed=0,
                        min_known=0.2)
-    classical = ["telea", "ns", "mean"]
+    classical = ["telea", "ns", "quilt", "mean"]
     if hasattr(baselines, "patchmatch_inpaint"):
         classical.insert(2, "patchmatch")
     methods = {**classical_methods(classical),

@@ -1,14 +1,15 @@
-"""Derive ``pirqa-tiny-patchmatch.pt`` (the exemplar-fill model) from the shipped tiny model.
+"""Derive the exemplar-fill models from the shipped tiny model.
 
     python scripts/make_exemplar_model.py
 
-The ``tiny-patchmatch`` generator has the shipped ``tiny`` network's layers; only what its
-fill input means differs (PatchMatch colour instead of the smooth colour fill; Telea depth in
-both). The derived file keeps every trained weight, so the depth residual is the shipped
-model's, and zeroes the colour rows of the residual head, so before any site adaptation its
-colour is exactly the PatchMatch fill; the site adaptation then learns a low-pass colour shift
-(``colour_lowpass``) and the depth residual. Measured in BENCHMARKS.md ("An exemplar fill as
-the base").
+writes ``pirqa-tiny-patchmatch.pt`` and ``pirqa-tiny-course.pt``. Their generators have the
+shipped ``tiny`` network's layers; only what the fill input means differs (PatchMatch colour,
+or course quilting's observed pixels of the same rows, instead of the smooth colour fill;
+Telea depth in all). The derived files keep every trained weight, so the depth residual is
+the shipped model's, and zero the colour rows of the residual head, so before any site
+adaptation their colour is exactly the exemplar fill; the site adaptation then learns a
+low-pass colour shift (``colour_lowpass``) and the depth residual. Measured in BENCHMARKS.md
+("An exemplar fill as the base", "Course quilting").
 """
 
 from __future__ import annotations
@@ -31,9 +32,12 @@ from pirqa.model import (  # noqa: E402
 MODELS = ROOT / "shared" / "pirqa" / "models"
 
 
-def derive() -> Generator:
+EXEMPLAR_CONFIGS = ("tiny-patchmatch", "tiny-course")
+
+
+def derive(config: str = "tiny-patchmatch") -> Generator:
     shipped = load_generator(MODELS / "pirqa-tiny-synth.pt")
-    exemplar = Generator(GeneratorConfig.named("tiny-patchmatch"))
+    exemplar = Generator(GeneratorConfig.named(config))
     exemplar.load_state_dict(shipped.state_dict())
     with torch.no_grad():
         exemplar.head.weight[:3].zero_()
@@ -42,9 +46,10 @@ def derive() -> Generator:
 
 
 def main() -> int:
-    out = MODELS / "pirqa-tiny-patchmatch.pt"
-    out.write_bytes(save_generator(derive()))
-    print(f"wrote {out}")
+    for config in EXEMPLAR_CONFIGS:
+        out = MODELS / f"pirqa-{config}.pt"
+        out.write_bytes(save_generator(derive(config)))
+        print(f"wrote {out}")
     return 0
 
 

@@ -112,8 +112,9 @@ def complete_structure(cloud: PointCloud, footprint: Footprint, generator=None, 
     generator : pirqa.model.Generator, optional
         The completion model; needed for ``method="model"`` only.
     method : str
-        ``"model"`` (the generator), or a classical fill: ``"telea"``, ``"ns"`` (OpenCV) or
-        ``"patchmatch"`` (see :mod:`pirqa.evaluation.baselines`). Same artifacts either way.
+        ``"model"`` (the generator), or a classical fill: ``"telea"``, ``"ns"`` (OpenCV),
+        ``"patchmatch"`` or ``"quilt"`` (course quilting; see :mod:`pirqa.evaluation.baselines`).
+        Same artifacts either way.
     guide : optional
         A target height: one number, heights along the footprint, or an outline
         (see :func:`pirqa.mcop.project.parse_guide`). It places the rotation channel's

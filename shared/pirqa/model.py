@@ -50,6 +50,7 @@ import io
 import math
 import os
 import pickle
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, fields
 from typing import Any
 
@@ -136,7 +137,8 @@ class GeneratorConfig:
     skips: bool = True  # U-Net skips: full-resolution detail next to the observed pixels
     fill: str = "telea_depth"  # classical fill given as input, the network adds a residual:
     # telea_depth (OpenCV Telea on depth, smooth_fill on colour) | patchmatch (PatchMatch on
-    # colour, Telea on depth; pypatchmatch, on the CPU) | smooth | none
+    # colour, Telea on depth; pypatchmatch, on the CPU) | course (course quilting on colour:
+    # observed pixels of the same rows, pirqa.quilt; Telea on depth) | smooth | none
     colour_lowpass: int = 0  # > 0: the colour residual is averaged over cells of this many
     # pixels and upsampled bilinearly: it shifts the fill's local colour, never adds texture
 
@@ -169,7 +171,8 @@ class GeneratorConfig:
                                   source="config")
 
 
-FILLS = ("telea_depth", "patchmatch", "smooth", "none")
+FILLS = ("telea_depth", "patchmatch", "course", "smooth", "none")
+EXEMPLAR_FILLS = ("patchmatch", "course")  # computed once per image by inpaint
 
 GENERATOR_CONFIGS = {
     "tiny": GeneratorConfig(ngf=16, n_downsampling=3, n_blocks=3),
@@ -177,6 +180,10 @@ GENERATOR_CONFIGS = {
     # Telea depth (not shipped: BENCHMARKS.md "An exemplar fill as the base")
     "tiny-patchmatch": GeneratorConfig(ngf=16, n_downsampling=3, n_blocks=3, fill="patchmatch",
                                        colour_lowpass=16),
+    # the same with course quilting: the restored colour is observed pixels of the same rows
+    # (BENCHMARKS.md "Course quilting")
+    "tiny-course": GeneratorConfig(ngf=16, n_downsampling=3, n_blocks=3, fill="course",
+                                   colour_lowpass=16),
     "base": GeneratorConfig(ngf=64, n_downsampling=3, n_blocks=9),
 }
 
@@ -393,18 +400,29 @@ def telea_fill(values: torch.Tensor, mask: torch.Tensor, radius: float = 3.0) ->
 
 
 @torch.no_grad()
-def patchmatch_fill(rgb: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """PatchMatch on each sample's colour (:func:`pirqa.evaluation.baselines.patchmatch_colour`):
-    the holes take patches copied from the observed pixels of the same crop (the site's own
-    texture), quantised to 1/255.
+def exemplar_fill(rgb: torch.Tensor, mask: torch.Tensor, kind: str = "patchmatch") -> torch.Tensor:
+    """An exemplar colour fill of each sample: the holes take colours copied from the
+    observed pixels of the same crop (the site's own texture), ``patchmatch``
+    (:func:`pirqa.evaluation.baselines.patchmatch_colour`, quantised to 1/255) or ``course``
+    (:func:`pirqa.quilt.course_quilt`: observed pixels of the same rows).
 
     rgb : (B, 3, H, W) in 0..1; mask : (B, 1, H, W), 1 where known. Returns (B, 3, H, W).
     """
-    from pirqa.evaluation.baselines import patchmatch_colour
+    colour_fill: Callable[[np.ndarray, np.ndarray], np.ndarray]
+    if kind == "course":
+        from pirqa.quilt import course_quilt
 
+        colour_fill = course_quilt
+    elif kind == "patchmatch":
+        from pirqa.evaluation.baselines import patchmatch_colour
+
+        colour_fill = patchmatch_colour
+    else:
+        raise PirqaInputError(f"unknown exemplar fill {kind!r}; choose one of {EXEMPLAR_FILLS}",
+                              source="config")
     v = rgb.detach().float().clamp(0.0, 1.0).cpu().numpy()
     known = (mask[:, 0] > 0).cpu().numpy()
-    out = np.stack([patchmatch_colour(v[b], known[b]) for b in range(v.shape[0])])
+    out = np.stack([colour_fill(v[b], known[b]) for b in range(v.shape[0])])
     return torch.from_numpy(out).to(device=rgb.device, dtype=rgb.dtype)
 
 
@@ -415,8 +433,8 @@ def classical_fill(x: torch.Tensor, mask: torch.Tensor, kind: str) -> torch.Tens
     :func:`smooth_fill` on colour (cheap; the network supplies the texture). ``smooth``:
     :func:`smooth_fill` on both (no OpenCV; fast on a GPU).
     """
-    if kind == "patchmatch":
-        return torch.cat([patchmatch_fill(x[:, :DEPTH], mask),
+    if kind in EXEMPLAR_FILLS:
+        return torch.cat([exemplar_fill(x[:, :DEPTH], mask, kind),
                           telea_fill(x[:, DEPTH:DEPTH + 1], mask)], dim=1)
     fill = smooth_fill(x[:, :DEPTH + 1], mask)
     if kind == "telea_depth":
@@ -633,11 +651,11 @@ def inpaint(generator: Generator, channels: np.ndarray, mask: np.ndarray, *,
     generator.eval()
     m = generator.multiple
     whole_fill = None
-    if generator.config.fill == "patchmatch" and tile is not None and tile < width:
+    if generator.config.fill in EXEMPLAR_FILLS and tile is not None and tile < width:
         # one exemplar fill of the whole image, sliced per tile: every tile's holes draw on
         # the whole structure's texture, and the overlaps blend equal fills, not two searches
         whole_fill = classical_fill(torch.from_numpy(x)[None], torch.from_numpy(mask)[None, None],
-                                    "patchmatch")
+                                    generator.config.fill)
 
     def run(lo: int, hi: int) -> np.ndarray:
         xt = torch.from_numpy(np.ascontiguousarray(x[:, :, lo:hi]))[None].to(device)

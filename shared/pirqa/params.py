@@ -34,8 +34,8 @@ from pirqa.errors import PirqaInputError
 TrainMethod = Literal["ours_cpu", "ours_cpu_no_sim", "uair_cpu", "ssii_patch_cpu",
                       "reconstruction", "ours_cpu_warmup", "ours", "uair", "ssii_patch",
                       "ours_no_sim", "ours_no_reg"]
-Generator = Literal["tiny", "tiny-patchmatch", "base"]
-CompletionMethod = Literal["model", "telea", "ns", "patchmatch"]
+Generator = Literal["tiny", "tiny-patchmatch", "tiny-course", "base"]
+CompletionMethod = Literal["model", "telea", "ns", "patchmatch", "quilt"]
 TRAIN_METHODS: tuple[str, ...] = get_args(TrainMethod)
 GENERATORS: tuple[str, ...] = get_args(Generator)
 COMPLETION_METHODS: tuple[str, ...] = get_args(CompletionMethod)

@@ -67,7 +67,7 @@ def roof_only(cloud, keep_above: float):
                       crs=cloud.crs)
 
 
-@pytest.mark.parametrize("method", ["telea", "ns", "patchmatch"])
+@pytest.mark.parametrize("method", ["telea", "ns", "patchmatch", "quilt"])
 def test_classical_methods_give_the_same_artifacts(fill, method, tmp_path):
     result = fill(method)
     n = len(result.observed)
@@ -85,10 +85,11 @@ def test_classical_methods_give_the_same_artifacts(fill, method, tmp_path):
             "before_after.png"} <= set(paths)
 
 
-def test_patchmatch_copies_texture_where_telea_smooths(fill):
-    """The exemplar fill keeps the stones' local spread; Telea's diffusion flattens it."""
+@pytest.mark.parametrize("exemplar", ["patchmatch", "quilt"])
+def test_exemplar_fills_copy_texture_where_telea_smooths(fill, exemplar):
+    """The exemplar fills keep the stones' local spread; Telea's diffusion flattens it."""
     image = fill("telea").image_in
-    assert np.array_equal(fill("patchmatch").image_in.mask, image.mask)  # the same image
+    assert np.array_equal(fill(exemplar).image_in.mask, image.mask)  # the same image
     holes = ~image.mask
 
     def spread(channels):  # mean |difference| of horizontally adjacent hole pixels
@@ -97,7 +98,7 @@ def test_patchmatch_copies_texture_where_telea_smooths(fill):
         return float(np.abs(g[:, 1:] - g[:, :-1])[both].mean())
 
     telea = spread(fill("telea").image_out.channels)  # the fills (rotation: the guide's)
-    patch = spread(fill("patchmatch").image_out.channels)
+    patch = spread(fill(exemplar).image_out.channels)
     observed = image.mask[:, 1:] & image.mask[:, :-1]
     g = image.channels[:3].mean(axis=0)
     truth = float(np.abs(g[:, 1:] - g[:, :-1])[observed].mean())

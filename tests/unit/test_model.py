@@ -27,10 +27,10 @@ from pirqa.model import (
     classical_fill,
     count_parameters,
     denormalise_channels,
+    exemplar_fill,
     inpaint,
     load_generator,
     normalise_channels,
-    patchmatch_fill,
     save_generator,
     smooth_fill,
     tile_spans,
@@ -256,21 +256,23 @@ def test_patchmatch_fill_copies_the_texture_a_smooth_fill_loses():
     known = np.ones((h, w), bool)
     known[20:44, 30:66] = False
     mt = torch.from_numpy(known)[None, None].float()
-    pm = patchmatch_fill(rgb * mt, mt)
+    pm = exemplar_fill(rgb * mt, mt)
     flat = smooth_fill(rgb * mt, mt)
     hole = torch.from_numpy(~known)
     assert torch.equal(pm[0][:, torch.from_numpy(known)], rgb[0][:, torch.from_numpy(known)])
     assert float(pm[0, 0][hole].std()) > 0.3  # the board's contrast (std 0.5)
     assert float(flat[0, 0][hole].std()) < 0.15
-    assert torch.equal(patchmatch_fill(rgb * mt, mt), pm)  # seeded: equal inputs, equal fills
+    assert torch.equal(exemplar_fill(rgb * mt, mt), pm)  # seeded: equal inputs, equal fills
 
 
-def test_patchmatch_generator_tiles_share_one_fill():
-    # the exemplar config's untrained generator is its fill (PatchMatch colour, Telea depth);
+@pytest.mark.parametrize("name,kind", [("tiny-patchmatch", "patchmatch"),
+                                       ("tiny-course", "course")])
+def test_exemplar_generator_tiles_share_one_fill(name, kind):
+    # an exemplar config's untrained generator is its fill (exemplar colour, Telea depth);
     # tiled inference slices one whole-image fill, so tiles neither see only their own columns'
     # texture nor blend two different searches: it equals whole-image inference
-    config = GeneratorConfig.named("tiny-patchmatch")
-    assert config.fill == "patchmatch" and config.ngf == GeneratorConfig.named("tiny").ngf
+    config = GeneratorConfig.named(name)
+    assert config.fill == kind and config.ngf == GeneratorConfig.named("tiny").ngf
     g = Generator(config).eval()
     ch, mask = synthetic_image(32, 600)
     whole = inpaint(g, ch, mask)
@@ -278,8 +280,8 @@ def test_patchmatch_generator_tiles_share_one_fill():
     np.testing.assert_allclose(tiled, whole, atol=1e-5)
     x, _ = normalise_channels(ch, mask)
     xt, mt = torch.from_numpy(x)[None], torch.from_numpy(mask)[None, None].float()
-    fill = classical_fill(xt, mt, "patchmatch")
-    torch.testing.assert_close(fill[:, :3], patchmatch_fill(xt[:, :3], mt))
+    fill = classical_fill(xt, mt, kind)
+    torch.testing.assert_close(fill[:, :3], exemplar_fill(xt[:, :3], mt, kind))
     torch.testing.assert_close(fill[:, 3:], classical_fill(xt, mt, "telea_depth")[:, 3:])
 
 

@@ -18,7 +18,8 @@ def register(sub) -> None:
                    help="generator checkpoint (default: the shipped tiny demo model)")
     p.add_argument("--method", default="model",
                    help="how the missing pixels are filled: model (the generator, default), "
-                        "telea or ns (OpenCV), patchmatch (exemplar patches)")
+                        "telea or ns (OpenCV), patchmatch (exemplar patches), quilt (course "
+                        "quilting: blocks of observed pixels of the same rows)")
     # defaults: pirqa.complete's (not imported here, so that --help stays quick)
     p.add_argument("--adapt-minutes", type=float, default=None,
                    help="fine-tune the model on this structure's own observed windows for "

@@ -33,7 +33,8 @@ def register(sub) -> None:
     p.add_argument("--window", type=int, default=None,
                    help="side of the stamped masks and windows (default: 128, or half the "
                         "image height for images under 256 rows)")
-    p.add_argument("--generator", default="tiny", choices=["tiny", "tiny-patchmatch", "base"],
+    p.add_argument("--generator", default="tiny",
+                   choices=["tiny", "tiny-patchmatch", "tiny-course", "base"],
                    help="generator size of the learned methods (default: tiny)")
     p.add_argument("--batch-size", type=int, default=4)
     p.add_argument("--crop-width", type=int, default=256)

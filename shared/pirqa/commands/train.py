@@ -17,9 +17,10 @@ def register(sub) -> None:
     p.add_argument("--data", required=True, action="append",
                    help="folder of MCOP .npz files, or a glob; may be given several times")
     p.add_argument("--out", required=True, help="checkpoint folder (last.pt, generator.pt)")
-    p.add_argument("--config", default="tiny", choices=["tiny", "tiny-patchmatch", "base"],
-                   help="generator size (default: tiny; tiny-patchmatch: tiny refining a "
-                        "PatchMatch colour fill)")
+    p.add_argument("--config", default="tiny",
+                   choices=["tiny", "tiny-patchmatch", "tiny-course", "base"],
+                   help="generator size (default: tiny; tiny-patchmatch, tiny-course: tiny "
+                        "refining a PatchMatch or a course-quilting colour fill)")
     p.add_argument("--method", default="ours_cpu",
                    help="ours_cpu (default: the CPU-first recipe), ours_cpu_no_sim, uair_cpu, "
                         "ssii_patch_cpu, reconstruction, ours_cpu_warmup (the shipped model's "

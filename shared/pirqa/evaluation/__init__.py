@@ -6,7 +6,7 @@ imports, so that building the CLI parser does not load the harness (and torch).
 
 LEARNED = ("ours", "no_sim", "ssii_patch", "ssii", "uair")
 OPENCV = ("telea", "ns")
-EXEMPLAR = ("patchmatch",)  # the exemplar baseline (pypatchmatch)
+EXEMPLAR = ("patchmatch", "quilt")  # the exemplar baselines (pypatchmatch; pirqa.quilt)
 POINT = ("point",)
 METHODS = (*LEARNED, *OPENCV, *EXEMPLAR, *POINT)  # what ``--methods`` may name
 

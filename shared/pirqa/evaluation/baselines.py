@@ -15,6 +15,8 @@ uair          MCOP + UAIR: masked full-crop observation (``TrainConfig(observati
 telea, ns     MCOP + OpenCV inpainting (Telea; Navier-Stokes), per channel, in float32
 patchmatch    MCOP + PatchMatch (pypatchmatch): the exemplar baseline, patches copied from
               the observed pixels (colour and depth as two 8-bit images)
+quilt         MCOP + course quilting (:mod:`pirqa.quilt`): colour blocks copied from the
+              observed pixels of the same rows; depth by OpenCV Telea
 point         Points: screened Poisson (Open3D) of the incomplete cloud, without MCOP; the
               mesh is sampled and z-buffered into the image's own MCOP camera for scoring
 acl_spc, p2c  the paper's learned point baselines: not reimplemented (see ``NOT_RUN``)
@@ -53,11 +55,12 @@ NOT_RUN = {
 LABELS = {
     "acl_spc": "ACL-SPC", "p2c": "P2C", "point": "Points: screened Poisson (Open3D)",
     "telea": "MCOP+OpenCV Telea", "ns": "MCOP+OpenCV NS", "patchmatch": "MCOP+PatchMatch",
+    "quilt": "MCOP+course quilting",
     "ssii": "MCOP+SSII",
     "uair": "MCOP+UAIR", "ssii_patch": "MCOP+SSII(Patch)", "no_sim": "Ours w/o L_sim",
     "ours": "Ours", "given": "Ours (given model)",
 }
-ROW_ORDER = ("acl_spc", "p2c", "point", "telea", "ns", "patchmatch", "ssii", "uair",
+ROW_ORDER = ("acl_spc", "p2c", "point", "telea", "ns", "patchmatch", "quilt", "ssii", "uair",
              "ssii_patch", "no_sim", "ours", "given")
 
 
@@ -139,7 +142,7 @@ def patchmatch_colour(rgb: np.ndarray, known: np.ndarray, *, patch_size: int = 3
     rgb : (3, H, W) float in 0..1 (NaN or anything where not known); known : (H, W) bool.
     Returns (3, H, W) float32: ``rgb`` bit for bit where known. Seeded: equal inputs give
     equal fills. The exemplar baseline's colour and the ``patchmatch`` fill a generator
-    refines (:func:`pirqa.model.patchmatch_fill`).
+    refines (:func:`pirqa.model.exemplar_fill`).
     """
     rgb = np.asarray(rgb, dtype=np.float32)
     known = np.asarray(known, dtype=bool)
@@ -202,15 +205,34 @@ def patchmatch_inpaint(channels: np.ndarray, mask: np.ndarray, *, patch_size: in
     return out
 
 
+def quilt_inpaint(channels: np.ndarray, mask: np.ndarray, *, seed: int = 0) -> np.ndarray:
+    """Course quilting (:func:`pirqa.quilt.course_quilt`) on colour, OpenCV Telea on depth:
+    every restored colour is a pixel of the same rows elsewhere on the structure.
+
+    Parameters as in :func:`opencv_inpaint`; returns (5, H, W) float32, observed pixels bit for
+    bit, the rotation channel unchanged.
+    """
+    from pirqa.quilt import course_quilt
+
+    out = opencv_inpaint(channels, mask)
+    known = np.asarray(mask, dtype=bool) & np.isfinite(np.asarray(channels)[DEPTH])
+    rgb = np.clip(np.nan_to_num(np.asarray(channels, dtype=np.float32)[:DEPTH]), 0.0, 1.0)
+    out[:DEPTH] = np.where(known, channels[:DEPTH], course_quilt(rgb, known, seed=seed))
+    return out
+
+
 CLASSICAL = (*OPENCV, *EXEMPLAR)  # the classical fills, as ``classical_inpaint`` names
 
 
 def classical_inpaint(channels: np.ndarray, mask: np.ndarray, method: str) -> np.ndarray:
     """Fill every unobserved pixel with one of the classical methods (:data:`CLASSICAL`):
-    OpenCV's Telea or Navier-Stokes (:func:`opencv_inpaint`), or PatchMatch
-    (:func:`patchmatch_inpaint`). Shapes as in those functions."""
-    if method in EXEMPLAR:
+    OpenCV's Telea or Navier-Stokes (:func:`opencv_inpaint`), PatchMatch
+    (:func:`patchmatch_inpaint`) or course quilting (:func:`quilt_inpaint`). Shapes as in
+    those functions."""
+    if method == "patchmatch":
         return patchmatch_inpaint(channels, mask)
+    if method == "quilt":
+        return quilt_inpaint(channels, mask)
     if method in OPENCV:
         return opencv_inpaint(channels, mask, method=method)
     raise PirqaInputError(f"unknown classical method {method!r}; use one of "
@@ -345,4 +367,5 @@ def sample_mesh(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray, *,
 
 __all__ = ["CLASSICAL", "EXEMPLAR", "LABELS", "LEARNED", "METHODS", "NOT_RUN", "OPENCV", "POINT",
            "ROW_ORDER", "classical_inpaint", "patchmatch_colour", "patchmatch_inpaint",
-           "PoissonBaseline", "image_camera", "opencv_inpaint", "project_into", "sample_mesh"]
+           "quilt_inpaint", "PoissonBaseline", "image_camera", "opencv_inpaint", "project_into",
+           "sample_mesh"]

@@ -158,7 +158,7 @@ def model_method(generator, *, tile: int | None = None) -> Method:
 
 def classical_methods(names: Sequence[str] = ("telea", "ns")) -> dict[str, Method]:
     """The classical fills by name: ``telea``, ``ns`` (OpenCV), ``patchmatch`` (when the
-    package is installed), ``mean``."""
+    package is installed), ``quilt`` (course quilting), ``mean``."""
     from pirqa.evaluation import baselines
 
     out: dict[str, Method] = {}
@@ -169,6 +169,8 @@ def classical_methods(names: Sequence[str] = ("telea", "ns")) -> dict[str, Metho
             out[name] = functools.partial(baselines.opencv_inpaint, method=name)
         elif name == "patchmatch" and hasattr(baselines, "patchmatch_inpaint"):
             out[name] = baselines.patchmatch_inpaint
+        elif name == "quilt":
+            out[name] = baselines.quilt_inpaint
         else:
             raise PirqaInputError(f"unknown classical method {name!r}", source="method")
     return out
