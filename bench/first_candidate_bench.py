@@ -66,10 +66,13 @@ def run(steps: list[int], seeds: int, method: str = "ours_cpu") -> list[dict]:
         eval_items.append((image_id, ec, em))
     blob = default_model_path().read_bytes()
     shipped = load_generator(blob)
+    from pirqa.model import GENERATOR_CONFIGS
+
+    name = next(k for k, v in GENERATOR_CONFIGS.items() if v == shipped.config)  # its config
     runs = []
     for seed in range(seeds):
         for n_steps in steps:
-            config = TrainConfig.for_method(method, generator="tiny", crop_width=128,
+            config = TrainConfig.for_method(method, generator=name, crop_width=128,
                                             batch_size=4, seed=seed, device="cpu",
                                             max_steps=n_steps, log_every=10**6,
                                             checkpoint_every=10**6)

@@ -49,6 +49,7 @@ BENCHES = {
     "quality": ("Restoration quality: shipped model and its training snapshots vs Telea, NS, "
                 "PatchMatch, on the same held-out pixels",
                 lambda out: [sys.executable, str(HERE / "quality_bench.py"), "--checkpoints",
+                             str(ROOT / "shared/pirqa/models/pirqa-tiny-course.pt"),
                              str(ROOT / "shared/pirqa/models/pirqa-tiny-synth.pt"),
                              "--json", str(out)]),
     "soak": ("Soak: many teams, many jobs, a worker killed mid-way", lambda out:

@@ -55,7 +55,7 @@ def choose_model(team_id: str, version_id: str | None) -> ModelChoice:
             v = versions.active(session, team_id=team_id)
         if v is not None:
             return ModelChoice(v.id, v.name, v.checkpoint_key, ref=v.id, version_id=v.id)
-    return ModelChoice("shipped", "pirqa-tiny-synth (shipped)", None,
+    return ModelChoice("shipped", "pirqa-tiny-course (shipped)", None,
                        ref=versions.model_ref(None, shipped_path=default_model_path()))
 
 

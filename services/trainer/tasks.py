@@ -57,7 +57,7 @@ log = logging.getLogger("pirqa.trainer")
 TRAIN_TASK = "pirqa.training.train"
 SCHEDULE_TASK = TRAIN_SCHEDULE_TASK
 GENERATOR_FILE = "generator.pt"
-SHIPPED_GENERATOR = "tiny"  # the configuration of the model shipped with Pirqa
+SHIPPED_GENERATOR = "tiny-course"  # the configuration of the model shipped with Pirqa
 
 
 @app.task(name="pirqa.training.device", bind=True, ignore_result=False, acks_late=False)

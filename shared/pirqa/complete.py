@@ -571,8 +571,10 @@ def peak_rss_mb() -> float:
 
 
 def default_model_path() -> Path:
-    """The shipped demo model (a ``tiny`` generator trained on synthetic structures)."""
-    path = Path(__file__).parent / "models" / "pirqa-tiny-synth.pt"
+    """The shipped model: ``pirqa-tiny-course.pt``, a ``tiny-course`` generator (course
+    quilting's colour, the depth residual of the ``tiny`` network trained on synthetic
+    structures; see ``models/MODEL_CARD.md``)."""
+    path = Path(__file__).parent / "models" / "pirqa-tiny-course.pt"
     if not path.exists():
         raise PirqaInputError(f"the shipped model is missing ({path}); pass --model CKPT")
     return path

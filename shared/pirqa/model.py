@@ -141,6 +141,8 @@ class GeneratorConfig:
     # observed pixels of the same rows, pirqa.quilt; Telea on depth) | smooth | none
     colour_lowpass: int = 0  # > 0: the colour residual is averaged over cells of this many
     # pixels and upsampled bilinearly: it shifts the fill's local colour, never adds texture
+    colour_residual: bool = True  # False: the colour is the fill's exactly (an exemplar fill
+    # of the site's own pixels); the network restores geometry only
 
     @classmethod
     def named(cls, name: str) -> GeneratorConfig:
@@ -166,6 +168,9 @@ class GeneratorConfig:
         if self.colour_lowpass < 0:
             raise PirqaInputError(f"colour_lowpass must be >= 0, got {self.colour_lowpass}",
                                   source="config")
+        if not self.colour_residual and self.fill == "none":
+            raise PirqaInputError("colour_residual=False keeps the fill's colour: it needs a "
+                                  "fill, not 'none'", source="config")
         if self.fill not in FILLS:
             raise PirqaInputError(f"unknown fill {self.fill!r}; choose one of {FILLS}",
                                   source="config")
@@ -180,10 +185,10 @@ GENERATOR_CONFIGS = {
     # Telea depth (not shipped: BENCHMARKS.md "An exemplar fill as the base")
     "tiny-patchmatch": GeneratorConfig(ngf=16, n_downsampling=3, n_blocks=3, fill="patchmatch",
                                        colour_lowpass=16),
-    # the same with course quilting: the restored colour is observed pixels of the same rows
-    # (BENCHMARKS.md "Course quilting")
+    # course quilting's colour as it is (observed pixels of the same rows), the network's
+    # depth residual on Telea (BENCHMARKS.md "Course quilting")
     "tiny-course": GeneratorConfig(ngf=16, n_downsampling=3, n_blocks=3, fill="course",
-                                   colour_lowpass=16),
+                                   colour_residual=False),
     "base": GeneratorConfig(ngf=64, n_downsampling=3, n_blocks=9),
 }
 
@@ -540,7 +545,10 @@ class Generator(nn.Module):
             if self.config.skips:
                 y = self.fuse[k](torch.cat([y, skips[-1 - k]], dim=1))
         y = self.head(y)[:, :, :h, :w]  # (B, 5, H, W)
-        if fill is not None:  # a residual on the fill
+        if fill is not None and not self.config.colour_residual:
+            rgb = fill[:, :3].clamp(0.0, 1.0)
+            depth = fill[:, DEPTH:DEPTH + 1] + y[:, DEPTH:DEPTH + 1]
+        elif fill is not None:  # a residual on the fill
             colour = y[:, :3]
             if self.config.colour_lowpass:  # a local colour shift: the texture is the fill's
                 colour = F.interpolate(

@@ -228,8 +228,8 @@ class TrainParams(_Params):
     @classmethod
     def _shipped_is_tiny(cls, value: str, info: ValidationInfo) -> str:
         generator = info.data.get("generator")
-        if value == "shipped" and generator not in (None, "tiny"):
-            raise ValueError(f"'shipped' fine-tunes the shipped tiny generator, not a "
+        if value == "shipped" and generator not in (None, "tiny-course"):
+            raise ValueError(f"'shipped' fine-tunes the shipped tiny-course generator, not a "
                              f"{generator!r} one; use 'none' to train that from scratch")
         return value
 

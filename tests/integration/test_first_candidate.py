@@ -17,7 +17,10 @@ calls; BENCHMARKS.md), for the model shipped since 2026-12-21 (step 1300): seed 
 steps wins against the shipped model by +0.018 [+0.010, +0.027] on 48 cases (+0.016 [+0.004,
 +0.028] on 16); with 48 steps by +0.011 [+0.005, +0.018] (48 cases; not on 16). The default
 recipe ``ours_cpu`` with 48 steps, which won against the step-800 model, no longer does:
-+0.002 [-0.004, +0.009].
++0.002 [-0.004, +0.009]. For the model shipped since the tenth session (``pirqa-tiny-course``,
+course quilting's colour and the step-1300 depth residual; only the depth is fine-tuned): seed
+0 with 96 steps wins by +0.016 [+0.006, +0.025] against it and +0.035 [+0.018, +0.053]
+against Telea on 48 cases.
 """
 
 from __future__ import annotations

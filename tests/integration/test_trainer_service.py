@@ -123,7 +123,8 @@ def test_beat_submits_one_training_which_the_gate_rejects(stack: Stack, engine,
     from services.trainer.training import idempotency_key
 
     assert _choose(team["id"]).key == "shipped"  # no model of its own yet
-    params = {**FAST, "steps": 2, "checkpoint_every": 1}
+    # the shipped model's configuration: a team with no model of its own fine-tunes it
+    params = {**FAST, "generator": "tiny-course", "steps": 2, "checkpoint_every": 1}
     with Session(engine) as session:
         sent = submit_due_trainings(session, min_new=2, params=params, teams=[team["id"]])
         again = submit_due_trainings(session, min_new=2, params=params, teams=[team["id"]])
@@ -144,7 +145,7 @@ def test_beat_submits_one_training_which_the_gate_rejects(stack: Stack, engine,
 
     version = _version_of(engine, job.id)
     assert version is not None and version.team_id == team["id"]
-    assert version.parent_id is None and version.name == "pirqa-tiny"
+    assert version.parent_id is None and version.name == "pirqa-tiny-course"
     # init_from "active" with no active version: it fine-tuned what completions use, the
     # shipped model; 2 steps do not make it measurably better, so the gate does not promote it
     assert version.manifest["init_from"] == versions.shipped_ref(default_model_path())

@@ -4,16 +4,21 @@ camera and the same pixels.
 
 The bar (issue 11): geometry (depth MAE and Chamfer CD) no more than 2 % worse than Telea, and a
 smaller depth error than Telea's far from the observed pixels; colours within 10/255 of the
-removed truth's mean; a local colour spread 0.6-1.4x the truth's. It is asserted for what a user
-gets: the shipped model after the default site adaptation of ``pirqa complete``
-(``pirqa.train.adapt`` with its defaults: ``ADAPT_STEPS`` steps on the structure's own observed
-columns, snapshots scored on held-out column blocks, the best kept if it beats the start), run
-here with a budget the machine cannot exhaust, so it is the product's adaptation with every step
-it is allowed and the same run each time. Measured before shipping (bench/adapt_bench.py,
-BENCHMARKS.md): wall 9301 passes with a colour bias of 9.9/255 (the closest margin of the bar),
-tower 9303 with spread 0.83. The toys are scored by the same rule and must fail it: Telea
-(spread 0.10-0.14) and the untrained generator (Telea's depth and a smooth colour fill,
-0.05-0.07) are flat fills, a mean fill is flatter still.
+removed truth's mean; a local colour spread 0.6-1.4x the truth's (over the surface's pixels,
+the completion pasted into the truth: the truth itself scores 1). It is asserted for what a
+user gets: the shipped model (``pirqa-tiny-course.pt``: course quilting's colour, a learned
+depth residual) after the default site adaptation of ``pirqa complete`` (``pirqa.train.adapt``
+with its defaults: ``ADAPT_STEPS`` steps on the structure's own observed columns, snapshots
+scored on held-out column blocks, the best kept if it beats the start), run here with a budget
+the machine cannot exhaust, so it is the product's adaptation with every step it is allowed
+and the same run each time. Measured before shipping (bench/adapt_bench.py, BENCHMARKS.md
+"Course quilting"): wall 9301 depth 1.62 against Telea's 1.65 cm, far 1.72 against 1.74 (the
+closest margin of the bar), bias 1.5/255, spread 0.95; tower 9303 depth 1.39 against 1.55,
+spread 0.98. The model shipped before it (``pirqa-tiny-synth.pt``) fails this bar on the tower
+once the spread ratio no longer counts the empty pixels around the structure as the truth's
+contrast (0.58). The toys are scored by the same rule and must fail it: Telea (spread
+0.18-0.21) is a flat fill, a mean fill is flatter still, and the untrained generator (course
+quilting's colour with Telea's depth) is no better than Telea far from the evidence.
 """
 
 import numpy as np

@@ -85,3 +85,36 @@ def test_fid_sees_a_flat_fill_and_is_zero_for_the_truth(images):
     assert scores.fid["mean"] > 1.0
     assert scores.summary()["mean"]["fid"] == scores.fid["mean"]
     assert "| FID |" in scores.table().replace(" FID |", "| FID |", 1) or "FID" in scores.table()
+
+
+def test_the_truth_itself_scores_a_spread_ratio_of_one_and_ssim_one():
+    # a structure with empty pixels (an opening, the sky above its outline) next to the
+    # removed ones: what a method puts there is never scored, and the truth pasted back must
+    # score spread 1 and SSIM 1 (they scored 0.50 and 0.31 on test tower 9303 while the empty
+    # pixels' zeros counted as contrast of the truth); a flat fill stays far below
+    from pirqa.evaluation.heldout import Case, case_metrics, mean_fill
+
+    rng = np.random.default_rng(0)
+    h, w = 64, 160
+    truth = np.zeros((5, h, w), np.float32)
+    truth[:3] = rng.uniform(0.3, 0.7, (3, h, w))
+    truth[3] = 5.0
+    surface = np.ones((h, w), bool)
+    surface[:12] = False  # beyond the outline
+    surface[30:40, 70:90] = False  # an opening
+    truth[:3, ~surface] = 0.0
+    truth[3, ~surface] = np.inf
+    hidden = np.zeros((h, w), bool)
+    hidden[12:30, 40:120] = True
+    hidden &= surface
+    shown = surface & ~hidden
+    case = Case("opening", 0, truth, shown, hidden)
+    pasted = truth.copy()
+    pasted[:3, ~surface] = 0.9  # a method's fill where there is no surface
+    pasted[3, ~surface] = 4.0
+    m = case_metrics(case, pasted)
+    assert m["spread_ratio"] == pytest.approx(1.0, abs=1e-9)
+    assert m["ssim"] == pytest.approx(1.0, abs=1e-9)
+    assert m["color_bias"] == 0.0 and m["depth_mae"] == 0.0
+    flat = case_metrics(case, mean_fill(np.where(shown[None], truth, 0), shown))
+    assert flat["spread_ratio"] < 0.3 and flat["ssim"] < 0.5

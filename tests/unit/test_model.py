@@ -528,3 +528,22 @@ def test_generator_runs_under_bfloat16_autocast():
     assert fu.dtype == torch.bfloat16 and torch.isfinite(pred).all()
     pred.float().mean().backward()
     assert all(torch.isfinite(p.grad).all() for p in g.parameters() if p.grad is not None)
+
+
+def test_an_exemplar_config_without_colour_residual_keeps_the_fills_colour():
+    # tiny-course restores geometry only: whatever its weights, the colour it returns is the
+    # course-quilting fill's, and its depth is the fill's plus the learned residual
+    g = Generator(GeneratorConfig.named("tiny-course")).eval()
+    assert g.config.fill == "course" and not g.config.colour_residual
+    with torch.no_grad():
+        torch.nn.init.normal_(g.head.weight, std=0.05)
+    ch, mask = synthetic_image(32, 96)
+    x, _ = normalise_channels(ch, mask)
+    xt, mt = torch.from_numpy(x)[None], torch.from_numpy(mask)[None, None].float()
+    fill = classical_fill(xt, mt, "course")
+    with torch.no_grad():
+        pred = g.predict(xt, mt, fill)
+    torch.testing.assert_close(pred[:, :3], fill[:, :3].clamp(0, 1))
+    assert float((pred[:, 3] - fill[:, 3]).abs().mean()) > 1e-3  # the depth residual acts
+    with pytest.raises(PirqaInputError, match="colour_residual"):
+        GeneratorConfig(fill="none", colour_residual=False)

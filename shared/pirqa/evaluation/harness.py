@@ -206,8 +206,9 @@ def score(inc: IncompleteSet, predictions: Sequence[Prediction], truth: _Truth,
                                       - item.original.depth[removed]).sum())
         sums["ssim_rgb"] += float(ssim_map(p_rgb, truth.rgb[k])[removed].sum())
         sums["bias_rgb"] += float(np.abs(e_rgb.mean(axis=1)).mean()) * 255.0 * n
-        sums["spread_fill"] += float(local_spread(p_rgb)[removed].sum())
-        sums["spread_truth"] += float(local_spread(truth.rgb[k])[removed].sum())
+        surface = item.original.mask  # neighbourhoods count only pixels with a surface
+        sums["spread_fill"] += float(local_spread(p_rgb, surface)[removed].sum())
+        sums["spread_truth"] += float(local_spread(truth.rgb[k], surface)[removed].sum())
         sums["ssim_d"] += float(ssim_map(p_d, truth.depth[k])[removed].sum())
         comp_rgb.append(p_rgb)
         comp_depth.append(p_d)

@@ -13,8 +13,10 @@ trained model, an untrained one, a mean fill and OpenCV are compared on equal te
 3. **Metrics per case and method**, on the hidden pixels: depth error in metres over all of
    them, *near* the evidence (within ``NEAR_PX`` pixels of a shown pixel) and *far* from it;
    colour error (0..1); colour bias (|mean colour error| x 255: does the fill keep the site's
-   colours?); local spread ratio (colour standard deviation in 5 x 5 neighbourhoods, fill over
-   truth: a flat fill scores 0, a copy of the truth 1); SSIM of the colour near the holes; and
+   colours?); local spread ratio (colour standard deviation in 5 x 5 neighbourhoods of the
+   surface's pixels, fill over truth: a flat fill scores 0, a copy of the truth 1); SSIM of
+   the colour near the holes (the completion pasted into the truth: only hidden pixels
+   differ, so a copy of the truth scores 1); and
    ``score`` = colour error + depth error in units of the crop's depth spread (lower is
    better; what the gate compares).
 4. **Paired differences** between two methods with a bootstrap 95 % interval over the cases.
@@ -181,11 +183,24 @@ def classical_methods(names: Sequence[str] = ("telea", "ns")) -> dict[str, Metho
 # ---------------------------------------------------------------------------------------------
 
 
-def local_spread(rgb: np.ndarray) -> np.ndarray:
-    """(3, H, W) colour -> (H, W) mean over channels of the 5 x 5 standard deviation."""
+def local_spread(rgb: np.ndarray, valid: np.ndarray | None = None) -> np.ndarray:
+    """(3, H, W) colour -> (H, W) mean over channels of the 5 x 5 standard deviation.
+
+    With ``valid`` (H, W) bool, each neighbourhood counts only its valid pixels (where the
+    surface exists): the empty pixels around a structure (openings, the gaps between faces,
+    what lies beyond its outline) are not contrast of the stones.
+    """
     rgb = rgb.astype(np.float64)
-    mean = uniform_filter(rgb, size=(1, SPREAD_SIZE, SPREAD_SIZE), mode="reflect")
-    sq = uniform_filter(rgb * rgb, size=(1, SPREAD_SIZE, SPREAD_SIZE), mode="reflect")
+    size = (1, SPREAD_SIZE, SPREAD_SIZE)
+    if valid is None:
+        mean = uniform_filter(rgb, size=size, mode="reflect")
+        sq = uniform_filter(rgb * rgb, size=size, mode="reflect")
+    else:
+        w = np.asarray(valid, dtype=np.float64)[None]
+        rgb = np.where(w > 0, rgb, 0.0)
+        n = np.maximum(uniform_filter(w, size=size, mode="reflect"), 1e-12)
+        mean = uniform_filter(rgb * w, size=size, mode="reflect") / n
+        sq = uniform_filter(rgb * rgb * w, size=size, mode="reflect") / n
     return np.sqrt(np.clip(sq - mean * mean, 0.0, None)).mean(axis=0)
 
 
@@ -200,13 +215,18 @@ def case_metrics(case: Case, out: np.ndarray) -> dict[str, float]:
     depth_mae = float(d_err[hidden].mean())
     rgb_mae = float(np.abs(rgb_err[:, hidden]).mean())
     near, far = hidden & near_mask, hidden & ~near_mask
+    # texture is judged on the completion pasted into the truth (only the hidden pixels
+    # change), so what a method puts where the truth has no surface (openings, beyond the
+    # outline: never scored) does not count, and the truth itself scores SSIM 1, spread 1.
     # SSIM of colour over the hidden pixels, the map computed on the rows and columns that
     # hold them (so neighbourhoods include the evidence around the holes)
+    pasted = np.where(hidden[None], np.clip(out[:3], 0, 1), truth[:3])
     rows, cols = np.nonzero(hidden)
     r0, r1 = max(rows.min() - 5, 0), rows.max() + 6
     c0, c1 = max(cols.min() - 5, 0), cols.max() + 6
-    smap = ssim_map(np.clip(out[:3, r0:r1, c0:c1], 0, 1), truth[:3, r0:r1, c0:c1])
-    truth_spread = local_spread(truth[:3])[hidden].mean()
+    smap = ssim_map(pasted[:, r0:r1, c0:c1], truth[:3, r0:r1, c0:c1])
+    surface = shown | hidden  # where the truth has a surface
+    truth_spread = local_spread(truth[:3], surface)[hidden].mean()
     return {
         "score": rgb_mae + depth_mae / spread,
         "depth_mae": depth_mae,
@@ -214,7 +234,7 @@ def case_metrics(case: Case, out: np.ndarray) -> dict[str, float]:
         "depth_far": float(d_err[far].mean()) if far.any() else float("nan"),
         "rgb_mae": rgb_mae,
         "color_bias": float(np.abs(rgb_err[:, hidden].mean(axis=1)).mean() * 255.0),
-        "spread_ratio": float(local_spread(np.clip(out[:3], 0, 1))[hidden].mean()
+        "spread_ratio": float(local_spread(pasted, surface)[hidden].mean()
                               / max(truth_spread, 1e-6)),
         "ssim": float(smap[hidden[r0:r1, c0:c1]].mean()),
     }
