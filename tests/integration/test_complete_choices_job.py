@@ -57,7 +57,7 @@ def report_of(site, job: Job) -> tuple[dict, dict]:
 
 @pytest.mark.parametrize("params, says", [
     ({"method": "magic"}, "method: unknown method 'magic'; use one of model, telea, ns, "
-                          "patchmatch."),
+                          "patchmatch, quilt."),
     ({"adapt_minutes": -1}, "adapt_minutes: the adaptation budget must be 0 or more minutes"),
     ({"guide_height": 12.0, "pixel_size": 0.04, "height_px": 64, "method": "telea"},
      "--height-px: the guide reaches 12.00 m but 64 rows of 0.04 m hold"),
