@@ -66,9 +66,9 @@ def run(steps: list[int], seeds: int, method: str = "ours_cpu") -> list[dict]:
         eval_items.append((image_id, ec, em))
     blob = default_model_path().read_bytes()
     shipped = load_generator(blob)
-    from pirqa.model import GENERATOR_CONFIGS
+    from pirqa.train import named_config
 
-    name = next(k for k, v in GENERATOR_CONFIGS.items() if v == shipped.config)  # its config
+    name = named_config(shipped)  # train the shipped model's own configuration
     runs = []
     for seed in range(seeds):
         for n_steps in steps:

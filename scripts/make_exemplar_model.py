@@ -7,9 +7,10 @@ shipped ``tiny`` network's layers; only what the fill input means differs (Patch
 or course quilting's observed pixels of the same rows, instead of the smooth colour fill;
 Telea depth in all). The derived files keep every trained weight, so the depth residual is
 the shipped model's, and zero the colour rows of the residual head, so before any site
-adaptation their colour is exactly the exemplar fill; the site adaptation then learns a
-low-pass colour shift (``colour_lowpass``) and the depth residual. Measured in BENCHMARKS.md
-("An exemplar fill as the base", "Course quilting").
+adaptation their colour is exactly the exemplar fill. The site adaptation then learns the
+depth residual, and for ``tiny-patchmatch`` a low-pass colour shift (``colour_lowpass``);
+``tiny-course`` has no colour residual (its colour stays the quilt's). Measured in
+BENCHMARKS.md ("An exemplar fill as the base", "Course quilting").
 """
 
 from __future__ import annotations

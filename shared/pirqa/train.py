@@ -932,7 +932,8 @@ class AdaptResult:
                              for k, d in self.held_out.items()}}
 
 
-def _named_config(generator: Generator) -> str:
+def named_config(generator: Generator) -> str:
+    """The name in ``GENERATOR_CONFIGS`` of ``generator``'s configuration."""
     for name, cfg in GENERATOR_CONFIGS.items():
         if cfg == generator.config:
             return name
@@ -1053,7 +1054,7 @@ def adapt(generator: Generator, image: Any, *, budget_s: float,
     base = config or replace(CPU_RECIPE, lambda_adv=0.0, use_sim=False, batch_size=2,
                              lr=1e-4, max_steps=10**9, checkpoint_every=10**9, log_every=5,
                              seed=seed)
-    cfg = replace(base, generator=_named_config(generator), time_budget_s=remaining,
+    cfg = replace(base, generator=named_config(generator), time_budget_s=remaining,
                   max_steps=min(base.max_steps, max_steps),
                   crop_width=min(base.crop_width, min(s[2].shape[1] for s in segments)))
     t_train = time.perf_counter()
@@ -1114,5 +1115,5 @@ def read_checkpoint(data: bytes) -> dict[str, Any]:
 
 __all__ = ["CPU_RECIPE", "METHODS", "AdaptResult", "CheckpointIO", "DirectoryCheckpoints",
            "TrainConfig", "TrainResult", "TrainingData", "adapt", "adaptation_score", "evaluate",
-           "geometry_score", "hole_masks",
+           "geometry_score", "hole_masks", "named_config",
            "read_checkpoint", "stamp_holes", "train"]
